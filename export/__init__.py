@@ -1,0 +1,1 @@
+"""imloc.export: torch side. Matchers and retrieval nets to ONNX, padded convolutions, parity checks."""

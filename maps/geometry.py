@@ -1,0 +1,127 @@
+"""Cameras and poses, COLMAP conventions: world-to-camera (R, t), quaternions w first,
+pixel centres at integer coordinates (the centre of the top-left pixel is (0, 0))."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import InputError
+
+# Parameter names per supported COLMAP model; distortion-free models are what the maps store.
+CAMERA_MODELS: dict[str, tuple[str, ...]] = {
+    "SIMPLE_PINHOLE": ("f", "cx", "cy"),
+    "PINHOLE": ("fx", "fy", "cx", "cy"),
+    "SIMPLE_RADIAL": ("f", "cx", "cy", "k"),
+    "RADIAL": ("f", "cx", "cy", "k1", "k2"),
+    "OPENCV": ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"),
+}
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A calibrated camera: COLMAP model name, image size in pixels and model parameters."""
+
+    model: str
+    width: int
+    height: int
+    params: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        if self.model not in CAMERA_MODELS:
+            raise InputError(f"unknown camera model {self.model!r}; known: {', '.join(CAMERA_MODELS)}")
+        if len(self.params) != len(CAMERA_MODELS[self.model]):
+            raise InputError(
+                f"camera model {self.model} takes {len(CAMERA_MODELS[self.model])} parameters, "
+                f"got {len(self.params)}"
+            )
+        if not (isinstance(self.width, int) and isinstance(self.height, int)) or self.width < 1 or self.height < 1:
+            raise InputError(f"camera size must be positive integers, got {self.width}x{self.height}")
+        p = np.asarray(self.params, dtype=np.float64)
+        if not np.all(np.isfinite(p)):
+            raise InputError(f"camera parameters must be finite, got {self.params}")
+        fx, fy, cx, cy = self._pinhole()
+        if fx <= 0 or fy <= 0:
+            raise InputError(f"focal length must be positive, got fx={fx}, fy={fy}")
+        # A principal point far outside the image means the intrinsics belong to another size.
+        if not (-0.5 * self.width <= cx <= 1.5 * self.width and -0.5 * self.height <= cy <= 1.5 * self.height):
+            raise InputError(
+                f"principal point ({cx}, {cy}) is inconsistent with image size {self.width}x{self.height}"
+            )
+
+    def _pinhole(self) -> tuple[float, float, float, float]:
+        p = self.params
+        if self.model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"):
+            return float(p[0]), float(p[0]), float(p[1]), float(p[2])
+        return float(p[0]), float(p[1]), float(p[2]), float(p[3])
+
+    @property
+    def K(self) -> np.ndarray:
+        """3x3 intrinsic matrix (distortion ignored)."""
+        fx, fy, cx, cy = self._pinhole()
+        return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def has_distortion(self) -> bool:
+        return self.model in ("SIMPLE_RADIAL", "RADIAL", "OPENCV") and any(
+            abs(v) > 0 for v in self.params[len(CAMERA_MODELS[self.model]) - self._num_dist():]
+        )
+
+    def _num_dist(self) -> int:
+        return {"SIMPLE_RADIAL": 1, "RADIAL": 2, "OPENCV": 4}.get(self.model, 0)
+
+    def scaled(self, width: int, height: int) -> Camera:
+        """The pinhole camera of this image resized to `width` x `height` (pixel-centre convention)."""
+        sx, sy = width / self.width, height / self.height
+        fx, fy, cx, cy = self._pinhole()
+        return Camera(
+            "PINHOLE", int(width), int(height), (fx * sx, fy * sy, (cx + 0.5) * sx - 0.5, (cy + 0.5) * sy - 0.5)
+        )
+
+    def to_dict(self) -> dict:
+        return {"model": self.model, "width": self.width, "height": self.height, "params": list(self.params)}
+
+    @staticmethod
+    def from_dict(d: dict) -> Camera:
+        return Camera(str(d["model"]), int(d["width"]), int(d["height"]), tuple(float(v) for v in d["params"]))
+
+
+def qvec_to_rotmat(q: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) to a 3x3 rotation matrix."""
+    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def rotmat_to_qvec(R: np.ndarray) -> np.ndarray:
+    """3x3 rotation matrix to a unit quaternion (w, x, y, z) with w >= 0."""
+    R = np.asarray(R, dtype=np.float64)
+    K = np.array(
+        [
+            [R[0, 0] - R[1, 1] - R[2, 2], 0, 0, 0],
+            [R[1, 0] + R[0, 1], R[1, 1] - R[0, 0] - R[2, 2], 0, 0],
+            [R[2, 0] + R[0, 2], R[2, 1] + R[1, 2], R[2, 2] - R[0, 0] - R[1, 1], 0],
+            [R[1, 2] - R[2, 1], R[2, 0] - R[0, 2], R[0, 1] - R[1, 0], R[0, 0] + R[1, 1] + R[2, 2]],
+        ]
+    ) / 3.0
+    vals, vecs = np.linalg.eigh(K)
+    q = vecs[[3, 0, 1, 2], np.argmax(vals)]
+    return -q if q[0] < 0 else q
+
+
+def camera_center(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Camera centre in world coordinates of a world-to-camera pose."""
+    return -np.asarray(R).T @ np.asarray(t)
+
+
+def pose_errors(R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray) -> tuple[float, float]:
+    """(translation error = distance between camera centres, rotation error in degrees of R_est R_gt^T)."""
+    dt = float(np.linalg.norm(camera_center(R_est, t_est) - camera_center(R_gt, t_gt)))
+    cos = (np.trace(np.asarray(R_est) @ np.asarray(R_gt).T) - 1.0) / 2.0
+    return dt, float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))

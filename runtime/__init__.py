@@ -1,0 +1,1 @@
+"""imloc.runtime: torch-free localization: ONNX models, retrieval, matching, lifting, LO-RANSAC."""

@@ -1,0 +1,1 @@
+"""imloc.tools: the `imloc` command line."""

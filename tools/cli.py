@@ -1,0 +1,60 @@
+"""The `imloc` command line. Each subcommand lives in its own module with
+`register(subparsers) -> None`, which adds its parser and sets `func(args) -> int | None`."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from imloc.maps.errors import ImlocError
+
+# Subcommand modules, in the order `imloc --help` lists them.
+COMMAND_MODULES = [
+    "imloc.tools.cmd_export",
+    "imloc.tools.cmd_pack",
+    "imloc.tools.cmd_info",
+    "imloc.tools.cmd_localize",
+    "imloc.tools.cmd_eval",
+    "imloc.tools.cmd_bench",
+    "imloc.tools.cmd_demo",
+    "imloc.tools.cmd_plot",
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="imloc", description="imloc-edge: visual localization against small image+depth maps."
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as e:
+            if e.name == name:  # that command is not part of this build yet
+                continue
+            raise
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        rc = args.func(args)
+    except ImlocError as e:
+        print(f"imloc {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except FileNotFoundError as e:
+        print(f"imloc {args.command}: error: no such file: {e.filename or e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"imloc {args.command}: interrupted", file=sys.stderr)
+        return 130
+    return int(rc or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
