@@ -1,0 +1,1 @@
+"""Dataset readers: 7-Scenes, COLMAP, kapture, Cambridge Landmarks, plain list."""

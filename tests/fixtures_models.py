@@ -1,0 +1,1 @@
+"""Exported ONNX models for runtime tests (owner: the export stage)."""
