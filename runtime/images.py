@@ -1,0 +1,127 @@
+"""Query images: loading, validation and resizing, with a clear `InputError` for anything unusable.
+
+Accepted: 8- or 16-bit, grayscale, RGB or RGBA images (converted to uint8 RGB). Refused: unreadable or
+empty files, images smaller than `min_size` pixels on a side, images whose header announces more than
+`max_pixels` pixels (refused before decoding, so a huge file cannot exhaust memory), float images.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+from imloc.maps.errors import InputError
+from imloc.maps.geometry import Camera
+
+default_conf = {
+    "min_size": 16,  # smaller images carry no usable features
+    "max_pixels": 100_000_000,  # refuse before decoding: 100 MP RGB is already 300 MB
+    "max_size": 1600,  # longest side the localizer works at; bigger queries are downscaled
+}
+
+
+def read_image(path: str | os.PathLike, max_pixels: int = default_conf["max_pixels"]) -> np.ndarray:
+    """Read an image file as uint8 RGB `H x W x 3`; grayscale and 16-bit images are converted."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"query image not found: {path}")
+    if path.stat().st_size == 0:
+        raise InputError(f"query image is an empty file: {path}")
+    _check_header_size(path, max_pixels)
+    data = np.fromfile(str(path), dtype=np.uint8)
+    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
+    if image is None:
+        raise InputError(f"cannot decode query image (not an image, truncated or unsupported format): {path}")
+    if image.ndim == 3 and image.shape[2] in (3, 4):  # OpenCV decodes to BGR(A)
+        image = cv2.cvtColor(image, cv2.COLOR_BGRA2RGBA if image.shape[2] == 4 else cv2.COLOR_BGR2RGB)
+    return to_rgb8(image, name=str(path))
+
+
+def _check_header_size(path: Path, max_pixels: int) -> None:
+    """Read only the header (Pillow opens lazily) so that a decompression bomb is refused cheaply."""
+    try:
+        from PIL import Image
+
+        Image.MAX_IMAGE_PIXELS = None  # we apply our own limit below, with a clearer message
+        with Image.open(path) as im:
+            w, h = im.size
+    except Exception:  # not a format Pillow knows: OpenCV gets to try, with its own pixel limit
+        return
+    if w * h > max_pixels:
+        raise InputError(f"query image {path} is {w}x{h} = {w * h / 1e6:.0f} MP, above the limit of "
+                         f"{max_pixels / 1e6:.0f} MP; downscale it first")
+
+
+def to_rgb8(image: np.ndarray, name: str = "query image") -> np.ndarray:
+    """Validate an in-memory image and convert it to contiguous uint8 RGB `H x W x 3`.
+
+    Grayscale `H x W` or `H x W x 1` is replicated to 3 channels, RGBA drops alpha, uint16 is scaled
+    by 1/257 (full range to full range). Float, bool and other layouts raise `InputError`.
+    """
+    if not isinstance(image, np.ndarray):
+        raise InputError(f"{name} must be a numpy array, got {type(image).__name__}")
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[..., 0]
+    if image.ndim == 2:
+        image = np.repeat(image[..., None], 3, axis=2)
+    if image.ndim != 3 or image.shape[2] not in (3, 4):
+        raise InputError(f"{name} must be H x W (gray), H x W x 3 (RGB) or H x W x 4 (RGBA), got shape {image.shape}")
+    image = image[..., :3]
+    if image.dtype == np.uint16:
+        image = ((image.astype(np.uint32) + 128) // 257).astype(np.uint8)
+    elif image.dtype != np.uint8:
+        raise InputError(f"{name} must be uint8 or uint16, got {image.dtype}")
+    if image.size == 0:
+        raise InputError(f"{name} is empty (shape {image.shape})")
+    return np.ascontiguousarray(image)
+
+
+def check_image(image: np.ndarray, conf: dict | None = None, name: str = "query image") -> np.ndarray:
+    """`to_rgb8` plus the size limits of `conf` (keys of `default_conf`)."""
+    conf = {**default_conf, **(conf or {})}
+    image = to_rgb8(image, name)
+    h, w = image.shape[:2]
+    if min(h, w) < conf["min_size"]:
+        raise InputError(f"{name} is {w}x{h}: too small to localize (min {conf['min_size']} px per side)")
+    if h * w > conf["max_pixels"]:
+        raise InputError(f"{name} is {w}x{h}, above the limit of {conf['max_pixels'] / 1e6:.0f} MP")
+    return image
+
+
+def check_camera(camera: Camera, image: np.ndarray) -> None:
+    """The camera must describe this image: same size (intrinsics of another size silently give wrong poses)."""
+    if not isinstance(camera, Camera):
+        raise InputError(f"camera must be an imloc.maps.geometry.Camera, got {type(camera).__name__}")
+    h, w = image.shape[:2]
+    if (camera.width, camera.height) != (w, h):
+        raise InputError(
+            f"camera is {camera.width}x{camera.height} but the image is {w}x{h}; "
+            "give the intrinsics of the image as passed (Camera.scaled rescales them)"
+        )
+
+
+def resize_to_max_size(image: np.ndarray, camera: Camera, max_size: int | None) -> tuple[np.ndarray, Camera, float]:
+    """Downscale so that the longest side is at most `max_size`; returns (image, its camera, scale)."""
+    h, w = image.shape[:2]
+    if not max_size or max(h, w) <= max_size:
+        return image, camera, 1.0
+    scale = max_size / max(h, w)
+    nw, nh = max(1, round(w * scale)), max(1, round(h * scale))
+    small = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
+    return small, camera.scaled(nw, nh), scale
+
+
+def resize_image(image: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Resize uint8 RGB to (width, height): area filter to shrink, cubic to enlarge."""
+    h, w = image.shape[:2]
+    if (w, h) == (width, height):
+        return image
+    interp = cv2.INTER_AREA if width * height < w * h else cv2.INTER_CUBIC
+    return cv2.resize(image, (width, height), interpolation=interp)
+
+
+def to_tensor(image: np.ndarray) -> np.ndarray:
+    """uint8 RGB `H x W x 3` -> float32 `[1, 3, H, W]` in [0, 1] (the ONNX image input contract)."""
+    return np.ascontiguousarray(image.transpose(2, 0, 1)[None], dtype=np.float32) * np.float32(1.0 / 255.0)

@@ -1,0 +1,57 @@
+"""ONNX Runtime sessions: provider choice, clear errors, concurrent use."""
+
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import onnx
+import pytest
+from imloc.maps.errors import ModelError
+from imloc.runtime.models import OnnxModel, select_providers
+from onnx import TensorProto, helper
+
+
+def _scale_graph(path, factor=2.0):
+    node = helper.make_node("Mul", ["x", "k"], ["y"])
+    graph = helper.make_graph(
+        [node], "scale",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, "N"])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, "N"])],
+        [helper.make_tensor("k", TensorProto.FLOAT, [], [factor])],
+    )
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), path)
+    return path
+
+
+def test_select_providers():
+    assert select_providers("cpu", ["CPUExecutionProvider"]) == ["CPUExecutionProvider"]
+    assert select_providers("auto", ["CPUExecutionProvider"]) == ["CPUExecutionProvider"]
+    assert select_providers("auto", ["CUDAExecutionProvider", "CPUExecutionProvider"])[0] == "CUDAExecutionProvider"
+    assert select_providers("openvino", ["OpenVINOExecutionProvider", "CPUExecutionProvider"]) == [
+        "OpenVINOExecutionProvider", "CPUExecutionProvider"]
+    with pytest.raises(ModelError, match="onnxruntime-gpu"):
+        select_providers("cuda", ["CPUExecutionProvider"])
+    with pytest.raises(ModelError, match="unknown device"):
+        select_providers("tpu", ["CPUExecutionProvider"])
+
+
+def test_run_and_threads(tmp_path):
+    model = OnnxModel(_scale_graph(tmp_path / "s.onnx"), device="cpu", threads=1)
+    assert model.device == "cpu"
+    x = np.arange(5, dtype=np.float64)[None]  # cast to the graph's float32
+    assert np.array_equal(model(x=x)["y"], 2 * x.astype(np.float32))
+    with ThreadPoolExecutor(4) as pool:
+        outs = list(pool.map(lambda k: model(x=np.full((1, 1000), k, np.float32))["y"], range(32)))
+    assert all(np.all(o == 2 * k) for k, o in enumerate(outs))
+
+
+def test_bad_files_and_inputs(tmp_path):
+    with pytest.raises(ModelError, match="not found"):
+        OnnxModel(tmp_path / "missing.onnx")
+    (tmp_path / "junk.onnx").write_bytes(b"\x00garbage")
+    with pytest.raises(ModelError, match="cannot load"):
+        OnnxModel(tmp_path / "junk.onnx")
+    model = OnnxModel(_scale_graph(tmp_path / "s.onnx"), device="cpu")
+    with pytest.raises(ModelError, match="missing inputs"):
+        model()
+    with pytest.raises(ModelError, match="unexpected input"):
+        model(x=np.zeros((1, 2)), z=np.zeros(1))
