@@ -1,0 +1,1 @@
+"""Torch architectures, one model per file, loading the official checkpoint layouts."""
