@@ -1,0 +1,185 @@
+"""Public entry points: input validation, conversion to focal-normalised correspondences, dispatch to
+the LO-RANSAC loop (numpy / OpenCL kernels) or to the PoseLib reference."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+
+import numpy as np
+from imloc.maps.errors import InputError
+from imloc.maps.geometry import Camera
+
+from .backends import BACKENDS, get_kernels
+from .blas_threads import single_threaded_blas
+from .data import Correspondences
+from .estimators import AbsolutePoseEstimator, GeneralizedAbsolutePoseEstimator
+from .options import PoseResult, RansacOptions
+from .ransac import run_ransac
+
+MIN_CORRESPONDENCES = 4
+
+
+def estimate_absolute_pose(
+    points2d: np.ndarray,
+    points3d: np.ndarray,
+    camera: Camera | np.ndarray,
+    weights: np.ndarray | None = None,
+    options: RansacOptions | dict | None = None,
+    backend: str = "numpy",
+) -> PoseResult:
+    """Robust world-to-camera pose from 2D-3D matches.
+
+    points2d [N, 2] pixels, points3d [N, 3] world, camera: `Camera` (pinhole part used) or a 3x3 K,
+    weights [N] match confidences in [0, 1] or None (all 1). backend: numpy | opencl | poselib
+    (PoseLib has no per-match weights: they are ignored there).
+    """
+    return estimate_generalized_absolute_pose(
+        [points2d], [points3d], [camera], [(np.eye(3), np.zeros(3))],
+        None if weights is None else [weights], options, backend, _generalized=False,
+    )
+
+
+def estimate_generalized_absolute_pose(
+    points2d_list: Sequence[np.ndarray],
+    points3d_list: Sequence[np.ndarray],
+    cameras: Sequence[Camera | np.ndarray],
+    rig_poses: Sequence[tuple[np.ndarray, np.ndarray]],
+    weights: Sequence[np.ndarray | None] | None = None,
+    options: RansacOptions | dict | None = None,
+    backend: str = "numpy",
+    _generalized: bool = True,
+) -> PoseResult:
+    """Robust world-to-rig pose of a calibrated camera rig.
+
+    Camera k sees points2d_list[k] [N_k, 2] (pixels) of points3d_list[k] [N_k, 3]; rig_poses[k] = (R_k, t_k)
+    maps rig to camera k (x_k = R_k x_rig + t_k). Returns the rig pose (R, t): x_rig = R X + t; inliers are
+    over the concatenation of all cameras' points, in order.
+    """
+    t_start = time.perf_counter()
+    opt = _options(options)
+    if backend not in BACKENDS:
+        raise InputError(f"unknown pose backend {backend!r}; known: {', '.join(BACKENDS)}")
+    n_cams = len(cameras)
+    if not (len(points2d_list) == len(points3d_list) == n_cams == len(rig_poses)) or n_cams == 0:
+        raise InputError(
+            f"need one points2d, points3d, camera and rig pose per camera, got {len(points2d_list)}, "
+            f"{len(points3d_list)}, {n_cams}, {len(rig_poses)}"
+        )
+    if weights is not None and len(weights) != n_cams:
+        raise InputError(f"need one weight array per camera, got {len(weights)} for {n_cams} cameras")
+    xs, Xs, ws, thr2s, cam_R, cam_t, Ks = [], [], [], [], [], [], []
+    for k in range(n_cams):
+        K = _intrinsics(cameras[k])
+        p2, p3 = _points(points2d_list[k], 2, "points2d"), _points(points3d_list[k], 3, "points3d")
+        if len(p2) != len(p3):
+            raise InputError(f"points2d has {len(p2)} rows but points3d has {len(p3)} (camera {k})")
+        w = _weights(None if weights is None else weights[k], len(p2))
+        Rk, tk = _rig_pose(rig_poses[k], k)
+        f = 0.5 * (K[0, 0] + K[1, 1])
+        xs.append(np.stack([(p2[:, 0] - K[0, 2]) / K[0, 0], (p2[:, 1] - K[1, 2]) / K[1, 1]], axis=1))
+        Xs.append(p3)
+        ws.append(w)
+        thr2s.append(np.full(len(p2), (opt.max_reproj_error / f) ** 2))
+        cam_R.append(Rk)
+        cam_t.append(tk)
+        Ks.append(K)
+    counts = [len(x) for x in xs]
+    bounds = np.concatenate([[0], np.cumsum(counts)]).astype(int)
+    data = Correspondences(
+        np.concatenate(xs), np.concatenate(Xs), np.concatenate(ws), np.concatenate(thr2s),
+        np.stack(cam_R), np.stack(cam_t), [slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])],
+    )
+    n = len(data)
+    status = _precheck(data)
+    if status is not None:
+        return PoseResult(None, None, np.zeros(n, dtype=bool), float("inf"), 0, status, backend=backend,
+                          time_s=time.perf_counter() - t_start)
+    if backend == "poselib":
+        from .poselib_backend import estimate_with_poselib
+
+        res = estimate_with_poselib(points2d_list, points3d_list, Ks, rig_poses, opt, _generalized)
+    else:
+        kernels = get_kernels(backend)
+        estimator = GeneralizedAbsolutePoseEstimator(data) if _generalized else AbsolutePoseEstimator(data)
+        with single_threaded_blas():
+            res = run_ransac(estimator, opt, kernels)
+    res.time_s = time.perf_counter() - t_start
+    res.timings["total"] = res.time_s
+    return res
+
+
+def _options(options) -> RansacOptions:
+    if options is None:
+        return RansacOptions()
+    if isinstance(options, RansacOptions):
+        return options
+    if isinstance(options, dict):
+        return RansacOptions.from_dict(options)
+    raise InputError(f"options must be RansacOptions or a dict, got {type(options).__name__}")
+
+
+def _intrinsics(camera) -> np.ndarray:
+    if isinstance(camera, Camera):
+        return camera.K
+    K = np.asarray(camera, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise InputError(f"camera must be a Camera or a 3x3 K matrix, got shape {K.shape}")
+    if not np.all(np.isfinite(K)):
+        raise InputError("camera matrix K has NaN or inf entries")
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise InputError(f"focal length must be positive, got fx={K[0, 0]}, fy={K[1, 1]}")
+    if abs(K[0, 1]) > 1e-9 * K[0, 0] or np.any(K[2] != (0.0, 0.0, 1.0)) or K[1, 0] != 0:
+        raise InputError("K must be a pinhole matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew)")
+    return K
+
+
+def _points(p, dim: int, name: str) -> np.ndarray:
+    try:
+        a = np.asarray(p, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise InputError(f"{name} is not a numeric array: {e}") from None
+    if a.ndim != 2 or a.shape[1] != dim:
+        raise InputError(f"{name} must have shape [N, {dim}], got {list(a.shape)}")
+    if not np.all(np.isfinite(a)):
+        bad = int(np.count_nonzero(~np.isfinite(a).all(axis=1)))
+        raise InputError(f"{name} has {bad} row(s) with NaN or inf")
+    return a
+
+
+def _weights(w, n: int) -> np.ndarray:
+    if w is None:
+        return np.ones(n)
+    w = np.asarray(w, dtype=np.float64)
+    if w.shape != (n,):
+        raise InputError(f"weights must have shape [{n}], got {list(w.shape)}")
+    if not np.all(np.isfinite(w)) or np.any(w < 0) or np.any(w > 1):
+        raise InputError("weights must be finite match confidences in [0, 1]")
+    return w
+
+
+def _rig_pose(pose, k: int) -> tuple[np.ndarray, np.ndarray]:
+    try:
+        R, t = (np.asarray(v, dtype=np.float64) for v in pose)
+    except (TypeError, ValueError):
+        raise InputError(f"rig pose {k} must be a pair (R [3, 3], t [3])") from None
+    if R.shape != (3, 3) or t.shape != (3,) or not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+        raise InputError(f"rig pose {k} must be a finite pair (R [3, 3], t [3])")
+    if np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
+        raise InputError(f"rig pose {k}: R is not a rotation matrix")
+    return R, t
+
+
+def _precheck(data: Correspondences) -> str | None:
+    """A status for inputs no pose can come from (too few usable points, identical or collinear points)."""
+    usable = data.w > 0
+    if np.count_nonzero(usable) < MIN_CORRESPONDENCES:
+        return "too_few_correspondences"
+    X = data.X[usable]
+    extent = np.abs(X).max() + 1.0
+    s = np.linalg.svd(X - X.mean(axis=0), compute_uv=False)
+    if s[0] < 1e-9 * extent or s[1] < 1e-9 * s[0] * len(X) ** 0.5:
+        return "degenerate"  # all 3D points identical or on one line
+    if np.ptp(data.x[usable], axis=0).max() < 1e-12:
+        return "degenerate"  # all image points identical
+    return None

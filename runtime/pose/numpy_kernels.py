@@ -1,0 +1,119 @@
+"""The numpy compute kernels of the robust loop: hypothesis scoring, residuals and normal equations.
+
+Every backend implements these three functions with the same meaning (see `backends.py`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .data import Correspondences
+
+# Hypothesis chunk so that one [3 * chunk, n] projection block stays near 16 MB.
+_BLOCK_ELEMENTS = 2_000_000
+
+
+def score_hypotheses(R: np.ndarray, t: np.ndarray, data: Correspondences) -> tuple[np.ndarray, np.ndarray]:
+    """Confidence-weighted MSAC scores of M rig poses.
+
+    R [M, 3, 3], t [M, 3] -> score [M] = sum_i w_i min(r_i^2, thr2_i) (points behind the camera count
+    thr2_i), inlier counts [M] int (unweighted).
+    """
+    M = len(R)
+    score = np.zeros(M)
+    count = np.zeros(M, dtype=np.int64)
+    for k, sl in enumerate(data.cam_slices):
+        n = sl.stop - sl.start
+        if n == 0:
+            continue
+        Rk, tk = (R, t) if data.single_camera else data.camera_poses(R, t, k)
+        Xh = np.empty((4, n))
+        Xh[:3] = data.X[sl].T
+        Xh[3] = 1.0
+        x, thr2, w = data.x[sl], data.thr2[sl], data.w[sl]
+        P = np.concatenate([Rk, tk[:, :, None]], axis=2)  # [M, 3, 4]
+        chunk = max(1, _BLOCK_ELEMENTS // (3 * n))
+        for s in range(0, M, chunk):
+            Y = (P[s : s + chunk].reshape(-1, 4) @ Xh).reshape(-1, 3, n)
+            z = Y[:, 2]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                iz = 1.0 / z
+                u = Y[:, 0] * iz
+                u -= x[:, 0]
+                v = Y[:, 1] * iz
+                v -= x[:, 1]
+                u *= u
+                v *= v
+                u += v
+            inl = (u < thr2) & (z > 0)
+            r2 = np.where(inl, u, thr2)
+            score[s : s + chunk] += r2 @ w
+            count[s : s + chunk] += inl.sum(axis=1)
+    return score, count
+
+
+def squared_residuals(R: np.ndarray, t: np.ndarray, data: Correspondences) -> np.ndarray:
+    """r^2 [N] of one rig pose (R [3, 3], t [3]); +inf for points on or behind the camera plane."""
+    r2 = np.empty(len(data))
+    for k, sl in enumerate(data.cam_slices):
+        Rk, tk = (R, t) if data.single_camera else data.camera_poses(R[None], t[None], k)
+        Rk, tk = np.reshape(Rk, (3, 3)), np.reshape(tk, (3,))
+        Xc = data.X[sl] @ Rk.T + tk
+        z = Xc[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            d = Xc[:, :2] / z[:, None] - data.x[sl]
+        r2[sl] = np.where(z > 0, np.einsum("ij,ij->i", d, d), np.inf)
+    return r2
+
+
+def normal_equations(
+    R: np.ndarray, t: np.ndarray, data: Correspondences, loss: str, scale2: np.ndarray
+) -> tuple[float, np.ndarray, np.ndarray]:
+    """Robust cost and Gauss-Newton system of a rig pose for the left update
+    R <- exp([w]x) R, t <- exp([w]x) t + d (params [w, d]).
+
+    loss: "truncated" (cost min(r^2, s^2), IRLS weight 1 inside) or "cauchy" (cost s^2 log(1 + r^2/s^2)),
+    scale2 [N] = s^2 per point, weighted by confidence. Returns (cost, H [6, 6] = J^T W J, g [6] = J^T W r).
+    """
+    cost = 0.0
+    H = np.zeros((6, 6))
+    g = np.zeros(6)
+    Xr = data.X @ R.T + t
+    for k, sl in enumerate(data.cam_slices):
+        n = sl.stop - sl.start
+        if n == 0:
+            continue
+        Xk = Xr[sl] if data.single_camera else Xr[sl] @ data.cam_R[k].T + data.cam_t[k]
+        z = Xk[:, 2]
+        front = z > 1e-12
+        iz = np.where(front, 1.0 / np.where(front, z, 1.0), 0.0)
+        px, py = Xk[:, 0] * iz, Xk[:, 1] * iz
+        rx, ry = px - data.x[sl, 0], py - data.x[sl, 1]
+        r2 = rx * rx + ry * ry
+        s2, w = scale2[sl], data.w[sl]
+        if loss == "truncated":
+            inside = front & (r2 < s2)
+            cost += float(w @ np.where(inside, r2, s2))
+            wt = np.where(inside, w, 0.0)
+        else:
+            cost += float(w @ np.where(front, s2 * np.log1p(r2 / s2), 0.0))
+            wt = np.where(front, w / (1.0 + r2 / s2), 0.0)
+        if data.single_camera:
+            # Closed-form rows for the camera frame itself (the common case, and the fast one).
+            pxy = px * py
+            Jx = np.stack([-pxy, 1.0 + px * px, -py, iz, np.zeros(n), -px * iz], axis=1)
+            Jy = np.stack([-(1.0 + py * py), pxy, px, np.zeros(n), iz, -py * iz], axis=1)
+        else:
+            # Rows of d(projection)/d(camera point), rotated back into the rig frame.
+            A = np.zeros((n, 2, 3))
+            A[:, 0, 0] = iz
+            A[:, 0, 2] = -px * iz
+            A[:, 1, 1] = iz
+            A[:, 1, 2] = -py * iz
+            A = A @ data.cam_R[k]
+            J = np.concatenate([np.cross(Xr[sl][:, None, :], A), A], axis=2)
+            Jx, Jy = J[:, 0], J[:, 1]
+        Jxw, Jyw = Jx * wt[:, None], Jy * wt[:, None]
+        H += Jxw.T @ Jx + Jyw.T @ Jy
+        g += Jxw.T @ rx + Jyw.T @ ry
+    return cost, H, g

@@ -1,0 +1,92 @@
+"""`RansacOptions` (strict dataclass) and `PoseResult`, the public types of `imloc.runtime.pose`."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import numpy as np
+from imloc.maps.errors import InputError
+
+STATUSES = ("ok", "too_few_correspondences", "degenerate", "no_consensus")
+
+
+@dataclass(frozen=True)
+class RansacOptions:
+    """LO-RANSAC settings. Defaults follow PoseLib's (see /work/shared/REFERENCE.md) where it has one."""
+
+    max_reproj_error: float = 12.0  # inlier threshold, pixels
+    max_iterations: int = 100_000  # minimal samples drawn at most
+    min_iterations: int = 1000
+    success_prob: float = 0.9999
+    dyn_num_trials_mult: float = 3.0
+    batch_size: int = 1000  # minimal samples solved and scored together
+    max_score_points: int = 10_000  # hypotheses are scored on a uniform subsample of this size
+    # Pre-filter: every hypothesis of a batch is scored on `prefilter_points` of the subsample and only the
+    # best `prefilter_keep` fraction (at least `prefilter_min_keep`) is scored on the whole subsample.
+    # 0 scores every hypothesis on the whole subsample (slow in numpy: 2000 x 10 000 residuals per batch).
+    prefilter_points: int = 128
+    prefilter_keep: float = 0.02
+    prefilter_min_keep: int = 16
+    lo_iterations: int = 25  # LM iterations of the local optimisation (truncated loss, subsample)
+    final_refinement: bool = True
+    final_iterations: int = 100  # LM iterations of the final Cauchy refinement on all inliers
+    final_loss_scale: float = 0.5  # Cauchy scale as a fraction of max_reproj_error (PoseLib: 0.5)
+    min_inliers: int = 6  # fewer inliers than this -> status no_consensus
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        positive = ("max_reproj_error", "max_iterations", "batch_size", "max_score_points", "dyn_num_trials_mult")
+        for name in positive:
+            if not np.isfinite(getattr(self, name)) or getattr(self, name) <= 0:
+                raise InputError(f"RansacOptions.{name} must be positive, got {getattr(self, name)!r}")
+        non_negative = ("min_iterations", "prefilter_points", "prefilter_min_keep", "lo_iterations",
+                        "final_iterations", "min_inliers", "final_loss_scale")
+        for name in non_negative:
+            if not np.isfinite(getattr(self, name)) or getattr(self, name) < 0:
+                raise InputError(f"RansacOptions.{name} must be >= 0, got {getattr(self, name)!r}")
+        if not 0.0 < self.success_prob < 1.0:
+            raise InputError(f"RansacOptions.success_prob must be in (0, 1), got {self.success_prob!r}")
+        if not 0.0 < self.prefilter_keep <= 1.0:
+            raise InputError(f"RansacOptions.prefilter_keep must be in (0, 1], got {self.prefilter_keep!r}")
+        if not isinstance(self.seed, (int, np.integer)):
+            raise InputError(f"RansacOptions.seed must be an integer, got {self.seed!r}")
+
+    @classmethod
+    def from_dict(cls, d: dict) -> RansacOptions:
+        """Build from a config dict; unknown keys are an error (a typo must not silently use a default)."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise InputError(f"unknown RansacOptions key(s) {unknown}; known: {sorted(known)}")
+        return cls(**d)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclass
+class PoseResult:
+    """Outcome of one robust pose estimation. `R`, `t` (world-to-camera, or world-to-rig) are None unless ok.
+
+    score: confidence-weighted MSAC score of the returned pose on the scoring subsample, in focal-normalised
+    squared units (lower is better). timings: seconds per stage (solve, score, lo, final, total).
+    """
+
+    R: np.ndarray | None
+    t: np.ndarray | None
+    inliers: np.ndarray
+    score: float
+    num_iterations: int
+    status: str
+    backend: str = "numpy"
+    time_s: float = 0.0
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+    @property
+    def num_inliers(self) -> int:
+        return int(np.count_nonzero(self.inliers))
