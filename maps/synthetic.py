@@ -7,7 +7,7 @@ every pixel centre (it is cast at the output resolution; colour is cast at 2x an
 
     scene = build_scene(seed=0)
     rgb, depth = render(scene, R, t, camera)
-    path = make_synthetic_scene("out/", seed=0, num_frames=160)   # a `list` dataset folder
+    path = make_synthetic_scene("out/", seed=0, num_frames=160)   # out/synthetic.txt, a `list` dataset
 """
 
 from __future__ import annotations
@@ -22,7 +22,9 @@ import numpy as np
 from tqdm import tqdm
 
 from .errors import InputError
-from .geometry import Camera, camera_center
+from .geometry import Camera, camera_center, rotmat_to_qvec
+
+LIST_NAME = "synthetic.txt"
 
 default_conf = {
     "room_size": (6.0, 5.0, 3.0),  # x, y, z extent in metres, centred on x = y = 0
@@ -339,43 +341,49 @@ def make_synthetic_scene(
     conf: dict | None = None,
     progress: bool = True,
 ) -> Path:
-    """Render the scene to `out_dir` as a `list` dataset (see `imloc.maps.readers`) and return the folder.
-    A complete folder made with the same arguments is reused as is."""
+    """Render the scene into `out_dir` as a `list` dataset and return the list file (`imloc pack LIST --format
+    list` reads it). Of the `num_frames` trajectory frames, 0, 4, 8, ... are mapping images and 2, 6, 10, ...
+    queries (only those are rendered). A folder completed with the same arguments is reused as is."""
     conf = {**default_conf, **(conf or {})}
     out_dir = Path(out_dir)
     width, height = int(size[0]), int(size[1])
     if num_frames < conf["map_every"] or width < 16 or height < 16:
         raise InputError(f"synthetic scene too small: {num_frames} frames at {width}x{height}")
-    params = {"seed": seed, "num_frames": num_frames, "size": [width, height], "conf": conf}
-    stamp = out_dir / "synthetic.json"
-    if stamp.is_file() and json.loads(stamp.read_text()).get("params") == json.loads(json.dumps(params)):
-        return out_dir
-    scale = width / 640.0
-    f = conf["focal"] * scale
+    params = json.loads(json.dumps({"seed": seed, "num_frames": num_frames, "size": [width, height], "conf": conf}))
+    stamp, list_path = out_dir / "synthetic.json", out_dir / LIST_NAME
+    if list_path.is_file() and _read_json(stamp).get("params") == params:
+        return list_path
+    f = conf["focal"] * width / 640.0
     camera = Camera("PINHOLE", width, height, (f, f, (width - 1) / 2, (height - 1) / 2))
+    every, offset = int(conf["map_every"]), int(conf["query_offset"]) % int(conf["map_every"])
+    roles = {k: "mapping" if k % every == 0 else "query" for k in range(num_frames) if k % every in (0, offset)}
+    if offset == 0:
+        raise InputError("query_offset must not be a multiple of map_every (queries would be mapping images)")
     scene = build_scene(seed, conf)
     poses = trajectory(num_frames, seed, scene.room_size)
-    frames = []
-    for k, (R, t) in enumerate(tqdm(poses, desc="rendering synthetic scene", unit="frame", disable=not progress)):
+    for sub in ("images", "depth"):
+        (out_dir / sub).mkdir(parents=True, exist_ok=True)
+    list_path.unlink(missing_ok=True)  # a half-written folder must not look complete
+    cam = f"{camera.model} {width} {height} " + " ".join(f"{v:.10g}" for v in camera.params)
+    lines = ["# synthetic room (imloc.maps.synthetic): ROLE NAME IMAGE MODEL W H PARAMS QW QX QY QZ TX TY TZ DEPTH"]
+    for k in tqdm(sorted(roles), desc="rendering synthetic scene", unit="frame", disable=not progress):
+        R, t = poses[k]
         rgb, depth = render(scene, R, t, camera, int(conf["supersample"]))
-        frames.append((f"frame-{k:04d}", rgb, depth, R, t))
-    mapping = [k for k in range(num_frames) if k % conf["map_every"] == 0]
-    queries = [k for k in range(num_frames) if k % conf["map_every"] == conf["query_offset"] % conf["map_every"]]
-    write_list_dataset(out_dir, frames, camera, mapping, queries)
+        name = f"frame-{k:04d}"
+        image_rel, depth_rel = f"images/{name}.png", f"depth/{name}.npy"
+        cv2.imwrite(str(out_dir / image_rel), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        np.save(out_dir / depth_rel, depth)
+        pose = " ".join(f"{v:.12g}" for v in [*rotmat_to_qvec(R), *t])
+        lines.append(f"{roles[k]} {name} {image_rel} {cam} {pose} {depth_rel}")
     stamp.write_text(json.dumps({"params": params, "camera": camera.to_dict()}, indent=1) + "\n")
-    return out_dir
+    tmp = list_path.with_suffix(".tmp")
+    tmp.write_text("\n".join(lines) + "\n")
+    tmp.replace(list_path)  # written last: the list exists only once every file it names does
+    return list_path
 
 
-def write_list_dataset(out_dir: Path, frames: list, camera: Camera, mapping: list[int], queries: list[int]) -> None:
-    """Placeholder layout until the `list` reader lands: images/, depth/ (float32 .npy), poses.txt."""
-    (out_dir / "images").mkdir(parents=True, exist_ok=True)
-    (out_dir / "depth").mkdir(exist_ok=True)
-    lines = []
-    for name, rgb, depth, R, t in frames:
-        cv2.imwrite(str(out_dir / "images" / f"{name}.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-        np.save(out_dir / "depth" / f"{name}.npy", depth.astype(np.float32))
-        lines.append(f"{name} " + " ".join(f"{v:.9f}" for v in [*R.ravel(), *t]))
-    (out_dir / "poses.txt").write_text("\n".join(lines) + "\n")
-    (out_dir / "mapping.txt").write_text("".join(f"{frames[k][0]}\n" for k in mapping))
-    (out_dir / "queries.txt").write_text("".join(f"{frames[k][0]}\n" for k in queries))
-    (out_dir / "camera.json").write_text(json.dumps(camera.to_dict()) + "\n")
+def _read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}

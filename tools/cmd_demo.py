@@ -1,0 +1,249 @@
+"""`imloc demo`: the whole pipeline on a synthetic room with exact ground truth, from a bare install.
+
+Steps (each cached in the work folder, so a second run only localizes again):
+  1. scene        render the synthetic room (`imloc.maps.synthetic`) as a `list` dataset
+  2. models       export the shipped models if the models folder lacks them (`imloc.export`)
+  3. pack         micro and nano maps of the mapping frames (`imloc.maps.builder`)
+  4. retrieval    global descriptors of every map image (`imloc.runtime.retrieval`)
+  5. localize     held-out query frames against each map (`imloc.runtime.localizer.Localizer`)
+  6. evaluate     errors against the exact poses (`imloc.maps.metrics`), a table, error-CDF and matches PNGs
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from imloc.maps.errors import ImlocError, InputError
+
+default_conf = {
+    "frames": 160,  # rendered frames: every 4th is a mapping image, those at offset 2 are queries
+    "queries": 20,  # held-out queries localized per map (spread evenly over the trajectory)
+    "size": (640, 480),
+    "seed": 0,
+    "presets": ("micro", "nano"),
+    "matcher": "xfeat+lighterglue",
+    "topk": 5,
+    "recall": (0.05, 5.0),  # metres, degrees
+}
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help="run the whole pipeline on a synthetic scene and print its accuracy",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--workdir", default="imloc-demo", help="work folder, all cached there (default %(default)s)")
+    p.add_argument("--matcher", default=default_conf["matcher"], help="matcher pipeline (default %(default)s)")
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="ONNX Runtime device (default %(default)s)")
+    p.add_argument("--models", default=None, help="models folder to use (default: WORKDIR/models, exported if missing)")
+    p.add_argument("--frames", type=int, default=default_conf["frames"], help="rendered frames (default %(default)s)")
+    p.add_argument("--queries", type=int, default=default_conf["queries"], help="queries per map (default %(default)s)")
+    p.add_argument("--size", default="640x480", help="image size WxH (default %(default)s)")
+    p.add_argument("--seed", type=int, default=default_conf["seed"], help="scene seed (default %(default)s)")
+    p.add_argument("--json", default=None, help="also write the summary to this JSON file")
+    p.set_defaults(func=run)
+
+
+def _need(module: str, stage: str):
+    """Import a stage's module or stop with one line naming the missing stage."""
+    try:
+        return importlib.import_module(module)
+    except ModuleNotFoundError as e:
+        if e.name == module or module.startswith(f"{e.name}."):
+            raise ImlocError(f"the demo needs the {stage} stage ({module}), which this build lacks") from None
+        raise
+
+
+def _parse_size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise InputError(f"--size must look like 640x480, got {text!r}") from None
+    if w < 64 or h < 64:
+        raise InputError(f"--size {text} is too small (at least 64x64)")
+    return w, h
+
+
+def _step(title: str) -> None:
+    print(f"[demo] {title}", flush=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    conf = {**default_conf, "frames": args.frames, "queries": args.queries, "size": _parse_size(args.size),
+            "seed": args.seed, "matcher": args.matcher}
+    if conf["frames"] < 8 or conf["queries"] < 1:
+        raise InputError(f"--frames must be at least 8 and --queries at least 1, "
+                         f"got {conf['frames']} and {conf['queries']}")
+    work = Path(args.workdir)
+    work.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+
+    _step("1/6 synthetic scene")
+    scene_dir = make_scene(work, conf)
+
+    _step("2/6 models")
+    models_dir = Path(args.models) if args.models else work / "models"
+    ensure_models(models_dir, conf["matcher"], explicit=args.models is not None)
+
+    _step("3/6 pack maps")
+    maps = {preset: pack_map(scene_dir, work / "maps" / f"{preset}.imloc", preset) for preset in conf["presets"]}
+
+    _step("4/6 retrieval descriptors")
+    for path in maps.values():
+        ensure_descriptors(path, models_dir, args.device)
+
+    _step("5/6 localize queries")
+    queries = select_queries(scene_dir, conf["queries"])
+    runs, localizers = {}, {}
+    for preset, path in maps.items():
+        localizers[preset], runs[preset] = localize_all(path, models_dir, queries, conf, args.device, preset)
+
+    _step("6/6 evaluate")
+    summary = evaluate(runs, maps, conf)
+    print_table(summary)
+    first = conf["presets"][0]
+    plots = write_plots(work, summary, localizers[first], runs[first])
+    summary["plots"] = {k: str(v) for k, v in plots.items()}
+    summary["total_seconds"] = time.perf_counter() - t_start
+    out = Path(args.json) if args.json else work / "summary.json"
+    out.write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"plots: {', '.join(str(p) for p in plots.values())}; summary: {out} "
+          f"({summary['total_seconds']:.0f} s in all)")
+    return 0
+
+
+# ---------------------------------------------------------------- steps
+
+
+def make_scene(work: Path, conf: dict) -> Path:
+    from imloc.maps.synthetic import make_synthetic_scene
+
+    return make_synthetic_scene(work / "scene", seed=conf["seed"], num_frames=conf["frames"], size=conf["size"])
+
+
+def ensure_models(models_dir: Path, matcher: str, explicit: bool) -> None:
+    raise ImlocError("the demo needs the export stage (imloc.export), which this build does not have yet")
+
+
+def pack_map(scene_dir: Path, out: Path, preset: str) -> Path:
+    raise ImlocError("the demo needs the map builder stage (imloc.maps.builder), which this build does not have yet")
+
+
+def ensure_descriptors(map_path: Path, models_dir: Path, device: str) -> None:
+    retrieval = _need("imloc.runtime.retrieval", "retrieval")
+    from imloc.maps.container import open_map
+
+    with open_map(map_path) as reader:
+        have = set(reader.descriptor_sets)
+    name = retrieval.default_retrieval_name(retrieval.read_models(models_dir))
+    if name not in have:
+        retrieval.compute_map_descriptors(map_path, models_dir, name, progress=True, providers=device)
+
+
+def select_queries(scene_dir: Path, num: int) -> list:
+    readers = _need("imloc.maps.readers", "dataset readers")
+    dataset = readers.read_dataset(scene_dir, "list")
+    frames = dataset.queries
+    if not frames:
+        raise ImlocError(f"synthetic scene {scene_dir} has no query frames")
+    pick = np.unique(np.linspace(0, len(frames) - 1, min(num, len(frames))).round().astype(int))
+    return [frames[i] for i in pick]
+
+
+def localize_all(map_path: Path, models_dir: Path, queries: list, conf: dict, device: str, label: str):
+    """(localizer, [(query frame, Result)]) for every query against one map."""
+    from tqdm import tqdm
+
+    localizer = _need("imloc.runtime.localizer", "runtime localizer")
+    loc = localizer.Localizer(map_path, models_dir, {"device": device, "matcher": conf["matcher"],
+                                                     "retrieval": {"topk": conf["topk"]}})
+    loc.warm_up()  # map-side features once, so per-query times are those of a running device
+    results = []
+    for frame in tqdm(queries, desc=f"localize on {label}", unit="query"):
+        results.append((frame, loc.localize(frame.load_image(), frame.camera)))
+    return loc, results
+
+
+def evaluate(runs: dict, maps: dict, conf: dict) -> dict:
+    """Per map: size, median errors, recall and median time per query (failures count as infinite errors)."""
+    metrics = _need("imloc.maps.metrics", "metrics")
+    threshold = tuple(conf["recall"])
+    rows = {}
+    for preset, results in runs.items():
+        estimates = {f.name: (r.R, r.t) for f, r in results if r.success}
+        errors = metrics.compute_errors(estimates, [(f.name, f.R, f.t) for f, _ in results])
+        summary = metrics.summarize(errors, [threshold])
+        rows[preset] = {
+            "map_kb": maps[preset].stat().st_size / 1000,
+            "num_images": _num_images(maps[preset]),
+            **summary,
+            "recall_at_threshold": summary["recall"][metrics.threshold_key(*threshold)],
+            "median_time_s": float(np.median([r.times["total"] for _, r in results])),
+            "statuses": {s: sum(r.status == s for _, r in results) for s in sorted({r.status for _, r in results})},
+            "trans_m": errors.trans_m.tolist(),
+            "rot_deg": errors.rot_deg.tolist(),
+        }
+    return {"recall_threshold": list(threshold), "matcher": conf["matcher"], "maps": rows}
+
+
+def _num_images(path: Path) -> int:
+    from imloc.maps.container import open_map
+
+    with open_map(path) as reader:
+        return len(reader.images)
+
+
+def print_table(summary: dict) -> None:
+    max_dt, max_dr = summary["recall_threshold"]
+    recall_head = f"recall {max_dt * 100:g}cm/{max_dr:g}deg"
+    head = (f"{'map':<6} {'images':>6} {'size KB':>9} {'median dt':>10} {'median dR':>10} {recall_head:>17} "
+            f"{'time/query':>10}")
+    print(head)
+    print("-" * len(head))
+    for preset, r in summary["maps"].items():
+        dt = "-" if r["median_trans_m"] is None else f"{r['median_trans_m'] * 100:.2f} cm"
+        dr = "-" if r["median_rot_deg"] is None else f"{r['median_rot_deg']:.2f} deg"
+        ms = f"{r['median_time_s'] * 1000:.0f} ms"
+        print(f"{preset:<6} {r['num_images']:>6} {r['map_kb']:>9.1f} {dt:>10} {dr:>10} "
+              f"{r['recall_at_threshold']:>17.2f} {ms:>10}")
+    print("(KB = 1000 bytes; '-': more than half of the queries failed; time: median over queries)")
+
+
+def write_plots(work: Path, summary: dict, loc, results: list) -> dict[str, Path]:
+    """Error CDF of every map, and the matches of one query to its top map image (micro map)."""
+    from imloc.tools import demo_plots
+
+    errors = {p: (np.asarray(r["trans_m"]), np.asarray(r["rot_deg"])) for p, r in summary["maps"].items()}
+    cdf = demo_plots.plot_error_cdf(errors, work / "error_cdf.png", title=f"synthetic room, {summary['matcher']}")
+    frame, result = next(((f, r) for f, r in results if r.success), results[0])
+    return {"error_cdf": cdf, "matches": draw_query_matches(loc, frame, result, work / "matches.png")}
+
+
+def draw_query_matches(loc, frame, result, path: Path) -> Path:
+    """Match the query to its best retrieved map image again and draw the matches; inliers are those the
+    estimated pose reprojects within the RANSAC threshold (none when the query was not localized)."""
+    from imloc.runtime import lifting
+    from imloc.runtime.images import resize_to_max_size
+    from imloc.tools import demo_plots
+
+    image, camera, _ = resize_to_max_size(frame.load_image(), frame.camera, loc.conf["image"]["max_size"])
+    if not result.retrieved:
+        raise ImlocError(f"query {frame.name} retrieved no map image: nothing to draw")
+    index = loc.names.index(result.retrieved[0][0])
+    matches = loc.matcher.match(loc.matcher.extract_query(image), index)
+    im = loc.reader.images[index]
+    points, valid = lifting.lift(matches.map_xy, loc.maps.depth(index), loc.reader.rgb_camera(index),
+                                 loc.reader.depth_camera(index), im.R, im.t, loc.conf["lifting"])
+    inliers = np.zeros(len(matches), bool)
+    if result.success and valid.any():
+        cam = (points[valid] @ np.asarray(result.R).T) + np.asarray(result.t)
+        proj = cam[:, :2] / cam[:, 2:3] @ camera.K[:2, :2].T + camera.K[:2, 2]
+        err = np.linalg.norm(proj - matches.query_xy[valid], axis=1)
+        inliers[np.nonzero(valid)[0]] = (cam[:, 2] > 0) & (err < loc.conf["ransac"]["max_reproj_error"])
+    caption = (f"query {frame.name} -> map {im.name}: {int(inliers.sum())} inliers of {len(matches)} matches "
+               f"({result.status})")
+    return demo_plots.draw_matches(image, loc.maps.rgb(index), matches.query_xy, matches.map_xy, inliers, path,
+                                   caption)
