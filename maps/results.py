@@ -1,0 +1,130 @@
+"""hloc-style text files.
+
+Results: one line per query, `name qw qx qy qz tx ty tz`, world-to-camera, COLMAP quaternion
+order (w first). Query lists: `name MODEL width height params...` (a COLMAP camera per query, in
+COLMAP's pixel convention: the centre of the top-left pixel is (0.5, 0.5); `read_query_list` shifts
+the principal point by -0.5 into imloc's convention, `write_query_list` back).
+`#` comments and blank lines are skipped. Malformed lines raise `InputError` naming file and line.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ImlocError, InputError
+from .geometry import CAMERA_MODELS, Camera, qvec_to_rotmat, rotmat_to_qvec
+from .readers.base import camera_from_colmap, shift_principal_point
+
+QUATERNION_TOLERANCE = 1e-3  # |norm - 1| allowed; hloc writes 15+ digits, so anything worse is a bug upstream
+
+
+def _lines(path: Path) -> Iterable[tuple[int, list[str]]]:
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path} not found")
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        line = line.strip()
+        if line and not line.startswith("#"):
+            yield number, line.split()
+
+
+class Results(dict):
+    """{name: (R 3x3, t (3,))} in file order; `line_of[name]` is the line it came from (for messages)."""
+
+    def __init__(self, path: Path):
+        super().__init__()
+        self.path = path
+        self.line_of: dict[str, int] = {}
+
+
+def read_results(path: str | os.PathLike) -> Results:
+    """Results file -> {name: (R 3x3, t (3,))}, in file order. Duplicate names are an error."""
+    path = Path(path)
+    poses = Results(path)
+    for number, fields in _lines(path):
+        where = f"{path.name} line {number}"
+        if len(fields) != 8:
+            raise InputError(f"{where}: expected 'name qw qx qy qz tx ty tz' (8 fields), got {len(fields)}")
+        name = fields[0]
+        try:
+            v = np.array([float(x) for x in fields[1:]])
+        except ValueError:
+            raise InputError(f"{where}: pose values of {name} are not numbers") from None
+        if not np.all(np.isfinite(v)):
+            raise InputError(f"{where}: pose of {name} is not finite")
+        norm = float(np.linalg.norm(v[:4]))
+        if abs(norm - 1.0) > QUATERNION_TOLERANCE:
+            raise InputError(f"{where}: quaternion of {name} is not unit (norm {norm:.6f})")
+        if name in poses:
+            raise InputError(f"{where}: {name} appears twice")
+        poses[name] = (qvec_to_rotmat(v[:4]), v[4:].copy())
+        poses.line_of[name] = number
+    return poses
+
+
+def write_results(path: str | os.PathLike, poses: Mapping[str, tuple[np.ndarray, np.ndarray]]) -> None:
+    """{name: (R, t)} -> results file (names in the mapping's order)."""
+    lines = []
+    for name, (R, t) in poses.items():
+        if any(c.isspace() for c in name):
+            raise InputError(f"query name {name!r} contains whitespace; results files are space-separated")
+        q = rotmat_to_qvec(R)
+        lines.append(" ".join([name, *(repr(float(x)) for x in (*q, *np.asarray(t, dtype=np.float64)))]))
+    _write_text(Path(path), lines)
+
+
+def read_query_list(path: str | os.PathLike) -> list[tuple[str, Camera]]:
+    """Query list -> [(name, Camera)] in file order."""
+    path = Path(path)
+    out = []
+    seen = set()
+    for number, fields in _lines(path):
+        where = f"{path.name} line {number}"
+        if len(fields) < 4:
+            raise InputError(f"{where}: expected 'name MODEL width height params...'")
+        name, model = fields[0], fields[1]
+        if model not in CAMERA_MODELS:
+            raise InputError(f"{where}: unknown camera model {model!r}; known: {', '.join(CAMERA_MODELS)}")
+        expected = 4 + len(CAMERA_MODELS[model])
+        if len(fields) != expected:
+            raise InputError(f"{where}: {model} needs {expected - 4} parameters, got {len(fields) - 4}")
+        try:
+            width, height = int(fields[2]), int(fields[3])
+            params = tuple(float(x) for x in fields[4:])
+            camera = camera_from_colmap(model, width, height, params)
+        except ValueError:
+            raise InputError(f"{where}: width/height must be integers and parameters numbers") from None
+        except ImlocError as e:
+            raise InputError(f"{where}: {e}") from None
+        if name in seen:
+            raise InputError(f"{where}: {name} appears twice")
+        seen.add(name)
+        out.append((name, camera))
+    return out
+
+
+def write_query_list(path: str | os.PathLike, queries: Iterable[tuple[str, Camera]]) -> None:
+    lines = [
+        " ".join(
+            [
+                name,
+                cam.model,
+                str(cam.width),
+                str(cam.height),
+                *(repr(float(p)) for p in shift_principal_point(cam.model, cam.params, 0.5)),
+            ]
+        )
+        for name, cam in queries
+    ]
+    _write_text(Path(path), lines)
+
+
+def _write_text(path: Path, lines: list[str]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("".join(line + "\n" for line in lines))
+    os.replace(tmp, path)
