@@ -1,0 +1,331 @@
+"""`Localizer`: one query image + camera -> pose against an `.imloc` map.
+
+retrieval (top-K map images, optionally restricted by a position prior) -> decode (map RGB when its
+features are not cached, depth) -> matching (query to each map image) -> lifting (map pixels to world
+points through stored depth) -> ONE LO-RANSAC over all images' correspondences, confidences as weights.
+
+A pose with too little support is NOT reported as localized: `Result.status` says why and `R`, `t`
+hold the best estimate (or None when there is none); only `status == "ok"` is a localization.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from imloc.maps.errors import InputError, MapFormatError, ModelError
+from imloc.maps.geometry import Camera, camera_center
+
+from . import images as images_mod
+from . import lifting as lifting_mod
+from .matching import DENSE_PIPELINES, DenseMatcher, MapImageSource, Matches, SparseMatcher, build_matcher
+from .models import load_model, read_manifest
+
+default_conf = {
+    "device": "auto",  # auto | cpu | cuda | tensorrt | openvino | coreml | directml
+    "threads": 0,  # ONNX Runtime intra-op threads per session; 0 = its default
+    "image": dict(images_mod.default_conf),
+    "retrieval": {
+        "model": None,  # descriptor set / model name; None = the only (or first) one map and models share
+        "topk": 10,
+    },
+    "matcher": "xfeat+lighterglue",
+    "matching": {},  # options of the matcher class (SparseMatcher / DenseMatcher default_conf)
+    "lifting": dict(lifting_mod.default_conf),
+    "ransac": {
+        "backend": "numpy",  # numpy | opencl | poselib
+        "max_reproj_error": 8.0,  # px, in the query image as given
+        "options": {},  # passed to imloc.runtime.pose.estimate_absolute_pose
+    },
+    "min_correspondences": 12,  # fewer lifted matches: too_few_matches
+    "min_inliers": 30,  # fewer: low_inlier_support
+    "min_inlier_ratio": 0.05,
+    "seed": 0,
+}
+
+STATUSES = ("ok", "no_retrieval_match", "too_few_matches", "degenerate", "no_consensus", "low_inlier_support")
+STAGES = ("retrieval", "decode", "matching", "lifting", "ransac", "total")
+
+
+def merge_conf(defaults: dict, user: dict | None, path: str = "config", open_keys: tuple[str, ...] = ()) -> dict:
+    """Deep-merge `user` into `defaults` (glue-factory style). Unknown keys and type changes are
+    rejected with the dotted key path; sub-dicts named in `open_keys` accept any keys."""
+    out = copy.deepcopy(defaults)
+    for key, value in (user or {}).items():
+        where = f"{path}.{key}"
+        if key not in defaults:
+            raise InputError(f"unknown option {where}; known: {', '.join(sorted(defaults))}")
+        default = defaults[key]
+        if isinstance(default, dict) and key not in open_keys:
+            if not isinstance(value, dict):
+                raise InputError(f"option {where} must be a mapping, got {value!r}")
+            out[key] = merge_conf(default, value, where) if default else dict(value)
+        elif default is not None and value is not None and not _same_kind(default, value):
+            raise InputError(f"option {where} must be {type(default).__name__}, got {value!r}")
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def _same_kind(default, value) -> bool:
+    if isinstance(default, bool) or isinstance(value, bool):
+        return isinstance(default, bool) and isinstance(value, bool)
+    if isinstance(default, (int, float)):
+        return isinstance(value, (int, float))
+    return isinstance(value, type(default))
+
+
+@dataclass(frozen=True)
+class Prior:
+    """A position prior: only map images whose camera centre lies within `radius` metres are candidates."""
+
+    position: tuple[float, float, float]
+    radius: float
+
+    def __post_init__(self):
+        p = np.asarray(self.position, dtype=np.float64)
+        if p.shape != (3,) or not np.all(np.isfinite(p)):
+            raise InputError(f"prior position must be 3 finite numbers, got {self.position!r}")
+        if not (np.isfinite(self.radius) and self.radius > 0):
+            raise InputError(f"prior radius must be positive, got {self.radius!r}")
+
+
+@dataclass
+class Result:
+    status: str
+    R: np.ndarray | None = None  # world-to-camera
+    t: np.ndarray | None = None
+    num_inliers: int = 0
+    inlier_ratio: float = 0.0
+    num_correspondences: int = 0
+    retrieved: list[tuple[str, float]] = field(default_factory=list)  # (map image name, score), best first
+    correspondences_per_image: dict[str, int] = field(default_factory=dict)
+    inliers_per_image: dict[str, int] = field(default_factory=dict)
+    times: dict[str, float] = field(default_factory=dict)  # seconds per stage, keys STAGES
+    message: str = ""
+    ransac_iterations: int = 0
+
+    @property
+    def success(self) -> bool:
+        return self.status == "ok"
+
+    @property
+    def center(self) -> np.ndarray | None:
+        return None if self.R is None else camera_center(self.R, self.t)
+
+    def to_dict(self) -> dict:
+        d = {
+            "status": self.status,
+            "message": self.message,
+            "R": None if self.R is None else np.asarray(self.R).tolist(),
+            "t": None if self.t is None else np.asarray(self.t).tolist(),
+            "center": None if self.R is None else self.center.tolist(),
+            "num_inliers": int(self.num_inliers),
+            "inlier_ratio": float(self.inlier_ratio),
+            "num_correspondences": int(self.num_correspondences),
+            "ransac_iterations": int(self.ransac_iterations),
+            "retrieved": [[n, float(s)] for n, s in self.retrieved],
+            "correspondences_per_image": self.correspondences_per_image,
+            "inliers_per_image": self.inliers_per_image,
+            "times": {k: float(v) for k, v in self.times.items()},
+        }
+        return d
+
+
+class Localizer:
+    """Localize query images against one map with one models folder. Safe to share between threads."""
+
+    def __init__(self, map_path: str | os.PathLike, models_dir: str | os.PathLike, config: dict | None = None):
+        self.conf = merge_conf(default_conf, config, open_keys=("matching",))
+        from imloc.maps.container import open_map
+
+        self.map_path, self.models_dir = Path(map_path), Path(models_dir)
+        self.reader = open_map(self.map_path)
+        self.maps = MapImageSource(self.reader)
+        self.names = [im.name for im in self.reader.images]
+        if not self.names:
+            raise MapFormatError(f"map {self.map_path} holds no images")
+        self.centers = np.array([camera_center(im.R, im.t) for im in self.reader.images], dtype=np.float64)
+        self._manifest = read_manifest(self.models_dir)
+        self._init_retrieval()
+        self._init_matcher()
+
+    # -- set-up ----------------------------------------------------------------------------------------
+    def _load(self, name: str):
+        return load_model(self.models_dir, name, device=self.conf["device"], threads=self.conf["threads"])
+
+    def _init_retrieval(self) -> None:
+        from imloc.runtime.retrieval import Retriever, default_retrieval_name, retrieval_models
+
+        sets = list(self.reader.descriptor_sets)
+        models = retrieval_models(self._manifest)
+        name = self.conf["retrieval"]["model"]
+        if name is None:
+            try:
+                name = default_retrieval_name(self._manifest)
+            except ModelError:
+                name = None
+            if name not in sets:  # the models' default is not in this map: take one they share
+                shared = [n for n in sets if n in models]
+                if not shared:
+                    raise MapFormatError(
+                        f"map {self.map_path} has descriptors for {sets or 'no retrieval model'} and the models "
+                        f"folder has retrieval models {models or 'none'}: none in common (re-pack the map or "
+                        "export the model)")
+                name = shared[0]
+        if name not in sets:
+            raise MapFormatError(f"map {self.map_path} has no descriptors for retrieval model {name!r}; "
+                                 f"it has: {', '.join(sets) or 'none'}")
+        self.retriever = Retriever(self.models_dir, name, providers=self.conf["device"], threads=self.conf["threads"])
+        self.retrieval_model = name
+        self.map_descriptors = np.asarray(self.reader.descriptors(name), dtype=np.float32)
+        if self.map_descriptors.shape != (len(self.names), self.retriever.dim):
+            raise MapFormatError(f"map {self.map_path}: {name} descriptors have shape {self.map_descriptors.shape}, "
+                                 f"expected ({len(self.names)}, {self.retriever.dim})")
+
+    def _init_matcher(self) -> None:
+        name = self.conf["matcher"]
+        cls = DenseMatcher if name in DENSE_PIPELINES else SparseMatcher
+        unknown = set(self.conf["matching"]) - set(cls.default_conf)
+        if unknown:
+            raise InputError(f"unknown option(s) config.matching.{', '.join(sorted(unknown))} for matcher {name}; "
+                             f"known: {', '.join(cls.default_conf)}")
+        self.matcher = build_matcher(name, self._load, self.maps, self.conf["matching"])
+
+    def warm_up(self, indices: list[int] | None = None) -> None:
+        """Decode and extract map-side features now (all images by default) instead of at first use."""
+        if not isinstance(self.matcher, SparseMatcher):
+            return
+        size = self.conf["matching"].get("max_size")
+        for i in range(len(self.names)) if indices is None else indices:
+            self.maps.depth(i)
+            self.matcher.map_features(i, size or max(self.maps.size(i)))
+
+    def cache_bytes(self) -> dict[str, int]:
+        return {"map_features": self.matcher.cache_bytes(), "depth": self.maps.depth_cache_bytes()}
+
+    # -- one query -------------------------------------------------------------------------------------
+    def localize(self, image: np.ndarray | str | os.PathLike, camera: Camera, prior: Prior | None = None) -> Result:
+        times = dict.fromkeys(STAGES, 0.0)
+        t_start = time.perf_counter()
+        image, camera = self._prepare(image, camera)
+
+        t0 = time.perf_counter()
+        retrieved = self._retrieve(image, prior)
+        times["retrieval"] = time.perf_counter() - t0
+        if not retrieved:
+            times["total"] = time.perf_counter() - t_start
+            return Result("no_retrieval_match", times=times,
+                          message="no map image within the prior" if prior else "no map image retrieved")
+        indices = [i for i, _ in retrieved]
+
+        t0 = time.perf_counter()
+        query_max = self.conf["matching"].get("max_size") or max(image.shape[:2])
+        rgbs = {i: self.maps.rgb(i) for i in indices if not self.matcher.is_cached(i, query_max)}
+        depths = {i: self.maps.depth(i) for i in indices}
+        times["decode"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        query = self.matcher.extract_query(image)
+        if isinstance(self.matcher, DenseMatcher):
+            matches = self.matcher.match_many(query, indices, rgbs)
+        else:
+            matches = [self.matcher.match(query, i, rgbs.get(i)) for i in indices]
+        times["matching"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        p2d, p3d, w, owner = self._lift(indices, matches, depths)
+        times["lifting"] = time.perf_counter() - t0
+        per_image = {self.names[i]: int((owner == k).sum()) for k, i in enumerate(indices)}
+        base = {"retrieved": [(self.names[i], s) for i, s in retrieved], "correspondences_per_image": per_image,
+                "num_correspondences": len(p2d)}
+        if len(p2d) < max(4, self.conf["min_correspondences"]):
+            times["total"] = time.perf_counter() - t_start
+            return Result("too_few_matches", times=times, message=f"{len(p2d)} lifted correspondences", **base)
+
+        t0 = time.perf_counter()
+        pose = self._estimate(p2d, p3d, w, camera)
+        times["ransac"] = time.perf_counter() - t0
+        times["total"] = time.perf_counter() - t_start
+        inliers = np.asarray(pose.inliers, dtype=bool) if pose.inliers is not None else np.zeros(len(p2d), bool)
+        n_in = int(inliers.sum())
+        ratio = n_in / len(p2d)
+        status = pose.status if pose.status != "too_few_correspondences" else "too_few_matches"
+        message = ""
+        if status == "ok" and (n_in < self.conf["min_inliers"] or ratio < self.conf["min_inlier_ratio"]):
+            status = "low_inlier_support"
+            message = (f"{n_in} inliers ({ratio:.1%}) < min_inliers {self.conf['min_inliers']} or "
+                       f"min_inlier_ratio {self.conf['min_inlier_ratio']:.1%}")
+        return Result(status, R=pose.R, t=pose.t, num_inliers=n_in, inlier_ratio=ratio, times=times, message=message,
+                      inliers_per_image={self.names[i]: int(inliers[owner == k].sum()) for k, i in enumerate(indices)},
+                      ransac_iterations=int(getattr(pose, "num_iterations", 0) or 0), **base)
+
+    def _prepare(self, image, camera: Camera) -> tuple[np.ndarray, Camera]:
+        iconf = self.conf["image"]
+        if isinstance(image, (str, os.PathLike)):
+            image = images_mod.read_image(image, iconf["max_pixels"])
+        image = images_mod.check_image(image, iconf)
+        images_mod.check_camera(camera, image)
+        image, camera, _ = images_mod.resize_to_max_size(image, camera, iconf["max_size"])
+        return image, camera
+
+    def _retrieve(self, image: np.ndarray, prior: Prior | None) -> list[tuple[int, float]]:
+        from imloc.runtime.retrieval import pose_prior_mask, retrieve
+
+        candidates = None
+        if prior is not None:
+            if not isinstance(prior, Prior):
+                raise InputError(f"prior must be an imloc.runtime.localizer.Prior, got {type(prior).__name__}")
+            candidates = pose_prior_mask(self.centers, np.asarray(prior.position), prior.radius)
+            if not candidates.any():
+                return []
+        q = self.retriever.describe(image)
+        idx, scores = retrieve(q, self.map_descriptors, int(self.conf["retrieval"]["topk"]), candidates)
+        return [(int(i), float(s)) for i, s in zip(idx, scores)]
+
+    def _lift(self, indices: list[int], matches: list[Matches], depths: dict[int, np.ndarray]):
+        p2d, p3d, w, owner = [], [], [], []
+        nearest = {**self.conf["lifting"], "interpolation": "nearest"}
+        for k, (i, m) in enumerate(zip(indices, matches)):
+            if len(m) == 0 or depths[i] is None:
+                continue
+            im = self.reader.images[i]
+            rgb_cam, depth_cam = self.reader.rgb_camera(i), self.reader.depth_camera(i)
+            pts = np.full((len(m), 3), np.nan)
+            valid = np.zeros(len(m), bool)
+            for grid, conf in ((~m.on_map_grid, self.conf["lifting"]), (m.on_map_grid, nearest)):
+                if grid.any():
+                    pts[grid], valid[grid] = lifting_mod.lift(m.map_xy[grid], depths[i], rgb_cam, depth_cam,
+                                                              im.R, im.t, conf)
+            p2d.append(m.query_xy[valid])
+            p3d.append(pts[valid])
+            w.append(m.confidence[valid])
+            owner.append(np.full(int(valid.sum()), k))
+        if not p2d:
+            return np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0), np.zeros(0, int)
+        return (np.concatenate(p2d).astype(np.float64), np.concatenate(p3d), np.concatenate(w).astype(np.float64),
+                np.concatenate(owner))
+
+    def _estimate(self, p2d: np.ndarray, p3d: np.ndarray, w: np.ndarray, camera: Camera):
+        from imloc.runtime.pose import estimate_absolute_pose
+
+        if camera.has_distortion:  # the solvers are pinhole: undistort the query points once
+            p2d, camera = _undistort(p2d, camera)
+        rconf = self.conf["ransac"]
+        options = {"max_reproj_error": rconf["max_reproj_error"], "seed": self.conf["seed"], **rconf["options"]}
+        return estimate_absolute_pose(p2d, p3d, camera, w, options, backend=rconf["backend"])
+
+
+def _undistort(xy: np.ndarray, camera: Camera) -> tuple[np.ndarray, Camera]:
+    p = camera.params
+    dist = {"SIMPLE_RADIAL": lambda: [p[3], 0, 0, 0], "RADIAL": lambda: [p[3], p[4], 0, 0],
+            "OPENCV": lambda: list(p[4:8])}[camera.model]()
+    K = camera.K
+    und = cv2.undistortPoints(xy.reshape(-1, 1, 2).astype(np.float64), K, np.asarray(dist, np.float64), P=K)
+    pinhole = Camera("PINHOLE", camera.width, camera.height, (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+    return und.reshape(-1, 2), pinhole

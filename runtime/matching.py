@@ -1,0 +1,315 @@
+"""Query-to-map matching behind one interface, for sparse and dense ONNX pipelines.
+
+Every pipeline returns `Matches`: query pixels `[M, 2]` (in the query image as given), map pixels
+`[M, 2]` (in the stored map image's pixel grid), confidences `[M]`, and `on_map_grid [M]` (True where
+the map position is a pixel of the map grid: dense map->query matches, which read depth directly).
+
+- `SparseMatcher`: extractor (XFeat, DISK) + matcher graph (LighterGlue, LightGlue) or mutual nearest
+  neighbours in numpy. Both images go to the extractor at the same working size; a map image stored
+  smaller than that is upsampled first. Map-side features are cached per map image (thread-safe).
+- `DenseMatcher`: RoMa-style warp + certainty for the query against a batch of map images; matches with
+  certainty >= `min_certainty`, both directions when the graph has `warp_rev`.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from imloc.maps.errors import ModelError
+
+from .images import resize_image, to_tensor
+from .models import OnnxModel
+
+
+@dataclass
+class Matches:
+    query_xy: np.ndarray  # [M, 2] float32, query pixels
+    map_xy: np.ndarray  # [M, 2] float32, pixels of the stored map RGB image
+    confidence: np.ndarray  # [M] float32 in [0, 1]
+    on_map_grid: np.ndarray = field(default=None)  # [M] bool, map position lies on the map pixel grid
+
+    def __post_init__(self):
+        if self.on_map_grid is None:
+            self.on_map_grid = np.zeros(len(self.query_xy), dtype=bool)
+
+    def __len__(self) -> int:
+        return len(self.query_xy)
+
+    @staticmethod
+    def empty() -> Matches:
+        z = np.zeros((0, 2), np.float32)
+        return Matches(z, z.copy(), np.zeros(0, np.float32), np.zeros(0, bool))
+
+
+def working_size(width: int, height: int, max_size: int | None, multiple: int = 1) -> tuple[int, int]:
+    """(w, h) with the longest side `max_size` (None: unchanged), aspect kept, rounded to `multiple`."""
+    scale = 1.0 if not max_size else max_size / max(width, height)
+    w = max(multiple, int(round(width * scale / multiple)) * multiple)
+    h = max(multiple, int(round(height * scale / multiple)) * multiple)
+    return w, h
+
+
+def rescale_xy(xy: np.ndarray, src_wh: tuple[int, int], dst_wh: tuple[int, int]) -> np.ndarray:
+    """Pixel positions from an image of size `src_wh` to the same image resized to `dst_wh` (centre convention)."""
+    s = np.array([dst_wh[0] / src_wh[0], dst_wh[1] / src_wh[1]], dtype=np.float64)
+    return ((np.asarray(xy, np.float64) + 0.5) * s - 0.5).astype(np.float32)
+
+
+class MapImageSource:
+    """Thread-safe lazy access to a map's RGB images, so matchers never touch the reader directly."""
+
+    def __init__(self, reader):
+        self.reader = reader
+        self._lock = threading.Lock()
+        self._depth: dict[int, np.ndarray] = {}
+
+    def __len__(self) -> int:
+        return len(self.reader.images)
+
+    def size(self, index: int) -> tuple[int, int]:
+        """(w, h) of the stored RGB image."""
+        return tuple(self.reader.images[index].rgb_size)
+
+    def original_size(self, index: int) -> tuple[int, int]:
+        """(w, h) the map image was taken at: its aspect, even when stored square."""
+        cam = self.reader.images[index].camera
+        return cam.width, cam.height
+
+    def rgb(self, index: int) -> np.ndarray:
+        with self._lock:  # one file handle behind the reader: serialize reads
+            return self.reader.rgb(index)
+
+    def depth(self, index: int) -> np.ndarray:
+        """Decoded depth, cached: small (micro 70x70 float32 = 20 KB) and needed by every query."""
+        with self._lock:
+            if index not in self._depth:
+                raw = self.reader.depth(index)  # None: a map image without depth (it cannot be lifted)
+                self._depth[index] = None if raw is None else np.asarray(raw, dtype=np.float32)
+            return self._depth[index]
+
+    def depth_cached(self, index: int) -> bool:
+        with self._lock:
+            return index in self._depth
+
+    def depth_cache_bytes(self) -> int:
+        with self._lock:
+            return sum(d.nbytes for d in self._depth.values() if d is not None)
+
+
+class SparseMatcher:
+    """Extractor + matcher. `match(query, index)` with `query = self.extract_query(image)`."""
+
+    default_conf = {
+        "max_size": None,  # working size (longest side) of both images; None: the query's own size
+        "size_multiple": 32,  # extractor graphs need sides divisible by their stride
+        "min_score": 0.1,  # matcher confidence threshold (LightGlue's filter_threshold)
+        "min_cossim": 0.82,  # mutual-nearest-neighbour matcher only (XFeat's default)
+        "cache_map_features": True,
+    }
+
+    def __init__(self, extractor: OnnxModel, matcher: OnnxModel | None, maps: MapImageSource, conf: dict | None = None):
+        self.conf = {**self.default_conf, **(conf or {})}
+        self.extractor, self.matcher, self.maps = extractor, matcher, maps
+        self._fixed_hw = _fixed_image_size(extractor)
+        self._cache: dict[int, dict] = {}
+        self._cache_lock = threading.Lock()
+
+    # -- features --------------------------------------------------------------------------------------
+    def _target_size(self, width: int, height: int, max_size: int | None) -> tuple[int, int]:
+        if self._fixed_hw is not None:
+            return self._fixed_hw[1], self._fixed_hw[0]
+        return working_size(width, height, max_size, self.conf["size_multiple"])
+
+    def _extract(self, image: np.ndarray, wh: tuple[int, int]) -> dict:
+        h, w = image.shape[:2]
+        resized = resize_image(image, *wh)
+        out = self.extractor(image=to_tensor(resized))
+        kpts, scores, desc = out["keypoints"][0], out["scores"][0], out["descriptors"][0]
+        keep = scores > 0  # padding keypoints of the fixed-K graph have score 0
+        return {
+            "keypoints_work": kpts.astype(np.float32),  # as the matcher sees them
+            "keypoints": rescale_xy(kpts, wh, (w, h)),  # in the original image
+            "descriptors": desc.astype(np.float32),
+            "valid": keep,
+            "size": np.array([wh], dtype=np.float32),
+        }
+
+    def extract_query(self, image: np.ndarray) -> dict:
+        h, w = image.shape[:2]
+        max_size = self.conf["max_size"] or max(w, h)
+        return self._extract(image, self._target_size(w, h, max_size)) | {"max_size": max_size}
+
+    def map_features(self, index: int, max_size: int, image: np.ndarray | None = None) -> dict:
+        """Features of map image `index` at working size `max_size` (cached per image and size)."""
+        key = (index, max_size)
+        with self._cache_lock:
+            feats = self._cache.get(key)
+        if feats is not None:
+            return feats
+        if image is None:
+            image = self.maps.rgb(index)
+        feats = self._extract(image, self._target_size(*self.maps.original_size(index), max_size))
+        if self.conf["cache_map_features"]:
+            with self._cache_lock:
+                self._cache[key] = feats
+        return feats
+
+    def is_cached(self, index: int, max_size: int) -> bool:
+        with self._cache_lock:
+            return (index, max_size) in self._cache
+
+    def cache_bytes(self) -> int:
+        with self._cache_lock:
+            return sum(sum(v.nbytes for v in f.values() if isinstance(v, np.ndarray)) for f in self._cache.values())
+
+    # -- matching --------------------------------------------------------------------------------------
+    def match(self, query: dict, index: int, image: np.ndarray | None = None) -> Matches:
+        ref = self.map_features(index, query["max_size"], image)
+        if self.matcher is None:
+            i0, i1, conf = _mutual_nn(query, ref, self.conf["min_cossim"])
+        else:
+            out = self.matcher(
+                kpts0=query["keypoints_work"][None], kpts1=ref["keypoints_work"][None],
+                desc0=query["descriptors"][None], desc1=ref["descriptors"][None],
+                size0=query["size"], size1=ref["size"],
+            )
+            m0, s0 = out["matches0"][0], out["mscores0"][0]
+            i0 = np.nonzero((m0 >= 0) & (s0 >= self.conf["min_score"]))[0]
+            i1 = m0[i0].astype(np.intp)
+            ok = query["valid"][i0] & ref["valid"][i1]
+            i0, i1, conf = i0[ok], i1[ok], s0[i0[ok]]
+        return Matches(query["keypoints"][i0], ref["keypoints"][i1], np.clip(conf, 0, 1).astype(np.float32))
+
+
+def _mutual_nn(q: dict, r: dict, min_cossim: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    qi, ri = np.nonzero(q["valid"])[0], np.nonzero(r["valid"])[0]
+    if len(qi) == 0 or len(ri) == 0:
+        return np.zeros(0, np.intp), np.zeros(0, np.intp), np.zeros(0, np.float32)
+    sim = q["descriptors"][qi] @ r["descriptors"][ri].T
+    nn01, nn10 = sim.argmax(1), sim.argmax(0)
+    a = np.arange(len(qi))
+    ok = (nn10[nn01] == a) & (sim[a, nn01] >= min_cossim)
+    return qi[a[ok]], ri[nn01[ok]], sim[a[ok], nn01[ok]].astype(np.float32)
+
+
+def _fixed_image_size(model: OnnxModel, input_name: str | None = None) -> tuple[int, int] | None:
+    """(H, W) when the graph's image input has fixed spatial axes, else None."""
+    name = input_name or next(iter(model.inputs))
+    shape = model.input_shape(name)
+    if len(shape) == 4 and isinstance(shape[2], int) and isinstance(shape[3], int) and shape[2] > 0:
+        return shape[2], shape[3]
+    return None
+
+
+class DenseMatcher:
+    """RoMa-style dense matcher graph: `query [1,3,H,W]`, `refs [B,3,H,W]` -> warp + certainty."""
+
+    default_conf = {
+        "resolution": None,  # (H, W) fed to the graph when its input is dynamic; fixed graphs use theirs
+        "min_certainty": 0.05,
+        "max_matches": 10000,  # per map image and direction, sampled by certainty (seeded)
+        "bidirectional": True,
+        "batch_size": 5,
+        "seed": 0,
+    }
+
+    def __init__(self, model: OnnxModel, maps: MapImageSource, conf: dict | None = None):
+        self.conf = {**self.default_conf, **(conf or {})}
+        self.model, self.maps = model, maps
+        hw = _fixed_image_size(model, "query") or self.conf["resolution"] or model.spec.get("resolution")
+        if hw is None:
+            raise ModelError(f"dense matcher {model.name}: no fixed input size and no resolution configured")
+        self.hw = (int(hw[0]), int(hw[1]))
+        self.bidirectional = self.conf["bidirectional"] and "warp_rev" in model.output_names
+        self._cache: dict[int, np.ndarray] = {}
+        self._cache_lock = threading.Lock()
+
+    def extract_query(self, image: np.ndarray) -> dict:
+        return {"tensor": to_tensor(resize_image(image, self.hw[1], self.hw[0])), "wh": image.shape[1::-1]}
+
+    def _ref_tensor(self, index: int, image: np.ndarray | None) -> np.ndarray:
+        with self._cache_lock:
+            t = self._cache.get(index)
+        if t is None:
+            image = self.maps.rgb(index) if image is None else image
+            t = to_tensor(resize_image(image, self.hw[1], self.hw[0]))
+            with self._cache_lock:
+                self._cache[index] = t
+        return t
+
+    def is_cached(self, index: int, max_size=None) -> bool:
+        with self._cache_lock:
+            return index in self._cache
+
+    def cache_bytes(self) -> int:
+        with self._cache_lock:
+            return sum(t.nbytes for t in self._cache.values())
+
+    def match_many(self, query: dict, indices: list[int], images: dict[int, np.ndarray] | None = None) -> list[Matches]:
+        """Matches of the query against each map image in `indices` (graph runs in batches)."""
+        images = images or {}
+        results = []
+        bs = max(1, int(self.conf["batch_size"]))
+        for start in range(0, len(indices), bs):
+            chunk = indices[start:start + bs]
+            refs = np.concatenate([self._ref_tensor(i, images.get(i)) for i in chunk])
+            out = self.model(query=query["tensor"], refs=refs)
+            for b, index in enumerate(chunk):
+                results.append(self._sample(out, b, query["wh"], self.maps.size(index)))
+        return results
+
+    def match(self, query: dict, index: int, image: np.ndarray | None = None) -> Matches:
+        return self.match_many(query, [index], {index: image} if image is not None else None)[0]
+
+    def _sample(self, out: dict, b: int, query_wh, map_wh) -> Matches:
+        rng = np.random.default_rng(self.conf["seed"])
+        parts = [self._sample_direction(out["warp"][b], out["certainty"][b], query_wh, map_wh, rng, False)]
+        if self.bidirectional:
+            parts.append(
+                self._sample_direction(out["warp_rev"][b], out["certainty_rev"][b], query_wh, map_wh, rng, True))
+        return Matches(*[np.concatenate([getattr(p, f) for p in parts]) for f in
+                         ("query_xy", "map_xy", "confidence", "on_map_grid")])
+
+    def _sample_direction(self, warp, certainty, query_wh, map_wh, rng, reverse: bool) -> Matches:
+        cert = certainty.reshape(-1)
+        idx = np.nonzero(cert >= self.conf["min_certainty"])[0]
+        if len(idx) > self.conf["max_matches"]:
+            p = cert[idx] / cert[idx].sum()
+            idx = np.sort(rng.choice(idx, self.conf["max_matches"], replace=False, p=p))
+        w = warp.reshape(-1, 4)[idx].astype(np.float64)
+        # normalised [-1, 1] with -1 at the left edge of pixel 0 -> pixel centres at integers
+        q = (w[:, :2] + 1) * 0.5 * np.asarray(query_wh) - 0.5
+        m = (w[:, 2:] + 1) * 0.5 * np.asarray(map_wh) - 0.5
+        on_grid = np.full(len(idx), reverse and tuple(certainty.shape[::-1]) == tuple(map_wh))
+        return Matches(q.astype(np.float32), m.astype(np.float32), cert[idx].astype(np.float32), on_grid)
+
+
+PIPELINES = {
+    # name: (extractor model, matcher model or None for mutual nearest neighbours)
+    "xfeat+lighterglue": ("xfeat", "lighterglue"),
+    "disk+lightglue": ("disk", "lightglue"),
+    "aliked+lightglue": ("aliked", "lightglue_aliked"),
+    "xfeat+mnn": ("xfeat", None),
+    "xfeat*": ("xfeat_star", "xfeat_star_matcher"),
+}
+DENSE_PIPELINES = {"roma": "roma", "tiny_roma": "tiny_roma"}
+
+
+def build_matcher(name: str, load, maps: MapImageSource, conf: dict | None = None):
+    """Matcher pipeline `name` with models from `load(model_name) -> OnnxModel`."""
+    if name in DENSE_PIPELINES:
+        return DenseMatcher(load(DENSE_PIPELINES[name]), maps, conf)
+    if name not in PIPELINES:
+        raise ModelError(f"unknown matcher {name!r}; known: {', '.join([*PIPELINES, *DENSE_PIPELINES])}")
+    ext, mat = PIPELINES[name]
+    return SparseMatcher(load(ext), load(mat) if mat else None, maps, conf)
+
+
+def timed(fn, *args, **kwargs):
+    """(result, seconds) of one call."""
+    t0 = time.perf_counter()
+    out = fn(*args, **kwargs)
+    return out, time.perf_counter() - t0
