@@ -1,0 +1,225 @@
+"""Packing dataset frames into a map: frame selection, per-frame encoding (in a process pool when
+it pays), presets or a byte budget, and the atomic hand-over to `--out`. Torch-free.
+
+Frames are anything with the readers' `Frame` interface: `name`, `camera`, `R`, `t`,
+`load_image() -> uint8 HxWx3`, `load_depth() -> float32 HxW | None`.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import codecs
+from .container import HEADER, RECORD, EncodedImage, MapWriter, _fsync_dir, open_map
+from .errors import DatasetError, ImlocError, InputError
+from .geometry import Camera
+from .presets import BudgetEstimator, MapSettings, choose_settings, format_size, next_rung
+
+MIN_FRAMES_FOR_POOL = 8  # below this, starting worker processes costs more than it saves
+BUDGET_SAMPLES = 6  # frames encoded per candidate setting by the budget solver
+META_ALLOWANCE = 4096  # bytes reserved for the header and JSON metadata in size estimates
+
+
+@dataclass(frozen=True)
+class PackResult:
+    path: Path
+    settings: MapSettings
+    num_images: int
+    num_bytes: int
+
+
+def select_frames(frames: Sequence, stride: int = 1) -> list:
+    """Frames sorted by name, keeping every `stride`-th (the first one included)."""
+    names = [f.name for f in frames]
+    if len(set(names)) != len(names):
+        dup = sorted({n for n in names if names.count(n) > 1})[:3]
+        raise DatasetError(f"duplicate frame names: {', '.join(dup)}")
+    return sorted(frames, key=lambda f: f.name)[::stride]
+
+
+def encode_arrays(
+    name: str,
+    camera: Camera,
+    R: np.ndarray,
+    t: np.ndarray,
+    image: np.ndarray,
+    depth: np.ndarray | None,
+    settings: MapSettings,
+) -> EncodedImage:
+    """Resize and encode one image (and its depth, at the same field of view) for the map."""
+    h, w = image.shape[:2]
+    if (w, h) != (camera.width, camera.height):
+        raise DatasetError(f"{name}: image is {w}x{h} but its camera is {camera.width}x{camera.height}")
+    rgb = codecs.resize_rgb(image, settings.rgb_size)
+    enc = EncodedImage(name, camera, R, t, codecs.encode_rgb(rgb, settings.quality), (rgb.shape[1], rgb.shape[0]))
+    if depth is not None:
+        if depth.ndim != 2:
+            raise DatasetError(f"{name}: depth must be HxW, got shape {depth.shape}")
+        dw, dh = codecs.stored_size(depth.shape[1], depth.shape[0], settings.depth_size)
+        small = codecs.resize_depth(depth, dw, dh)
+        enc.depth, enc.depth_size, enc.depth_bits = (
+            codecs.encode_depth(small, settings.depth_bits),
+            (dw, dh),
+            settings.depth_bits,
+        )
+    return enc
+
+
+def encode_frame(frame, settings: MapSettings, require_depth: bool = True) -> EncodedImage:
+    if frame.R is None or frame.t is None:
+        raise DatasetError(f"map frame {frame.name} has no pose")
+    depth = frame.load_depth()
+    if depth is None and require_depth:
+        raise DatasetError(f"map frame {frame.name} has no depth (the dataset has no sensor depth?)")
+    return encode_arrays(frame.name, frame.camera, frame.R, frame.t, frame.load_image(), depth, settings)
+
+
+# Worker processes inherit the frames by fork (frames may hold closures that cannot be pickled).
+_POOL_JOB: tuple | None = None
+
+
+def _encode_index(i: int) -> EncodedImage:
+    frames, settings, require_depth = _POOL_JOB
+    return encode_frame(frames[i], settings, require_depth)
+
+
+def default_workers(num_frames: int) -> int:
+    return 1 if num_frames < MIN_FRAMES_FOR_POOL else max(1, min(os.cpu_count() or 1, 8))
+
+
+def encode_frames(
+    frames: Sequence, settings: MapSettings, workers: int | None = None, require_depth: bool = True
+) -> Iterator[EncodedImage]:
+    """Encoded frames in input order; a process pool of `workers` (default: by frame count)."""
+    global _POOL_JOB
+    workers = default_workers(len(frames)) if workers is None else workers
+    if workers < 1:
+        raise InputError(f"--workers must be >= 1, got {workers}")
+    if workers == 1 or len(frames) < 2 or "fork" not in multiprocessing.get_all_start_methods():
+        for f in frames:
+            yield encode_frame(f, settings, require_depth)
+        return
+    _POOL_JOB = (list(frames), settings, require_depth)
+    try:
+        ctx = multiprocessing.get_context("fork")
+        with ProcessPoolExecutor(max_workers=min(workers, len(frames)), mp_context=ctx) as pool:
+            yield from pool.map(_encode_index, range(len(frames)), chunksize=1)
+    finally:
+        _POOL_JOB = None
+
+
+def pack(
+    frames: Sequence,
+    out: str | os.PathLike,
+    settings: MapSettings,
+    meta: dict | None = None,
+    workers: int | None = None,
+    progress: bool = True,
+    require_depth: bool = True,
+    finalize: Callable[[Path], None] | None = None,
+    max_bytes: int | None = None,
+) -> PackResult:
+    """Encode `frames` (every `settings.stride`-th by name) into a map at `out`.
+
+    The map is built at a staging path beside `out`, then `finalize(staging)` may edit it (e.g. add
+    descriptor sets); only when everything succeeded (and the file is within `max_bytes`, if given)
+    does it replace `out`, so a failed pack leaves an existing map untouched. Deterministic: the same
+    frames and settings give a byte-identical file, whatever the number of workers.
+    """
+    from tqdm import tqdm
+
+    out = Path(out)
+    chosen = select_frames(frames, settings.stride)
+    if not chosen:
+        raise DatasetError("no map frames to pack")
+    staging = out.parent / f".{out.name}.staging-{os.getpid()}"
+    meta = dict(meta or {})
+    meta["settings"] = dict(meta.get("settings", {}), **settings.to_dict())
+    writer = MapWriter(staging, meta=meta)
+    try:
+        encoded = encode_frames(chosen, settings, workers, require_depth)
+        for im in tqdm(encoded, total=len(chosen), desc=f"pack {out.name}", unit="img", disable=not progress):
+            writer.add_image(im)
+        writer.commit()
+        if finalize is not None:
+            finalize(staging)
+        size = staging.stat().st_size
+        if max_bytes is not None and size > max_bytes:
+            raise _OverBudget(size)
+        with open_map(staging) as reader:
+            reader.verify()
+            n = reader.num_images
+        os.replace(staging, out)
+        _fsync_dir(out.parent)
+    finally:
+        if staging.exists():
+            staging.unlink()
+    return PackResult(out, settings, n, size)
+
+
+class _OverBudget(ImlocError):
+    def __init__(self, size: int):
+        super().__init__(f"map is {size} bytes")
+        self.size = size
+
+
+def sample_frames(frames: Sequence, k: int = BUDGET_SAMPLES) -> list:
+    ordered = select_frames(frames)
+    idx = np.unique(np.linspace(0, len(ordered) - 1, min(k, len(ordered))).round().astype(int))
+    return [ordered[i] for i in idx]
+
+
+def budget_estimator(frames: Sequence, descriptor_bytes_per_image: int = 0) -> BudgetEstimator:
+    """An estimator from a few evenly spread frames (their images and depths stay in memory)."""
+    samples = [(f.load_image(), f.load_depth()) for f in sample_frames(frames)]
+    name_bytes = int(np.mean([len(f.name.encode("utf-8")) for f in frames]))
+    per_image = RECORD.itemsize + name_bytes + descriptor_bytes_per_image
+    return BudgetEstimator(samples, len(frames), per_image, HEADER.size + META_ALLOWANCE)
+
+
+def pack_to_budget(
+    frames: Sequence,
+    out: str | os.PathLike,
+    budget: int,
+    meta: dict | None = None,
+    workers: int | None = None,
+    progress: bool = True,
+    require_depth: bool = True,
+    finalize: Callable[[Path], None] | None = None,
+    descriptor_bytes_per_image: int = 0,
+    log: Callable[[str], None] = print,
+) -> PackResult:
+    """Pick settings along the budget ladder from sample estimates, pack, and check the real size;
+    one rung down (and on) while the map does not fit. InputError when nothing fits."""
+    if not frames:
+        raise DatasetError("no map frames to pack")
+    estimator = budget_estimator(frames, descriptor_bytes_per_image)
+    settings = choose_settings(estimator, budget)
+    meta = dict(meta or {}, preset="budget")
+    meta["settings"] = {"budget_bytes": int(budget)}
+    while True:
+        log(
+            f"budget {format_size(budget)}: trying {settings.describe()} "
+            f"(estimated {format_size(estimator.total(settings))})"
+        )
+        try:
+            result = pack(frames, out, settings, meta, workers, progress, require_depth, finalize, max_bytes=budget)
+        except _OverBudget as e:
+            lower = next_rung(settings)
+            if lower is None:
+                raise InputError(
+                    f"budget {format_size(budget)} cannot fit this map: "
+                    f"the smallest setting gives {format_size(e.size)}"
+                ) from None
+            log(f"  packed {format_size(e.size)}, over budget: one rung down")
+            settings = choose_settings(estimator, budget, start=lower)
+            continue
+        log(f"budget {format_size(budget)}: chose {settings.describe()} -> {format_size(result.num_bytes)}")
+        return result

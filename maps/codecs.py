@@ -1,0 +1,173 @@
+"""RGB and depth codecs of the map container (JPEG XL through imagecodecs).
+
+RGB: Lanczos resize so that the longest side equals the preset size (aspect preserved, never
+upscaled), then lossy JPEG XL at a quality (libjxl's quality scale, mapped to a butteraugli
+distance by `JxlEncoderDistanceFromQuality`).
+
+Depth: metres -> log-quantised codes -> lossless JPEG XL (8-bit grey).
+- Valid depths are positive and finite. Valid depths outside [DEPTH_MIN, DEPTH_MAX] are clipped
+  into the range (the method's choice: a far wall beyond 128 m is still a usable point).
+- 0, negative, NaN and inf are invalid and get code 0.
+- With `bits` b, valid codes are 1..2^b-1 spread uniformly over log(DEPTH_MIN)..log(DEPTH_MAX);
+  code c decodes to exp(log(DEPTH_MIN) + (c - 1) * step). Rounding to the nearest code gives a
+  relative error of at most exp(step / 2) - 1: 1.24 % at 8 bits, 2.5 % at 7 bits.
+"""
+
+from __future__ import annotations
+
+import imagecodecs
+import numpy as np
+
+from .errors import InputError, MapFormatError
+
+DEPTH_MIN = 0.25  # metres
+DEPTH_MAX = 128.0
+DEPTH_BITS_ALLOWED = (7, 8)
+RGB_EFFORT = 3  # libjxl effort: 3 is ~4x faster than the default 5 and no larger at our sizes
+DEPTH_EFFORT = 2  # lossless effort 2 is ~35 % smaller than 1 and as fast; 5 saves 20 % more at 10x the time
+
+
+def stored_size(width: int, height: int, longest: int) -> tuple[int, int]:
+    """(w, h) of an image of `width` x `height` resized so its longest side is `longest`.
+    Images already smaller are kept at their size (never upscaled)."""
+    if longest < 1:
+        raise InputError(f"image size must be positive, got {longest}")
+    scale = min(1.0, longest / max(width, height))
+    return max(1, round(width * scale)), max(1, round(height * scale))
+
+
+def resize_rgb(image: np.ndarray, longest: int) -> np.ndarray:
+    """uint8 HxWx3 -> uint8 hxwx3 with max(h, w) == longest (Lanczos; no upscaling)."""
+    import cv2
+
+    h, w = image.shape[:2]
+    tw, th = stored_size(w, h, longest)
+    if (tw, th) == (w, h):
+        return np.ascontiguousarray(image)
+    return cv2.resize(image, (tw, th), interpolation=cv2.INTER_LANCZOS4)
+
+
+def encode_rgb(image: np.ndarray, quality: int, effort: int = RGB_EFFORT) -> bytes:
+    """uint8 HxWx3 RGB -> JPEG XL bytes at `quality` (1..100, lossy)."""
+    image = _check_rgb(image)
+    if not 1 <= int(quality) <= 100:
+        raise InputError(f"JPEG XL quality must be in 1..100, got {quality}")
+    return bytes(imagecodecs.jpegxl_encode(image, level=int(quality), effort=effort, lossless=False, numthreads=1))
+
+
+def decode_rgb(blob: bytes | memoryview, width: int, height: int) -> np.ndarray:
+    """JPEG XL bytes -> uint8 HxWx3; the output is allocated from the expected size, never from the
+    blob's own header, and any mismatch is a MapFormatError."""
+    out = np.empty((height, width, 3), np.uint8)
+    try:
+        imagecodecs.jpegxl_decode(blob, out=out, numthreads=1)
+    except (ValueError, RuntimeError) as e:
+        raise MapFormatError(f"undecodable RGB blob ({width}x{height}): {e}") from None
+    return out
+
+
+def quantize_depth(depth: np.ndarray, bits: int = 8) -> np.ndarray:
+    """float metres HxW -> uint8 codes (0 = invalid, 1..2^bits-1 log-spaced over the depth range)."""
+    levels = _levels(bits)
+    d = np.asarray(depth, dtype=np.float64)
+    valid = np.isfinite(d) & (d > 0)
+    logd = np.log(np.clip(np.where(valid, d, DEPTH_MIN), DEPTH_MIN, DEPTH_MAX))
+    step = (np.log(DEPTH_MAX) - np.log(DEPTH_MIN)) / (levels - 1)
+    codes = 1 + np.rint((logd - np.log(DEPTH_MIN)) / step)
+    return np.where(valid, codes, 0).astype(np.uint8)
+
+
+def dequantize_depth(codes: np.ndarray, bits: int = 8) -> np.ndarray:
+    """uint8 codes -> float32 metres, 0.0 where the code is 0."""
+    levels = _levels(bits)
+    step = (np.log(DEPTH_MAX) - np.log(DEPTH_MIN)) / (levels - 1)
+    table = np.zeros(256, np.float32)
+    table[1 : levels + 1] = np.exp(np.log(DEPTH_MIN) + np.arange(levels) * step)
+    return table[codes]
+
+
+def encode_depth(depth: np.ndarray, bits: int = 8) -> bytes:
+    """float32 metres HxW -> lossless JPEG XL of the log codes."""
+    if depth.ndim != 2:
+        raise InputError(f"depth must be HxW, got shape {depth.shape}")
+    codes = quantize_depth(depth, bits)
+    return bytes(imagecodecs.jpegxl_encode(codes, level=101, effort=DEPTH_EFFORT, lossless=True, numthreads=1))
+
+
+def decode_depth(blob: bytes | memoryview, width: int, height: int, bits: int = 8) -> np.ndarray:
+    """Lossless JPEG XL codes -> float32 metres HxW (0.0 = invalid)."""
+    codes = np.empty((height, width), np.uint8)
+    try:
+        imagecodecs.jpegxl_decode(blob, out=codes, numthreads=1)
+    except (ValueError, RuntimeError) as e:
+        raise MapFormatError(f"undecodable depth blob ({width}x{height}): {e}") from None
+    if codes.max(initial=0) > _levels(bits):
+        raise MapFormatError(f"depth codes exceed {bits}-bit range")
+    return dequantize_depth(codes, bits)
+
+
+def resize_depth(
+    depth: np.ndarray,
+    width: int,
+    height: int,
+    min_valid_fraction: float = 0.5,
+    max_relative_spread: float = 0.1,
+) -> np.ndarray:
+    """Validity-aware downsampling of float metres HxW to `height` x `width`.
+
+    Each target pixel covers a cell of source pixels; it gets the median of the cell's valid depths,
+    or 0 (invalid) when fewer than `min_valid_fraction` of the cell is valid or the valid depths
+    spread more than `max_relative_spread` of their median (the cell straddles a depth
+    discontinuity, where any single value would be a point floating between two surfaces). The
+    runtime's bilinear lookup drops matches next to invalid pixels, so no mixed depth leaks through.
+    """
+    d = np.asarray(depth, dtype=np.float32)
+    h0, w0 = d.shape
+    if width > w0 or height > h0:
+        raise InputError(f"depth resize only downsamples: {w0}x{h0} -> {width}x{height}")
+    valid = np.isfinite(d) & (d > 0)
+    d = np.where(valid, d, np.nan)
+    if (width, height) == (w0, h0):
+        return np.nan_to_num(d, nan=0.0).astype(np.float32)
+    rows = _cell_index(h0, height)  # [height, ky]
+    cols = _cell_index(w0, width)  # [width, kx]
+    cells = d[rows[:, :, None, None], cols[None, None, :, :]]  # [height, ky, width, kx]
+    cells = cells.transpose(0, 2, 1, 3).reshape(height, width, -1)
+    # Padding entries of short cells were set to index -1: mask them out of the cell.
+    pad = (rows[:, None, :, None] < 0) | (cols[None, :, None, :] < 0)
+    cells = np.where(pad.reshape(height, width, -1), np.nan, cells)
+    n_cell = (~pad).reshape(height, width, -1).sum(-1)
+    # Sorting puts NaN last, so the valid depths of a cell are its first n_valid entries.
+    cells = np.sort(cells, axis=-1)
+    n_valid = np.isfinite(cells).sum(-1)
+    lo = np.maximum(n_valid - 1, 0)[..., None]
+    first = cells[..., :1]
+    last = np.take_along_axis(cells, lo, -1)
+    med = 0.5 * (np.take_along_axis(cells, lo // 2, -1) + np.take_along_axis(cells, n_valid[..., None] // 2, -1))
+    med = np.where(n_valid[..., None] % 2 == 1, np.take_along_axis(cells, lo // 2, -1), med)[..., 0]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        spread = (last - first)[..., 0] / med
+    ok = (n_valid >= min_valid_fraction * n_cell) & (n_valid > 0) & (spread <= max_relative_spread)
+    return np.where(ok, med, 0.0).astype(np.float32)
+
+
+def _cell_index(n_src: int, n_dst: int) -> np.ndarray:
+    """Source indices per target cell [n_dst, k] (k = the largest cell), -1 where a cell is shorter."""
+    edges = np.floor(np.arange(n_dst + 1) * n_src / n_dst).astype(np.int64)
+    start, stop = edges[:-1], np.maximum(edges[1:], edges[:-1] + 1)
+    k = int((stop - start).max())
+    idx = start[:, None] + np.arange(k)[None, :]
+    return np.where(idx < stop[:, None], idx, -1)
+
+
+def _levels(bits: int) -> int:
+    if bits not in DEPTH_BITS_ALLOWED:
+        raise InputError(f"depth bits must be one of {DEPTH_BITS_ALLOWED}, got {bits}")
+    return (1 << bits) - 1
+
+
+def _check_rgb(image: np.ndarray) -> np.ndarray:
+    if not (isinstance(image, np.ndarray) and image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3):
+        desc = f"{image.dtype} {image.shape}" if isinstance(image, np.ndarray) else type(image).__name__
+        raise InputError(f"RGB image must be uint8 HxWx3, got {desc}")
+    return np.ascontiguousarray(image)

@@ -1,0 +1,115 @@
+"""`imloc pack DATASET`: build a `.imloc` map from a dataset's mapping frames, at a preset
+(full, micro, nano) or within a byte budget. The file at --out is replaced only on success."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+from pathlib import Path
+
+from imloc.maps.errors import DatasetError, InputError
+from imloc.maps.presets import PRESETS, format_size, parse_size, preset
+
+FORMATS = ("7scenes", "colmap", "kapture", "cambridge", "list", "auto")
+DEPTH_SOURCES = ("sensor", "triangulate")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("pack", help="build a map file from a dataset", description=__doc__)
+    p.add_argument("path", help="dataset folder")
+    p.add_argument("--format", required=True, metavar="|".join(FORMATS), help="dataset format")
+    p.add_argument("--split", default=None, help="dataset split (e.g. s25 for 7-Scenes)")
+    size = p.add_mutually_exclusive_group(required=True)
+    size.add_argument("--preset", metavar="|".join(PRESETS), help="storage preset")
+    size.add_argument("--budget", metavar="SIZE", help="fit the map in SIZE bytes (e.g. 2MB, 500KB, 1.5MiB)")
+    p.add_argument("--depth", default="sensor", metavar="|".join(DEPTH_SOURCES), help="depth source (default sensor)")
+    p.add_argument("--out", required=True, help="output map file (.imloc)")
+    p.add_argument("--workers", type=int, default=None, help="encoding processes (default: by frame count)")
+    p.add_argument("--models", default=None, help="models folder (retrieval descriptors, depth by triangulation)")
+    p.add_argument(
+        "--retrieval",
+        default=None,
+        help="retrieval model for global descriptors (needs --models; default: the models' default, 'none' to skip)",
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=run)
+
+
+def _optional_module(name: str, why: str):
+    try:
+        return importlib.import_module(name)
+    except ModuleNotFoundError as e:
+        if e.name == name:
+            raise InputError(f"{why} needs {name}, which is not part of this build") from None
+        raise
+
+
+def load_map_frames(path: str, fmt: str, split: str | None) -> list:
+    if fmt not in FORMATS:
+        raise InputError(f"unknown dataset format {fmt!r}; known: {', '.join(FORMATS)}")
+    if not Path(path).exists():
+        raise DatasetError(f"dataset path {path} does not exist")
+    readers = _optional_module("imloc.maps.readers", "reading datasets")
+    if not hasattr(readers, "read_dataset"):
+        raise InputError("imloc.maps.readers.read_dataset is not part of this build")
+    dataset = readers.read_dataset(path, fmt, split)
+    if not dataset.mapping:
+        raise DatasetError(f"{path}: split {split!r} has no mapping frames")
+    return list(dataset.mapping)
+
+
+def run(args: argparse.Namespace) -> int:
+    from imloc.maps import builder
+
+    if args.depth not in DEPTH_SOURCES:
+        raise InputError(f"unknown depth source {args.depth!r}; known: {', '.join(DEPTH_SOURCES)}")
+    if args.retrieval not in (None, "none") and not args.models:
+        raise InputError("--retrieval needs --models DIR")
+    out = Path(args.out)
+    if out.is_dir():
+        raise InputError(f"--out {out} is a folder; give a file name such as {out / 'scene.imloc'}")
+    budget = parse_size(args.budget) if args.budget else None
+    settings = preset(args.preset) if args.preset else None
+    frames = load_map_frames(args.path, args.format, args.split)
+
+    if args.depth == "triangulate":
+        mapping = _optional_module("imloc.runtime.mapping", "--depth triangulate")
+        # Contract (see docs/ARCHITECTURE.md, "Map format"): frames whose load_depth() gives estimated depth.
+        frames = mapping.triangulated_frames(frames, models_dir=args.models, progress=not args.quiet)
+
+    finalize = None
+    if args.models and args.retrieval != "none":  # describe with --retrieval, or the manifest's default model
+        retrieval = _optional_module("imloc.runtime.retrieval", "--retrieval")
+
+        def finalize(staging: Path) -> None:
+            name = args.retrieval
+            retrieval.compute_map_descriptors(staging, args.models, name=name, progress=not args.quiet)
+
+    meta = {
+        "preset": args.preset,
+        "created": {
+            "by": f"imloc-edge {_version()}",
+            "source": {"path": str(args.path), "format": args.format, "split": args.split},
+            "depth": args.depth,
+        },
+    }
+    common = dict(workers=args.workers, progress=not args.quiet, finalize=finalize)
+    if budget is not None:
+        result = builder.pack_to_budget(frames, out, budget, meta=meta, **common)
+    else:
+        result = builder.pack(frames, out, settings, meta=meta, **common)
+    per = result.num_bytes / max(result.num_images, 1)
+    print(
+        f"wrote {result.path}: {result.num_images} images, {format_size(result.num_bytes)} "
+        f"({format_size(int(per))} per image); {result.settings.describe()}"
+    )
+    return 0
+
+
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("imloc-edge")
+    except Exception:  # not installed as a distribution (running from a checkout)
+        return "unknown"
