@@ -25,6 +25,7 @@ from .errors import InputError
 from .geometry import Camera, camera_center, rotmat_to_qvec
 
 LIST_NAME = "synthetic.txt"
+FOLDER_VERSION = 1  # bump when the written files change, so cached folders are rendered again
 
 default_conf = {
     "room_size": (6.0, 5.0, 3.0),  # x, y, z extent in metres, centred on x = y = 0
@@ -349,7 +350,8 @@ def make_synthetic_scene(
     width, height = int(size[0]), int(size[1])
     if num_frames < conf["map_every"] or width < 16 or height < 16:
         raise InputError(f"synthetic scene too small: {num_frames} frames at {width}x{height}")
-    params = json.loads(json.dumps({"seed": seed, "num_frames": num_frames, "size": [width, height], "conf": conf}))
+    params = {"version": FOLDER_VERSION, "seed": seed, "num_frames": num_frames, "size": [width, height], "conf": conf}
+    params = json.loads(json.dumps(params))  # tuples -> lists, as read back from the stamp
     stamp, list_path = out_dir / "synthetic.json", out_dir / LIST_NAME
     if list_path.is_file() and _read_json(stamp).get("params") == params:
         return list_path

@@ -6,6 +6,7 @@ from imloc.maps import synthetic
 from imloc.maps.geometry import Camera, camera_center
 
 SMALL = {"texels_per_metre": 150}  # coarser textures: the geometry checks do not need detail
+TINY = {"texels_per_metre": 60, "num_boxes": 2}  # for checks that build several scenes
 CAMERA = Camera("PINHOLE", 320, 240, (250.0, 250.0, 159.5, 119.5))
 
 
@@ -43,7 +44,7 @@ def _bilinear(img, xy):
 
 def test_depth_is_z_depth_of_the_wall(scene):
     """Facing the wall x = +3 m squarely from x = 1, every pixel that sees the bare wall has depth 2 m."""
-    bare = synthetic.build_scene(seed=3, conf={**SMALL, "num_boxes": 0})
+    bare = synthetic.build_scene(seed=3, conf={**TINY, "num_boxes": 0})
     R = synthetic.look_rotation(np.array([1.0, 0.0, 0.0]))
     t = -R @ np.array([1.0, 0.0, 1.5])
     _, depth = synthetic.render(bare, R, t, CAMERA)
@@ -87,13 +88,13 @@ def test_depth_reprojects_exactly_between_views(scene):
     assert same < 0.25 * shuffled, (same, shuffled)
 
 
-def test_deterministic_and_seed_dependent(scene):
+def test_deterministic_and_seed_dependent():
     R, t = synthetic.trajectory(12, seed=3)[5]
-    a = synthetic.render(scene, R, t, CAMERA)
-    b = synthetic.render(synthetic.build_scene(seed=3, conf=SMALL), R, t, CAMERA)
+    a = synthetic.render(synthetic.build_scene(seed=3, conf=TINY), R, t, CAMERA)
+    b = synthetic.render(synthetic.build_scene(seed=3, conf=TINY), R, t, CAMERA)
     np.testing.assert_array_equal(a[0], b[0])
     np.testing.assert_array_equal(a[1], b[1])
-    other = synthetic.render(synthetic.build_scene(seed=4, conf=SMALL), R, t, CAMERA)
+    other = synthetic.render(synthetic.build_scene(seed=4, conf=TINY), R, t, CAMERA)
     assert np.abs(other[0].astype(int) - a[0]).mean() > 20
     poses = synthetic.trajectory(12, seed=3)
     for (R1, t1), (R2, t2) in zip(poses, synthetic.trajectory(12, seed=3)):
@@ -134,3 +135,30 @@ def test_bad_arguments(tmp_path):
         synthetic.make_synthetic_scene(tmp_path, num_frames=2)
     with pytest.raises(InputError, match="distortion"):
         synthetic.render(None, np.eye(3), np.zeros(3), Camera("SIMPLE_RADIAL", 32, 32, (30.0, 16.0, 16.0, 0.1)))
+
+
+def test_list_dataset_round_trip(tmp_path):
+    """The folder reads back through the `list` reader with the rendered poses, camera and exact depth."""
+    from imloc.maps.readers import read_dataset
+
+    conf = TINY
+    path = synthetic.make_synthetic_scene(tmp_path / "s", seed=5, num_frames=12, size=(160, 120), conf=conf,
+                                          progress=False)
+    data = read_dataset(path, "list")
+    assert [f.name for f in data.mapping] == ["frame-0000", "frame-0004", "frame-0008"]
+    assert [f.name for f in data.queries] == ["frame-0002", "frame-0006", "frame-0010"]
+    scene = synthetic.build_scene(seed=5, conf=conf)
+    poses = synthetic.trajectory(12, seed=5, room_size=scene.room_size)
+    for frame in data.mapping + data.queries:
+        R, t = poses[int(frame.name.split("-")[1])]
+        np.testing.assert_allclose(frame.R, R, atol=1e-9)
+        np.testing.assert_allclose(frame.t, t, atol=1e-9)
+    frame = data.queries[1]
+    assert frame.camera.width == 160 and frame.camera.K[0, 0] == 125.0
+    rgb, depth = synthetic.render(scene, frame.R, frame.t, frame.camera)
+    np.testing.assert_allclose(frame.load_depth(), depth, rtol=0, atol=1e-6)
+    assert np.abs(frame.load_image().astype(int) - rgb).max() <= 1  # lossless PNG, up to pose rounding
+    stamp = (tmp_path / "s" / "synthetic.json").stat().st_mtime_ns
+    assert synthetic.make_synthetic_scene(tmp_path / "s", seed=5, num_frames=12, size=(160, 120), conf=conf,
+                                          progress=False) == path
+    assert (tmp_path / "s" / "synthetic.json").stat().st_mtime_ns == stamp  # cached, not rendered again

@@ -82,21 +82,21 @@ def run(args: argparse.Namespace) -> int:
     t_start = time.perf_counter()
 
     _step("1/6 synthetic scene")
-    scene_dir = make_scene(work, conf)
+    scene_list = make_scene(work, conf)
 
     _step("2/6 models")
     models_dir = Path(args.models) if args.models else work / "models"
     ensure_models(models_dir, conf["matcher"], explicit=args.models is not None)
 
     _step("3/6 pack maps")
-    maps = {preset: pack_map(scene_dir, work / "maps" / f"{preset}.imloc", preset) for preset in conf["presets"]}
+    maps = {preset: pack_map(scene_list, work / "maps" / f"{preset}.imloc", preset) for preset in conf["presets"]}
 
     _step("4/6 retrieval descriptors")
     for path in maps.values():
         ensure_descriptors(path, models_dir, args.device)
 
     _step("5/6 localize queries")
-    queries = select_queries(scene_dir, conf["queries"])
+    queries = select_queries(scene_list, conf["queries"])
     runs, localizers = {}, {}
     for preset, path in maps.items():
         localizers[preset], runs[preset] = localize_all(path, models_dir, queries, conf, args.device, preset)
@@ -128,8 +128,18 @@ def ensure_models(models_dir: Path, matcher: str, explicit: bool) -> None:
     raise ImlocError("the demo needs the export stage (imloc.export), which this build does not have yet")
 
 
-def pack_map(scene_dir: Path, out: Path, preset: str) -> Path:
-    raise ImlocError("the demo needs the map builder stage (imloc.maps.builder), which this build does not have yet")
+def pack_map(scene_list: Path, out: Path, preset: str) -> Path:
+    """Pack the scene's mapping frames at `preset`; an existing map newer than the scene is reused."""
+    if out.is_file() and out.stat().st_mtime >= scene_list.stat().st_mtime:
+        return out
+    builder = _need("imloc.maps.builder", "map builder")
+    presets = _need("imloc.maps.presets", "map presets")
+    readers = _need("imloc.maps.readers", "dataset readers")
+    frames = readers.read_dataset(scene_list, "list").mapping
+    out.parent.mkdir(parents=True, exist_ok=True)
+    meta = {"preset": preset, "created": {"by": "imloc demo", "source": {"path": str(scene_list), "format": "list"}}}
+    builder.pack(frames, out, presets.preset(preset), meta=meta, progress=True)
+    return out
 
 
 def ensure_descriptors(map_path: Path, models_dir: Path, device: str) -> None:
@@ -143,12 +153,12 @@ def ensure_descriptors(map_path: Path, models_dir: Path, device: str) -> None:
         retrieval.compute_map_descriptors(map_path, models_dir, name, progress=True, providers=device)
 
 
-def select_queries(scene_dir: Path, num: int) -> list:
+def select_queries(scene_list: Path, num: int) -> list:
+    """`num` query frames spread evenly over the trajectory."""
     readers = _need("imloc.maps.readers", "dataset readers")
-    dataset = readers.read_dataset(scene_dir, "list")
-    frames = dataset.queries
+    frames = readers.read_dataset(scene_list, "list").queries
     if not frames:
-        raise ImlocError(f"synthetic scene {scene_dir} has no query frames")
+        raise ImlocError(f"synthetic scene {scene_list} has no query frames")
     pick = np.unique(np.linspace(0, len(frames) - 1, min(num, len(frames))).round().astype(int))
     return [frames[i] for i in pick]
 
