@@ -46,6 +46,7 @@ default_conf = {
     "min_inliers": 30,  # fewer: low_inlier_support
     "min_inlier_ratio": 0.05,
     "seed": 0,
+    "keep_correspondences": False,  # Result.correspondences = the 2D-3D set given to RANSAC (benchmarks)
 }
 
 STATUSES = ("ok", "no_retrieval_match", "too_few_matches", "degenerate", "no_consensus", "low_inlier_support")
@@ -109,6 +110,7 @@ class Result:
     times: dict[str, float] = field(default_factory=dict)  # seconds per stage, keys STAGES
     message: str = ""
     ransac_iterations: int = 0
+    correspondences: dict | None = field(default=None, repr=False)  # points2d, points3d, weights, camera
 
     @property
     def success(self) -> bool:
@@ -204,7 +206,7 @@ class Localizer:
         size = self.conf["matching"].get("max_size")
         for i in range(len(self.names)) if indices is None else indices:
             self.maps.depth(i)
-            self.matcher.map_features(i, size or max(self.maps.size(i)))
+            self.matcher.map_features(i, size or max(self.maps.original_size(i)))
 
     def cache_bytes(self) -> dict[str, int]:
         return {"map_features": self.matcher.cache_bytes(), "depth": self.maps.depth_cache_bytes()}
@@ -248,6 +250,8 @@ class Localizer:
             times["total"] = time.perf_counter() - t_start
             return Result("too_few_matches", times=times, message=f"{len(p2d)} lifted correspondences", **base)
 
+        if self.conf["keep_correspondences"]:
+            base["correspondences"] = {"points2d": p2d, "points3d": p3d, "weights": w, "camera": camera}
         t0 = time.perf_counter()
         pose = self._estimate(p2d, p3d, w, camera)
         times["ransac"] = time.perf_counter() - t0

@@ -1,0 +1,200 @@
+"""`imloc bench runtime`: end-to-end accuracy and per-stage latency of the torch-free localizer on
+7-Scenes (default split s25, micro map, top-5 retrieval, the default matcher).
+
+Packs the map (sensor depth, the models' default retrieval descriptors) and exports the models into
+the work folder when they are missing. Map-side features are extracted for every map image before
+timing (`--no-warm-up` times a cold cache instead); the warm-up time and cache size are reported.
+With PoseLib installed, its RANSAC runs on the very same 2D-3D sets for a time/accuracy ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+from imloc.maps.errors import DatasetError, InputError
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_DATA = Path(os.environ.get("IMLOC_7SCENES", REPO.parent / "shared" / "data" / "7scenes-redkitchen"))
+RECALL_THRESHOLDS = [(0.02, 2.0), (0.05, 5.0), (0.10, 10.0)]
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("runtime", help="localizer accuracy and per-stage latency on 7-Scenes", description=__doc__)
+    p.add_argument("--data", type=Path, default=DEFAULT_DATA, help="7-Scenes scene folder")
+    p.add_argument("--split", default="s25")
+    p.add_argument("--preset", default="micro", help="map preset: full | micro | nano")
+    p.add_argument("--topk", type=int, default=5)
+    p.add_argument("--matcher", default=None, help="matching pipeline (default: the Localizer's)")
+    p.add_argument("--work", type=Path, default=Path("out/bench-runtime"), help="folder for the map and models")
+    p.add_argument("--models", type=Path, default=None, help="models folder (default WORK/models, exported if missing)")
+    p.add_argument("--map", type=Path, default=None, help="map file (default WORK/7scenes-SPLIT-PRESET.imloc)")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--config", default=None, help="extra Localizer config (JSON text or .json file)")
+    p.add_argument("--limit", type=int, default=None, help="only the first N queries (evenly spread)")
+    p.add_argument("--no-warm-up", action="store_true", help="time with a cold map-feature cache")
+    p.add_argument("--no-poselib", action="store_true", help="skip the PoseLib comparison")
+    p.add_argument("--json", default=None, metavar="FILE", help="also write the JSON to FILE")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=run)
+
+
+def ensure_models(models: Path) -> None:
+    if (models / "manifest.json").is_file():
+        return
+    from imloc.tools.cli import main
+
+    print(f"exporting the default models into {models} ...")
+    if main(["export", "--out", str(models)]) != 0:
+        raise InputError(f"`imloc export --out {models}` failed; export the models first")
+
+
+def ensure_map(map_path: Path, data: Path, split: str, preset: str, models: Path, quiet: bool) -> None:
+    if map_path.is_file():
+        return
+    from imloc.tools.cli import main
+
+    map_path.parent.mkdir(parents=True, exist_ok=True)
+    args = ["pack", str(data), "--format", "7scenes", "--split", split, "--preset", preset, "--depth", "sensor",
+            "--out", str(map_path), "--models", str(models)] + (["--quiet"] if quiet else [])
+    if main(args) != 0:
+        raise InputError(f"`imloc {' '.join(args)}` failed")
+
+
+def _median(values) -> float | None:
+    values = [v for v in values if v is not None and np.isfinite(v)]
+    return float(np.median(values)) if values else None
+
+
+def poselib_ransac(corr: dict, max_error: float) -> tuple[np.ndarray, np.ndarray, float, int]:
+    """PoseLib's LO-RANSAC on the same 2D-3D set: (R, t, seconds, inliers)."""
+    import poselib
+
+    cam = corr["camera"]
+    K = cam.K
+    camera = {"model": "PINHOLE", "width": cam.width, "height": cam.height,
+              "params": [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]}
+    t0 = time.perf_counter()
+    pose, info = poselib.estimate_absolute_pose(corr["points2d"], corr["points3d"], camera,
+                                                {"max_reproj_error": max_error}, {})
+    dt = time.perf_counter() - t0
+    return pose.R, pose.t, dt, int(info["num_inliers"])
+
+
+def run(args: argparse.Namespace) -> int:
+    from imloc.maps.geometry import pose_errors
+    from imloc.maps.metrics import threshold_key
+    from imloc.maps.readers import read_dataset
+    from imloc.runtime.localizer import STAGES, Localizer
+    from imloc.tools.cmd_localize import load_config
+    from imloc.tools.jsonout import emit_json
+    from tqdm import tqdm
+
+    if not (args.data / "frames").is_dir():
+        raise DatasetError(f"7-Scenes data not found at {args.data} (pass --data or set IMLOC_7SCENES)")
+    models = args.models or args.work / "models"
+    map_path = args.map or args.work / f"7scenes-{args.split}-{args.preset}.imloc"
+    ensure_models(models)
+    ensure_map(map_path, args.data, args.split, args.preset, models, args.quiet)
+
+    conf = load_config(args.config)
+    conf.update(device=args.device, threads=args.threads, keep_correspondences=True)
+    conf.setdefault("retrieval", {})["topk"] = args.topk
+    if args.matcher:
+        conf["matcher"] = args.matcher
+    dataset = read_dataset(args.data, "7scenes", args.split)
+    queries = dataset.queries
+    if args.limit:
+        queries = [queries[i] for i in np.unique(np.linspace(0, len(queries) - 1, args.limit).round().astype(int))]
+
+    t0 = time.perf_counter()
+    localizer = Localizer(map_path, models, conf)
+    load_s = time.perf_counter() - t0
+    warm_s = None
+    if not args.no_warm_up:
+        t0 = time.perf_counter()
+        localizer.warm_up()
+        warm_s = time.perf_counter() - t0
+
+    use_poselib = not args.no_poselib and _has_poselib()
+    rows = []
+    for q in tqdm(queries, desc=f"bench runtime {args.split}/{args.preset}", unit="query", disable=args.quiet):
+        image = q.load_image()
+        res = localizer.localize(image, q.camera)
+        dt, dr = pose_errors(res.R, res.t, q.R, q.t) if res.success else (np.inf, np.inf)
+        row = {"name": q.name, "status": res.status, "trans_m": dt, "rot_deg": dr, "inliers": res.num_inliers,
+               "inlier_ratio": res.inlier_ratio, "correspondences": res.num_correspondences, "times": res.times}
+        if use_poselib and res.correspondences is not None:
+            R, t, secs, n_in = poselib_ransac(res.correspondences, localizer.conf["ransac"]["max_reproj_error"])
+            row["poselib"] = {"trans_m": pose_errors(R, t, q.R, q.t)[0], "rot_deg": pose_errors(R, t, q.R, q.t)[1],
+                              "ransac_s": secs, "inliers": n_in}
+        rows.append(row)
+
+    trans = np.array([r["trans_m"] for r in rows])
+    rot = np.array([r["rot_deg"] for r in rows])
+    stages = {s: _median([r["times"][s] for r in rows]) for s in STAGES}
+    out = {
+        "benchmark": "runtime",
+        "dataset": f"7scenes-redkitchen/{args.split}",
+        "preset": args.preset,
+        "matcher": localizer.conf["matcher"],
+        "retrieval_model": localizer.retrieval_model,
+        "topk": args.topk,
+        "num_queries": len(rows),
+        "num_localized": int(sum(r["status"] == "ok" for r in rows)),
+        "statuses": {s: sum(r["status"] == s for r in rows) for s in sorted({r["status"] for r in rows})},
+        "median_trans_m": float(np.median(trans)) if len(rows) else None,
+        "median_rot_deg": float(np.median(rot)) if len(rows) else None,
+        "recall": {threshold_key(t, d): float(np.mean((trans <= t) & (rot <= d))) for t, d in RECALL_THRESHOLDS},
+        "map_bytes": map_path.stat().st_size,
+        "map_images": len(localizer.names),
+        "stages_s": stages,
+        "stages_mean_s": {s: float(np.mean([r["times"][s] for r in rows])) for s in STAGES},
+        "total_p90_s": float(np.percentile([r["times"]["total"] for r in rows], 90)) if rows else None,
+        "load_s": load_s,
+        "warm_up_s": warm_s,
+        "cache_bytes": localizer.cache_bytes(),
+        "median_inliers": _median([r["inliers"] for r in rows]),
+        "median_correspondences": _median([r["correspondences"] for r in rows]),
+        "device": localizer.matcher.extractor.device if hasattr(localizer.matcher, "extractor") else None,
+        "cpu": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+        "config": localizer.conf,
+    }
+    if use_poselib:
+        pl = [r["poselib"] for r in rows if "poselib" in r]
+        ours = [r["times"]["ransac"] for r in rows if "poselib" in r]
+        out["poselib_same_correspondences"] = {
+            "median_trans_m": _median([p["trans_m"] for p in pl]),
+            "median_rot_deg": _median([p["rot_deg"] for p in pl]),
+            "ransac_s": _median([p["ransac_s"] for p in pl]),
+            "ransac_time_ratio_ours_over_poselib": (_median(ours) / _median([p["ransac_s"] for p in pl]))
+            if pl else None,
+        }
+    out["per_query"] = [{k: v for k, v in r.items() if k != "times"} | {"total_s": r["times"]["total"]} for r in rows]
+    emit_json(_finite(json.loads(json.dumps(out, default=str))), args.json)
+    return 0
+
+
+def _finite(o):
+    """JSON has no infinity: failed queries' errors become null."""
+    if isinstance(o, dict):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, list):
+        return [_finite(v) for v in o]
+    if isinstance(o, float) and not np.isfinite(o):
+        return None
+    return o
+
+
+def _has_poselib() -> bool:
+    try:
+        import poselib  # noqa: F401
+    except ImportError:
+        return False
+    return True
