@@ -83,7 +83,7 @@ def read_colmap_depth(path: Path) -> np.ndarray:
         depth = array.reshape((width, height, channels), order="F").transpose(1, 0, 2)[..., 0]
     except (ValueError, IndexError):
         raise DatasetError(f"depth {path} is not a COLMAP depth map") from None
-    depth = np.ascontiguousarray(depth, dtype=np.float32)
+    depth = np.array(depth, dtype=np.float32, order="C")  # own, writable copy
     depth[~np.isfinite(depth) | (depth < 0)] = 0.0
     return depth
 

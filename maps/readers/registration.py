@@ -12,11 +12,14 @@ projection (still z-buffered). Measured on 7-Scenes redkitchen (40 frame pairs 5
 apart, registered depth lifted and projected into the other frame with the GT poses):
 nearest: median relative disagreement 0.372 %, 96.8 % of pixels within 2 %, 0.97 % interior holes,
 54 ms per frame; splat: 0.373 %, 96.4 %, 0.66 % holes, 150 ms. The splat fattens foreground edges
-by a pixel for a third fewer (already rare) holes, so nearest is the default.
+by a pixel for a third fewer (already rare) holes, so nearest is the default. A depth sensor with
+a shorter focal than the colour camera is registered onto a colour grid of its own density and
+upsampled (nearest), so it does not come out as a sparse dot pattern.
 """
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 FILLS = ("nearest", "splat")
@@ -37,6 +40,21 @@ def register_depth(
     if fill not in FILLS:
         raise ValueError(f"fill must be one of {FILLS}, got {fill!r}")
     width, height = color_size
+    # A depth sensor coarser than the colour camera (phones: 256x192 vs 1920x1440) would leave most
+    # colour pixels empty: register onto a colour grid of matching density, then upsample (nearest).
+    ratio = min(K_depth[0, 0] / K_color[0, 0], K_depth[1, 1] / K_color[1, 1])
+    if ratio < 0.9:
+        w, h = max(1, int(np.ceil(width * ratio))), max(1, int(np.ceil(height * ratio)))
+        sx, sy = w / width, h / height
+        K_coarse = np.array(
+            [
+                [K_color[0, 0] * sx, 0, (K_color[0, 2] + 0.5) * sx - 0.5],
+                [0, K_color[1, 1] * sy, (K_color[1, 2] + 0.5) * sy - 0.5],
+                [0, 0, 1],
+            ]
+        )
+        coarse = register_depth(depth, K_depth, color_from_depth, K_coarse, (w, h), fill)
+        return cv2.resize(coarse, (width, height), interpolation=cv2.INTER_NEAREST)
     v, u = np.nonzero(depth > 0)
     z = depth[v, u].astype(np.float64)
     fx, fy, cx, cy = K_depth[0, 0], K_depth[1, 1], K_depth[0, 2], K_depth[1, 2]
