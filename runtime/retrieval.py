@@ -169,17 +169,17 @@ def compute_map_descriptors(
 ) -> str:
     """Describe every image of a map (from its stored RGB) and store the set under the model's name,
     in place (the container rewrites atomically, without re-encoding images). Returns the set's name."""
-    from imloc.maps.container import add_descriptor_set, open_map
+    from imloc.maps.container import MapWriter, open_map
     from tqdm import tqdm
 
     retriever = Retriever(models_dir, name, providers=providers)
-    reader = open_map(map_path)
-    descs = np.zeros((len(reader.images), retriever.dim), dtype=np.float32)
-    for i in tqdm(range(len(reader.images)), desc=f"retrieval {retriever.name}", disable=not progress):
-        cam = reader.images[i].camera
-        descs[i] = retriever.describe(reader.rgb(i), original_size=(cam.width, cam.height))
-    close = getattr(reader, "close", None)
-    if close:
-        close()
-    add_descriptor_set(map_path, retriever.name, descs)
+    with open_map(map_path) as reader:
+        descs = np.zeros((len(reader.images), retriever.dim), dtype=np.float32)
+        for i in tqdm(range(len(reader.images)), desc=f"retrieval {retriever.name}", disable=not progress):
+            cam = reader.images[i].camera
+            descs[i] = retriever.describe(reader.rgb(i), original_size=(cam.width, cam.height))
+    writer = MapWriter.edit(map_path)
+    info = {"model": retriever.name, "resize": retriever.policy, "onnx_sha256": retriever.spec.get("sha256")}
+    writer.add_descriptor_set(retriever.name, descs, info=info)
+    writer.commit()
     return retriever.name

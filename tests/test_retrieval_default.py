@@ -71,3 +71,29 @@ def test_recall_on_7scenes_s25(models_dir, seven_scenes):
     recall = recall_at_k(ranking, D)
     # measured: 1.0 / 1.0 / 1.0 (imloc bench retrieval); a broken descriptor gives ~0.05 at k=1 (2 of 40)
     assert recall["recall@1"] >= 0.9 and recall["recall@5"] >= 0.97
+
+
+def test_compute_map_descriptors_adds_a_set_in_place(models_dir, seven_scenes, tmp_path):
+    from imloc.maps.builder import pack
+    from imloc.maps.container import open_map
+    from imloc.maps.presets import MapSettings
+    from imloc.maps.readers.seven_scenes import read_7scenes
+    from imloc.runtime.retrieval import compute_map_descriptors
+
+    ds = read_7scenes(seven_scenes, "s50")
+    frames = ds.mapping[:6]
+    path = tmp_path / "small.imloc"
+    pack(frames, path, MapSettings(rgb_size=280, quality=30, depth_size=70), workers=1, progress=False)
+    assert compute_map_descriptors(path, models_dir, progress=False) == DEFAULT_NAME
+    with open_map(path) as reader:
+        assert reader.descriptor_sets == [DEFAULT_NAME]
+        descs = reader.descriptors(DEFAULT_NAME)
+        names = reader.names
+        assert reader.descriptor_info(DEFAULT_NAME)["model"] == DEFAULT_NAME
+    assert descs.shape == (6, 640)
+    # a stored (280 x 280, quality 30) map image scores close to its original described as a query
+    retriever = Retriever(models_dir)
+    for i in (0, 3):
+        frame = next(f for f in frames if f.name == names[i])
+        idx, scores = retrieve(retriever.describe(frame.load_image()), descs, 2)
+        assert idx[0] == i and scores[0] > 0.9
