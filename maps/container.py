@@ -77,6 +77,7 @@ MAX_SIDE = 16384  # pixels, RGB and depth
 MAX_META_BYTES = 16 << 20
 MAX_NAME_BYTES = 4096
 MAX_DESCRIPTOR_DIM = 1 << 16
+VALIDATE_CHUNK = 256  # records validated at a time
 
 # Test hook: IMLOC_MAP_WRITE_HOOK="exit:<bytes>" ends the process (os._exit) once that many bytes of
 # the temporary file are written; "sleep:<seconds>" sleeps after each blob. Used to prove atomicity.
@@ -185,11 +186,11 @@ class MapReader:
             meta = json.loads(self._mm[meta_at:toc_end].decode("utf-8"))
         except (UnicodeDecodeError, json.JSONDecodeError) as e:
             raise self._fail(f"metadata is not valid UTF-8 JSON: {e}") from None
-        self._validate_records()
+        for start in range(0, self.num_images, VALIDATE_CHUNK):  # chunks keep open's memory flat in N
+            self._validate_records(self.records[start : start + VALIDATE_CHUNK])
         self.meta = self._validate_meta(meta)
 
-    def _validate_records(self) -> None:
-        r = self.records
+    def _validate_records(self, r: np.ndarray) -> None:
         blob_end = self.toc_offset
         if np.any(r["name_size"] < 1) or np.any(r["name_size"] > MAX_NAME_BYTES):
             raise self._fail("image name sizes out of range")
@@ -204,7 +205,8 @@ class MapReader:
         for field in ("camera_params", "qvec", "tvec"):
             if not np.all(np.isfinite(r[field])):
                 raise self._fail(f"non-finite values in {field}")
-        qn = np.linalg.norm(r["qvec"], axis=1)
+        with np.errstate(over="ignore", invalid="ignore"):  # huge finite values overflow to inf: rejected below
+            qn = np.linalg.norm(r["qvec"], axis=1)
         if np.any(np.abs(qn - 1.0) > 1e-6):
             raise self._fail("pose quaternions are not unit quaternions")
         self._check_blobs(r["rgb_offset"], r["rgb_nbytes"], blob_end, "RGB")
@@ -501,6 +503,7 @@ class MapWriter:
         self.path = Path(path)
         self.base = base
         self._owns_base = False
+        self._name_set: set[str] = set()
         self._entries: list[_Entry] = []
         # name -> {"dim", "info", "data": fp16 [N, D] array, or "span": (offset, nbytes, digest) in the base}
         self._descriptors: dict[str, dict] = {}
@@ -510,6 +513,8 @@ class MapWriter:
             for i in range(base.num_images):
                 rec = base.records[i]
                 im = base.image(i)
+                if im.name in self._name_set:
+                    raise MapFormatError(f"{base.path}: duplicate image name {im.name!r}")
                 has_depth = bool(rec["has_depth"])
                 self._entries.append(
                     _Entry(
@@ -520,6 +525,7 @@ class MapWriter:
                         int(rec["depth_bits"]) if has_depth else 8,
                     )
                 )  # fmt: skip
+                self._name_set.add(im.name)
             for name, ds in base.meta["descriptor_sets"].items():
                 span = (ds["offset"], ds["nbytes"], bytes.fromhex(ds["blake2b"]))
                 self._descriptors[name] = {"dim": ds["dim"], "info": ds.get("info", {}), "span": span}
@@ -551,7 +557,7 @@ class MapWriter:
             if v.shape[0] != self._descriptors[set_name]["dim"] or not np.all(np.isfinite(v)):
                 raise InputError(f"descriptor of {image.name!r} for set {set_name!r} must be finite [D]")
             rows[set_name] = v
-        if image.name in self.names:
+        if image.name in self._name_set:
             raise InputError(f"map already has an image called {image.name!r}")
         name_bytes = image.name.encode("utf-8")
         if not 1 <= len(name_bytes) <= MAX_NAME_BYTES:
@@ -575,6 +581,7 @@ class MapWriter:
                 image.depth_bits,
             )
         )  # fmt: skip
+        self._name_set.add(image.name)
         for set_name, v in rows.items():
             ds = self._descriptors[set_name]
             ds["data"] = np.concatenate([self._descriptor_array(set_name), v[None].astype("<f2")])
@@ -590,6 +597,7 @@ class MapWriter:
             ds["data"] = np.delete(self._descriptor_array(set_name), i, axis=0)
             ds.pop("span", None)
         del self._entries[i]
+        self._name_set.discard(name)
 
     def add_descriptor_set(self, name: str, descriptors: np.ndarray, info: dict | None = None) -> None:
         """Global descriptors [num_images, D] in image order, stored as float16."""

@@ -97,6 +97,24 @@ def test_open_memory_does_not_grow_with_blob_bytes(tmp_path, frames):
     assert peaks[1] < 1.5 * peaks[0] + 4096
 
 
+def test_open_memory_is_flat_in_image_count(tmp_path, frames):
+    f = frames[0]
+    enc = builder.encode_arrays(f.name, f.camera, f.R, f.t, f.image, f.depth, SMALL)
+    peaks = []
+    for n in (300, 3000):
+        w = C.MapWriter(tmp_path / f"n{n}.imloc")
+        for i in range(n):
+            enc.name = f"img{i:05d}"
+            w.add_image(enc)
+        path = w.commit()
+        tracemalloc.start()
+        with C.open_map(path) as m:
+            assert len(m) == n
+        peaks.append(tracemalloc.get_traced_memory()[1])
+        tracemalloc.stop()
+    assert peaks[1] < 1.3 * peaks[0]
+
+
 def test_incremental_add_remove_copies_bytes(small_map, frames):
     with C.open_map(small_map) as m:
         before = {n: (m.rgb_bytes(n), m.depth_bytes(n)) for n in m.names}
