@@ -1,0 +1,55 @@
+"""Localizer configuration, priors and results (no models needed)."""
+
+import numpy as np
+import pytest
+from imloc.maps.errors import InputError
+from imloc.maps.geometry import Camera
+from imloc.runtime.localizer import Prior, Result, _undistort, default_conf, merge_conf
+
+
+def test_merge_is_deep_and_strict():
+    conf = merge_conf(default_conf, {"retrieval": {"topk": 5}, "ransac": {"max_reproj_error": 6}})
+    assert conf["retrieval"] == {"model": None, "topk": 5}
+    assert conf["ransac"]["max_reproj_error"] == 6 and conf["ransac"]["backend"] == "numpy"
+    assert default_conf["retrieval"]["topk"] == 10  # defaults untouched
+    with pytest.raises(InputError, match=r"config\.retrieval\.top_k"):
+        merge_conf(default_conf, {"retrieval": {"top_k": 5}})
+    with pytest.raises(InputError, match=r"config\.min_inliers must be int"):
+        merge_conf(default_conf, {"min_inliers": "many"})
+    with pytest.raises(InputError, match="must be a mapping"):
+        merge_conf(default_conf, {"lifting": True})
+    with pytest.raises(InputError, match="must be bool"):
+        merge_conf(default_conf, {"lifting": {"require_all_neighbours": 1}})
+    # open sub-dicts take the matcher's options (checked by the Localizer against the matcher class)
+    assert merge_conf(default_conf, {"matching": {"max_size": 320}}, open_keys=("matching",))["matching"] == {
+        "max_size": 320}
+
+
+def test_prior_validation():
+    Prior((0.0, 1.0, 2.0), 0.5)
+    with pytest.raises(InputError):
+        Prior((0.0, np.nan, 2.0), 0.5)
+    with pytest.raises(InputError):
+        Prior((0.0, 1.0), 0.5)
+    with pytest.raises(InputError):
+        Prior((0.0, 1.0, 2.0), 0.0)
+
+
+def test_result_dict_and_center():
+    R, t = np.eye(3), np.array([1.0, 2.0, 3.0])
+    r = Result("low_inlier_support", R=R, t=t, num_inliers=3, times={"total": 0.1})
+    assert not r.success and np.allclose(r.center, -t)
+    d = r.to_dict()
+    assert d["status"] == "low_inlier_support" and d["center"] == [-1.0, -2.0, -3.0]
+    assert Result("no_retrieval_match").to_dict()["R"] is None
+
+
+def test_undistort_points():
+    cam = Camera("SIMPLE_RADIAL", 640, 480, (500.0, 319.5, 239.5, -0.1))
+    xy = np.array([[319.5, 239.5], [600.0, 400.0]])
+    und, pinhole = _undistort(xy, cam)
+    assert pinhole.model == "PINHOLE" and np.allclose(und[0], xy[0])
+    # re-distorting the undistorted point gives the original
+    c = np.array([319.5, 239.5])
+    x = (und[1] - c) / 500.0
+    np.testing.assert_allclose(x * (1 - 0.1 * (x**2).sum()) * 500.0 + c, xy[1], atol=1e-3)
