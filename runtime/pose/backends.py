@@ -17,6 +17,9 @@ BACKENDS = ("numpy", "opencl", "poselib")
 
 @dataclass(frozen=True)
 class Kernels:
+    """score_hypotheses(R [M,3,3], t [M,3], data, rows=None) -> (score [M], inlier count [M]);
+    squared_residuals(R, t, data) -> r2 [N]; normal_equations(R, t, data, loss, scale2) -> (cost, H, g)."""
+
     name: str
     score_hypotheses: Callable
     squared_residuals: Callable

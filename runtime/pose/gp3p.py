@@ -146,19 +146,27 @@ def _bipolyval(p_l3: np.ndarray, l1: np.ndarray, l3: np.ndarray) -> np.ndarray:
 
 
 def _real_roots(poly: np.ndarray) -> np.ndarray:
-    """Real roots of batched polynomials [B, 9] via companion matrices; [B, 8] with NaN for complex ones."""
+    """Real roots of batched polynomials [B, 9] via companion matrices; [B, 8] with NaN for complex ones.
+
+    Where the leading coefficient (nearly) vanishes the degree drops; those samples are solved in 1/l1
+    (reversed coefficients), so that the finite roots survive and the lost ones go to infinity.
+    """
     B, n = poly.shape[0], poly.shape[1] - 1
-    lead = poly[:, -1:]
-    scale = np.max(np.abs(poly), axis=1, keepdims=True)
-    ok = np.abs(lead[:, 0]) > 1e-14 * scale[:, 0]
-    monic = poly[:, :-1] / np.where(ok[:, None], lead, 1.0)
+    scale = np.max(np.abs(poly), axis=1)
+    reverse = np.abs(poly[:, -1]) < 1e-10 * scale
+    p = np.where(reverse[:, None], poly[:, ::-1], poly)
+    lead = p[:, -1]
+    ok = np.abs(lead) > 1e-300
+    monic = p[:, :-1] / np.where(ok, lead, 1.0)[:, None]
     comp = np.zeros((B, n, n))
     comp[:, 1:, :-1] = np.eye(n - 1)
     comp[:, :, -1] = -monic
-    comp[~ok] = 0.0
+    comp[~ok | ~np.isfinite(monic).all(axis=1)] = 0.0
     ev = np.linalg.eigvals(comp)
     real = (np.abs(ev.imag) < 1e-6 * (1.0 + np.abs(ev.real))) & ok[:, None]
-    return np.where(real, ev.real, np.nan)
+    roots = np.where(real, ev.real, np.nan)
+    with np.errstate(divide="ignore"):
+        return np.where(reverse[:, None], 1.0 / roots, roots)
 
 
 def _chord(lam, c, d, i: int, j: int) -> np.ndarray:

@@ -13,12 +13,16 @@ from .data import Correspondences
 _BLOCK_ELEMENTS = 2_000_000
 
 
-def score_hypotheses(R: np.ndarray, t: np.ndarray, data: Correspondences) -> tuple[np.ndarray, np.ndarray]:
-    """Confidence-weighted MSAC scores of M rig poses.
+def score_hypotheses(
+    R: np.ndarray, t: np.ndarray, data: Correspondences, rows: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Confidence-weighted MSAC scores of M rig poses on `data` (or on its sorted `rows` only).
 
     R [M, 3, 3], t [M, 3] -> score [M] = sum_i w_i min(r_i^2, thr2_i) (points behind the camera count
     thr2_i), inlier counts [M] int (unweighted).
     """
+    if rows is not None:
+        data = data.subset(rows)
     M = len(R)
     score = np.zeros(M)
     count = np.zeros(M, dtype=np.int64)

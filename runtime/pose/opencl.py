@@ -77,11 +77,17 @@ def make_opencl_kernels() -> Kernels:
     dev = _Device()
     cl = dev.cl
 
-    def score_hypotheses(R, t, data):
-        M, n = len(R), len(data)
+    def score_hypotheses(R, t, data, rows=None):
+        b = dev.buffers(data)
+        if rows is None:
+            if "all_rows" not in b:
+                b["all_rows"] = dev.to_device(np.arange(len(data), dtype=np.int32))
+            rows_buf, n = b["all_rows"], len(data)
+        else:
+            rows_buf, n = dev.to_device(np.asarray(rows, dtype=np.int32)), len(rows)
+        M = len(R)
         if M == 0 or n == 0:
             return np.zeros(M), np.zeros(M, dtype=np.int64)
-        b = dev.buffers(data)
         nchunks = max(1, min(64, n // _CHUNK))
         poses = dev.to_device(_camera_poses(R, t, data).reshape(-1))
         score = np.empty(M * nchunks)
@@ -89,7 +95,7 @@ def make_opencl_kernels() -> Kernels:
         s_buf = cl.Buffer(dev.ctx, cl.mem_flags.WRITE_ONLY, score.nbytes)
         c_buf = cl.Buffer(dev.ctx, cl.mem_flags.WRITE_ONLY, count.nbytes)
         dev.k_score(dev.queue, (M, nchunks), None, poses, np.int32(len(data.cam_slices)), b["X"], b["x"], b["w"],
-                    b["thr2"], b["cam"], np.int32(n), np.int32(nchunks), s_buf, c_buf)
+                    b["thr2"], b["cam"], rows_buf, np.int32(n), np.int32(nchunks), s_buf, c_buf)
         cl.enqueue_copy(dev.queue, score, s_buf)
         cl.enqueue_copy(dev.queue, count, c_buf).wait()
         return score.reshape(M, nchunks).sum(axis=1), count.reshape(M, nchunks).sum(axis=1).astype(np.int64)
@@ -109,12 +115,10 @@ def make_opencl_kernels() -> Kernels:
     def normal_equations(R, t, data, loss, scale2):
         n = len(data)
         b = dev.buffers(data)
-        key = "scale2", loss
         s_buf = getattr(data, "_cl_scale2", None)
         if s_buf is None or s_buf[0] is not scale2:
             s_buf = (scale2, dev.to_device(np.asarray(scale2, dtype=np.float64)))
             data._cl_scale2 = s_buf
-        del key
         nchunks = max(1, min(1024, n // _CHUNK))
         rig = dev.to_device(np.concatenate([R.reshape(-1), t]).astype(np.float64))
         poses = dev.to_device(_camera_poses(R[None], t[None], data).reshape(-1))

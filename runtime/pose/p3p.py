@@ -67,8 +67,13 @@ def p3p(x: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarra
         E0, E1, sig1, sig2 = _eig3x3_known_zero(D0)
         s = np.sqrt(-sig2 / sig1)
 
-        XX = np.linalg.inv(_stack_columns(dX12, dX13, np.cross(dX12, dX13)))
-        XX = np.where(np.isfinite(XX), XX, np.nan)
+        # Collinear or coincident world points make this singular: those samples get no solution.
+        A = _stack_columns(dX12, dX13, np.cross(dX12, dX13))
+        det = np.linalg.det(A)
+        solvable = np.abs(det) > 1e-12 * np.maximum(a12, a13) ** 1.5 * np.sqrt(np.maximum(a12, a13)) + 1e-300
+        solvable &= np.isfinite(det)
+        XX = np.full_like(A, np.nan)
+        XX[solvable] = np.linalg.inv(A[solvable])
 
         slot = 0
         for sign in (1.0, -1.0):

@@ -4,13 +4,14 @@
 // contiguous chunk of points and writes partial sums; the host adds the partials.
 #pragma OPENCL EXTENSION cl_khr_fp64 : enable
 
-// score[h * nchunks + c], count[...]: MSAC partial sums of hypothesis h over chunk c.
+// score[h * nchunks + c], count[...]: MSAC partial sums of hypothesis h over chunk c of the n points
+// rows[0..n) (indices into the point arrays).
 // poses [M * C * 12]: world-to-camera pose of every (hypothesis, camera).
 __kernel void score_hypotheses(__global const double *poses, const int num_cams,
                                __global const double *X, __global const double *x,
                                __global const double *w, __global const double *thr2,
-                               __global const int *cam, const int n, const int nchunks,
-                               __global double *score, __global int *count) {
+                               __global const int *cam, __global const int *rows, const int n,
+                               const int nchunks, __global double *score, __global int *count) {
     const int h = get_global_id(0);
     const int c = get_global_id(1);
     const int chunk = (n + nchunks - 1) / nchunks;
@@ -18,7 +19,8 @@ __kernel void score_hypotheses(__global const double *poses, const int num_cams,
     const int stop = min(n, start + chunk);
     double s = 0.0;
     int k = 0;
-    for (int i = start; i < stop; ++i) {
+    for (int j = start; j < stop; ++j) {
+        const int i = rows[j];
         __global const double *P = poses + (h * num_cams + cam[i]) * 12;
         const double X0 = X[3 * i], X1 = X[3 * i + 1], X2 = X[3 * i + 2];
         const double z = P[6] * X0 + P[7] * X1 + P[8] * X2 + P[11];

@@ -20,6 +20,13 @@ def _camera_dict(K: np.ndarray) -> dict:
             "params": [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]}
 
 
+def _pose(poselib, R, t):
+    pose = poselib.CameraPose()
+    pose.R = np.asarray(R, dtype=np.float64)
+    pose.t = np.asarray(t, dtype=np.float64)
+    return pose
+
+
 def ransac_dict(opt: RansacOptions) -> dict:
     return {
         "max_reproj_error": opt.max_reproj_error, "max_iterations": opt.max_iterations,
@@ -39,8 +46,7 @@ def estimate_with_poselib(points2d_list, points3d_list, Ks, rig_poses, opt: Rans
     p3 = [np.ascontiguousarray(p, dtype=np.float64) for p in points3d_list]
     bundle = {"max_iterations": opt.final_iterations if opt.final_refinement else 0}
     if generalized:
-        ext = [poselib.CameraPose(np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64))
-               for R, t in rig_poses]
+        ext = [_pose(poselib, R, t) for R, t in rig_poses]
         pose, info = poselib.estimate_generalized_absolute_pose(
             p2, p3, ext, [_camera_dict(K) for K in Ks], ransac_dict(opt), bundle
         )

@@ -55,7 +55,7 @@ def run_ransac(estimator, opt: RansacOptions, kernels: Kernels) -> PoseResult:
         if use_prefilter and len(R) > keep:
             start = (batch_index * opt.prefilter_points) % n_sub
             window = np.take(prefilter_order, np.arange(start, start + opt.prefilter_points), mode="wrap")
-            pre_score, _ = kernels.score_hypotheses(R, t, sub.subset(window))
+            pre_score, _ = kernels.score_hypotheses(R, t, sub, np.sort(window))
             chosen = np.sort(np.argpartition(pre_score, keep - 1)[:keep])
             R, t = R[chosen], t[chosen]
         batch_index += 1

@@ -1,0 +1,182 @@
+"""The LO-RANSAC loop (numpy backend): accuracy on synthetic scenes, confidences, camera rigs,
+determinism, statuses and input validation; PoseLib as a reference behind the same interface."""
+
+import numpy as np
+import pytest
+from imloc.maps.errors import InputError
+from imloc.maps.geometry import Camera, pose_errors
+from imloc.runtime.pose import (
+    PoseResult,
+    RansacOptions,
+    estimate_absolute_pose,
+    estimate_generalized_absolute_pose,
+)
+from imloc.runtime.pose.ransac import required_iterations
+from imloc.runtime.pose.synthetic import CAMERA, make_scene, random_rotation
+
+
+def _errors(res: PoseResult, scene):
+    assert res.status == "ok", res.status
+    dt, dr = pose_errors(res.R, res.t, scene.R, scene.t)
+    return dr, dt
+
+
+@pytest.mark.parametrize("outlier_ratio", [0.2, 0.5, 0.8])
+def test_absolute_pose_synthetic(outlier_ratio):
+    scene = make_scene(2000, outlier_ratio, seed=3)
+    res = estimate_absolute_pose(scene.points2d, scene.points3d, scene.camera)
+    dr, dt = _errors(res, scene)
+    assert dr < 0.1 and dt < 0.01
+    # Inliers found are (nearly) the true ones: outliers may fall within 12 px by chance.
+    assert np.mean(res.inliers[scene.is_inlier]) > 0.99
+    assert np.mean(res.inliers[~scene.is_inlier]) < 0.02
+    assert res.num_iterations >= RansacOptions().min_iterations
+    assert set(res.timings) >= {"solve", "score", "lo", "final", "total"}
+    np.testing.assert_allclose(res.R @ res.R.T, np.eye(3), atol=1e-10)
+
+
+def test_accepts_K_matrix_and_matches_camera():
+    scene = make_scene(1000, 0.5, seed=4)
+    a = estimate_absolute_pose(scene.points2d, scene.points3d, scene.camera)
+    b = estimate_absolute_pose(scene.points2d, scene.points3d, scene.camera.K)
+    np.testing.assert_array_equal(a.R, b.R)
+
+
+def test_deterministic_for_a_seed():
+    scene = make_scene(3000, 0.6, seed=5)
+    runs = [estimate_absolute_pose(scene.points2d, scene.points3d, CAMERA, options=RansacOptions(seed=s))
+            for s in (7, 7, 8)]
+    np.testing.assert_array_equal(runs[0].R, runs[1].R)
+    np.testing.assert_array_equal(runs[0].inliers, runs[1].inliers)
+    assert runs[0].score == runs[1].score
+    assert not np.array_equal(runs[0].t, runs[2].t)  # another seed draws other samples
+
+
+def test_confidences_help_when_outliers_are_unsure():
+    """95 % outliers, but the outliers carry low confidence: weighted MSAC finds the pose in a budget
+    where ignoring the weights often does not."""
+    scene = make_scene(4000, 0.95, seed=6, weighted=True)
+    w = scene.weights.copy()
+    w[~scene.is_inlier] *= 0.05
+    opt = RansacOptions(max_iterations=3000, min_iterations=3000, seed=1)
+    res = estimate_absolute_pose(scene.points2d, scene.points3d, CAMERA, w, opt)
+    dr, dt = _errors(res, scene)
+    assert dr < 0.5 and dt < 0.05
+    assert res.score < estimate_absolute_pose(scene.points2d, scene.points3d, CAMERA, None, opt).score
+
+
+def test_final_refinement_improves_on_noisy_data():
+    scene = make_scene(3000, 0.3, seed=7, noise_px=2.0)
+    on = estimate_absolute_pose(scene.points2d, scene.points3d, CAMERA)
+    off = estimate_absolute_pose(scene.points2d, scene.points3d, CAMERA,
+                                 options=RansacOptions(final_refinement=False, lo_iterations=0))
+    assert _errors(on, scene)[0] <= _errors(off, scene)[0] + 1e-9
+
+
+def _rig_problem(seed, n_per_cam=600, outlier_ratio=0.5):
+    rng = np.random.default_rng(seed)
+    R, t = random_rotation(rng), rng.uniform(-1, 1, 3)
+    cams = [CAMERA, Camera("SIMPLE_PINHOLE", 800, 600, (700.0, 399.5, 299.5)), CAMERA]
+    rig = [(np.eye(3), np.zeros(3))] + [(random_rotation(rng), rng.uniform(-0.5, 0.5, 3)) for _ in range(2)]
+    p2, p3, truth = [], [], []
+    for k, (cam, (Rk, tk)) in enumerate(zip(cams, rig)):
+        # The scene seen by camera k: its world-to-camera pose is (Rk R, Rk t + tk).
+        s = make_scene(n_per_cam, outlier_ratio, seed=seed * 10 + k, camera=cam, R=Rk @ R, t=Rk @ t + tk)
+        p2.append(s.points2d)
+        p3.append(s.points3d)
+        truth.append(s.is_inlier)
+    return p2, p3, cams, rig, R, t, np.concatenate(truth)
+
+
+@pytest.mark.parametrize("backend", ["numpy", "poselib"])
+def test_generalized_absolute_pose_rig(backend):
+    if backend == "poselib":
+        pytest.importorskip("poselib")
+    p2, p3, cams, rig, R, t, truth = _rig_problem(1)
+    res = estimate_generalized_absolute_pose(p2, p3, cams, rig, backend=backend)
+    assert res.status == "ok"
+    dt, dr = pose_errors(res.R, res.t, R, t)
+    assert dr < 0.1 and dt < 0.01
+    assert res.inliers.shape == truth.shape and np.mean(res.inliers[truth]) > 0.98
+
+
+def test_generalized_with_one_camera_equals_absolute_setup():
+    scene = make_scene(1500, 0.5, seed=8)
+    g = estimate_generalized_absolute_pose([scene.points2d], [scene.points3d], [CAMERA], [(np.eye(3), np.zeros(3))])
+    dt, dr = pose_errors(g.R, g.t, scene.R, scene.t)
+    assert g.status == "ok" and dr < 0.1 and dt < 0.01
+
+
+def test_poselib_backend_agrees():
+    pytest.importorskip("poselib")
+    scene = make_scene(3000, 0.5, seed=9)
+    ours = estimate_absolute_pose(scene.points2d, scene.points3d, CAMERA)
+    ref = estimate_absolute_pose(scene.points2d, scene.points3d, CAMERA, backend="poselib")
+    assert ref.status == "ok" and ref.backend == "poselib"
+    dr_o, dt_o = _errors(ours, scene)
+    dr_r, dt_r = _errors(ref, scene)
+    assert abs(dr_o - dr_r) < 0.02 and abs(dt_o - dt_r) < 1e-3
+    assert abs(ours.num_inliers - ref.num_inliers) <= 5
+
+
+def test_statuses_for_hopeless_inputs():
+    scene = make_scene(200, 0.0, seed=10)
+    few = estimate_absolute_pose(scene.points2d[:3], scene.points3d[:3], CAMERA)
+    assert few.status == "too_few_correspondences" and few.R is None and few.inliers.shape == (3,)
+    zero_w = np.zeros(200)
+    zero_w[:3] = 1
+    assert estimate_absolute_pose(scene.points2d, scene.points3d, CAMERA, zero_w).status == "too_few_correspondences"
+    same = np.repeat(scene.points3d[:1], 200, axis=0)
+    assert estimate_absolute_pose(scene.points2d, same, CAMERA).status == "degenerate"
+    line = scene.points3d[:1] + np.linspace(0, 1, 200)[:, None] * np.array([1.0, 2.0, 0.5])
+    assert estimate_absolute_pose(scene.points2d, line, CAMERA).status == "degenerate"
+    flat2d = np.repeat(scene.points2d[:1], 200, axis=0)
+    assert estimate_absolute_pose(flat2d, scene.points3d, CAMERA).status == "degenerate"
+    # Pure noise: no pose explains more than a handful of matches.
+    rng = np.random.default_rng(0)
+    noise2d = rng.uniform(0, 1, (300, 2)) * [640, 480]
+    noise3d = rng.uniform(-3, 3, (300, 3)) + [0, 0, 5]
+    res = estimate_absolute_pose(noise2d, noise3d, CAMERA, options=RansacOptions(min_inliers=30))
+    assert res.status == "no_consensus" and res.R is None and res.t is None
+
+
+@pytest.mark.parametrize(
+    "mutate, message",
+    [
+        (lambda a: {**a, "points2d": a["points2d"][:-1]}, "rows"),
+        (lambda a: {**a, "points2d": a["points2d"][:, :1]}, "shape"),
+        (lambda a: {**a, "points3d": np.where(np.arange(50)[:, None] == 3, np.nan, a["points3d"])}, "NaN"),
+        (lambda a: {**a, "points2d": np.where(np.arange(50)[:, None] == 3, np.inf, a["points2d"])}, "inf"),
+        (lambda a: {**a, "camera": np.diag([0.0, 525.0, 1.0])}, "focal"),
+        (lambda a: {**a, "camera": -np.eye(3)}, "focal"),
+        (lambda a: {**a, "camera": np.eye(4)}, "3x3"),
+        (lambda a: {**a, "weights": np.full(50, 2.0)}, "confidences"),
+        (lambda a: {**a, "weights": np.ones(49)}, "weights"),
+        (lambda a: {**a, "options": {"max_reproj_eror": 8}}, "unknown RansacOptions"),
+        (lambda a: {**a, "options": {"success_prob": 1.5}}, "success_prob"),
+        (lambda a: {**a, "backend": "cuda"}, "backend"),
+    ],
+)
+def test_bad_input_raises_input_error(mutate, message):
+    scene = make_scene(50, 0.0, seed=11)
+    args = {"points2d": scene.points2d, "points3d": scene.points3d, "camera": CAMERA, "weights": None,
+            "options": None, "backend": "numpy"}
+    with pytest.raises(InputError, match=message):
+        estimate_absolute_pose(**mutate(args))
+
+
+def test_bad_rig_raises_input_error():
+    p2, p3, cams, rig, *_ = _rig_problem(2, n_per_cam=20)
+    with pytest.raises(InputError, match="one points2d"):
+        estimate_generalized_absolute_pose(p2, p3, cams[:2], rig)
+    with pytest.raises(InputError, match="rotation"):
+        estimate_generalized_absolute_pose(p2, p3, cams, [(2 * np.eye(3), np.zeros(3))] * 3)
+
+
+def test_options_from_dict_and_required_iterations():
+    opt = RansacOptions.from_dict({"max_reproj_error": 8.0, "seed": 3})
+    assert opt.max_reproj_error == 8.0 and opt.to_dict()["seed"] == 3
+    # PoseLib's rule: mult * log(1 - p) / log(1 - w^3).
+    assert required_iterations(0.5, opt) == pytest.approx(3 * np.log(1e-4) / np.log(1 - 0.125))
+    assert required_iterations(1.0, opt) == 0
+    assert required_iterations(0.0, opt) == float("inf")
