@@ -27,7 +27,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("dataset", type=Path, help="dataset folder (or list file)")
     add_dataset_arguments(p)
     p.add_argument(
-        "--thresholds", nargs="+", default=None, metavar="M,DEG",
+        "--thresholds",
+        nargs="+",
+        default=None,
+        metavar="M,DEG",
         help="recall thresholds 'metres,degrees' (default: the dataset's protocol)",
     )
     p.add_argument("--protocol", choices=sorted(PROTOCOLS), default=None, help="use a benchmark's thresholds")

@@ -1,0 +1,98 @@
+"""`imloc plot WHAT`: figures as PNG (matplotlib, Agg backend).
+
+`imloc plot cdf RESULTS... --dataset PATH [--format F] [--split S] --out cdf.png`: cumulative
+translation and rotation error curves of one or several results files against a dataset's
+queries. Missing queries never count as localized, so a curve tops out at the localized fraction.
+Further plot kinds live in `imloc.tools.plot_<what>` modules with `register(subparsers)`."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+from pathlib import Path
+
+import numpy as np
+from imloc.maps.errors import InputError
+from imloc.maps.readers import read_dataset
+from imloc.tools.cmd_eval import add_dataset_arguments, evaluate_file
+
+PLOT_MODULES: list[str] = []
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("plot", help="figures (PNG)", description=__doc__)
+    plot_sub = p.add_subparsers(dest="plot", metavar="WHAT")
+    plot_sub.required = True
+    c = plot_sub.add_parser("cdf", help="cumulative pose-error curves of results files", description=__doc__)
+    c.add_argument("results", nargs="+", type=Path, help="hloc-style results files")
+    c.add_argument("--dataset", type=Path, required=True, help="dataset folder (or list file)")
+    add_dataset_arguments(c)
+    c.add_argument("--labels", nargs="+", default=None, help="one legend label per results file (default: file stem)")
+    c.add_argument("--max-trans", type=float, default=None, help="x range of the translation plot, metres")
+    c.add_argument("--max-rot", type=float, default=None, help="x range of the rotation plot, degrees")
+    c.add_argument("--out", type=Path, required=True, help="output PNG")
+    c.set_defaults(func=run_cdf)
+    for name in PLOT_MODULES:
+        importlib.import_module(name).register(plot_sub)
+
+
+def _cdf(values: np.ndarray, total: int) -> tuple[np.ndarray, np.ndarray]:
+    """Step curve of the fraction of `total` queries with error <= x (infinite errors never count)."""
+    finite = np.sort(values[np.isfinite(values)])
+    x = np.r_[0.0, np.repeat(finite, 2)]
+    y = np.r_[0.0, 0.0, np.repeat(np.arange(1, len(finite) + 1) / total, 2)[:-1]] if len(finite) else np.zeros(1)
+    return x, y
+
+
+def _x_limit(curves: list[np.ndarray], given: float | None, threshold: float) -> float:
+    if given is not None:
+        if not given > 0:
+            raise InputError(f"plot range must be positive, got {given}")
+        return given
+    finite = np.concatenate([c[np.isfinite(c)] for c in curves]) if curves else np.zeros(0)
+    # show most queries but not the far outliers; never less than the protocol's threshold
+    high = float(np.percentile(finite, 90)) * 1.2 if len(finite) else threshold
+    return max(high, threshold * 1.5)
+
+
+def run_cdf(args: argparse.Namespace) -> int:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = args.labels or [p.stem for p in args.results]
+    if len(labels) != len(args.results):
+        raise InputError(f"--labels gives {len(labels)} labels for {len(args.results)} results files")
+    dataset = read_dataset(args.dataset, args.format, args.split)
+    errors = [evaluate_file(path, dataset) for path in args.results]
+    thresholds = dataset.recall_thresholds or [(0.05, 5.0)]
+    max_t = _x_limit([e.trans_m for e in errors], args.max_trans, max(t for t, _ in thresholds[:1]))
+    max_r = _x_limit([e.rot_deg for e in errors], args.max_rot, max(r for _, r in thresholds[:1]))
+
+    fig, (ax_t, ax_r) = plt.subplots(1, 2, figsize=(10, 4), constrained_layout=True)
+    for err, label in zip(errors, labels):
+        n = len(err.names)
+        median_t, median_r = np.median(err.trans_m), np.median(err.rot_deg)
+        text = f"{label} (median {100 * median_t:.1f} cm, {median_r:.2f}°" if np.isfinite(median_t) else f"{label} ("
+        text += f", {int(err.missing.sum())}/{n} missing)" if err.missing.any() else ")"
+        ax_t.plot(*_cdf(err.trans_m, n), label=text)
+        ax_r.plot(*_cdf(err.rot_deg, n), label=label)
+    for ax, limit, index in ((ax_t, max_t, 0), (ax_r, max_r, 1)):
+        for th in sorted({t[index] for t in thresholds}):
+            if th <= limit:
+                ax.axvline(th, color="0.6", linestyle="--", linewidth=0.8)
+        ax.set_xlim(0, limit)
+        ax.set_ylim(0, 1.02)
+        ax.set_ylabel("fraction of queries")
+        ax.grid(alpha=0.3)
+    ax_t.set_xlabel("translation error (m)")
+    ax_r.set_xlabel("rotation error (deg)")
+    ax_t.legend(loc="upper left", fontsize=8)
+    split = f" {args.split}" if args.split else ""
+    fig.suptitle(f"{dataset.name}{split}: {len(dataset.queries)} queries")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(args.out, dpi=120)
+    plt.close(fig)
+    print(f"wrote {args.out}")
+    return 0
