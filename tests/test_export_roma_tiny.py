@@ -1,0 +1,115 @@
+"""tiny RoMa v1: checkpoint loading (official layout) and ONNX export parity on real 7-Scenes pairs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("onnxruntime")
+cv2 = pytest.importorskip("cv2")
+
+from imloc.export.models.roma_export import (  # noqa: E402
+    conv_channel_report,
+    export_dense_matcher,
+    float64_report,
+    ort_session,
+    run_ort,
+)
+from imloc.export.models.tiny_roma import build_tiny_roma, load_tiny_roma  # noqa: E402
+from imloc.maps.errors import ModelError  # noqa: E402
+
+
+def random_state(model: torch.nn.Module, seed: int = 0) -> dict[str, torch.Tensor]:
+    """A state dict of the real architecture with random weights and plausible BatchNorm statistics."""
+    gen = torch.Generator().manual_seed(seed)
+    state = {}
+    for key, value in model.state_dict().items():
+        if key.endswith("running_var"):
+            state[key] = 0.5 + torch.rand(value.shape, generator=gen)
+        elif key.endswith("running_mean"):
+            state[key] = 0.1 * torch.randn(value.shape, generator=gen)
+        elif value.is_floating_point():
+            fan_in = value[0].numel() if value.dim() > 1 else 1
+            state[key] = torch.randn(value.shape, generator=gen) / max(fan_in, 1) ** 0.5
+        else:
+            state[key] = value.clone()
+    return state
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory) -> Path:
+    """tiny_roma_v1_outdoor.pth layout, random weights, written to a file like a user's download."""
+    state = random_state(build_tiny_roma())
+    path = tmp_path_factory.mktemp("tiny_roma") / "tiny_roma_v1_outdoor.pth"
+    torch.save(state, path)
+    return path
+
+
+def load_frames(root: Path, stems: list[str], size: tuple[int, int]) -> np.ndarray:
+    h, w = size
+    images = []
+    for stem in stems:
+        bgr = cv2.imread(str(root / "frames" / f"{stem}.color.jpg"))
+        rgb = cv2.resize(bgr, (w, h), interpolation=cv2.INTER_AREA)[:, :, ::-1]
+        images.append(rgb.transpose(2, 0, 1).astype(np.float32) / 255.0)
+    return np.stack(images)
+
+
+def test_checkpoint_roundtrip(tiny_checkpoint):
+    model = load_tiny_roma(tiny_checkpoint)
+    saved = torch.load(tiny_checkpoint, weights_only=True)
+    own = model.state_dict()
+    assert set(own) == set(saved)
+    assert all(torch.equal(own[k], saved[k]) for k in saved)
+    assert not model.training
+
+
+def test_checkpoint_errors_name_the_keys(tiny_checkpoint, tmp_path):
+    state = torch.load(tiny_checkpoint, weights_only=True)
+    broken = dict(state)
+    del broken["fine_matcher.4.weight"]
+    broken["coarse_matcher.9.weight"] = torch.zeros(1)
+    broken["coarse_matcher.0.layer.0.weight"] = torch.zeros(3, 3)
+    path = tmp_path / "broken.pth"
+    torch.save(broken, path)
+    with pytest.raises(ModelError) as err:
+        load_tiny_roma(path)
+    msg = str(err.value)
+    assert "fine_matcher.4.weight" in msg and "coarse_matcher.9.weight" in msg
+    assert "coarse_matcher.0.layer.0.weight (3, 3)" in msg
+    with pytest.raises(ModelError, match="not found"):
+        load_tiny_roma(tmp_path / "missing.pth")
+    (tmp_path / "junk.pth").write_bytes(b"not a checkpoint")
+    with pytest.raises(ModelError, match="not a readable torch file"):
+        load_tiny_roma(tmp_path / "junk.pth")
+
+
+def test_onnx_parity_on_7scenes(tiny_checkpoint, seven_scenes, tmp_path):
+    """ORT vs torch on real image pairs (query 100 against map frames 110, 125), both directions, B=2.
+    Small resolution for CI (the same graph code as the 560 x 560 export)."""
+    size = (160, 224)
+    images = load_frames(seven_scenes, ["frame-000100", "frame-000110", "frame-000125"], size)
+    model = load_tiny_roma(tiny_checkpoint)
+    onnx_path = tmp_path / "tiny_roma.onnx"
+    io = export_dense_matcher(model, onnx_path, *size)
+    assert [o["name"] for o in io["outputs"]] == ["warp", "certainty", "warp_rev", "certainty_rev"]
+    assert conv_channel_report(onnx_path, allow_image_input=True) == []
+    assert float64_report(onnx_path) == []
+
+    got = run_ort(ort_session(onnx_path), images[:1], images[1:])
+    with torch.no_grad():
+        want = model({"query": torch.from_numpy(images[:1]), "refs": torch.from_numpy(images[1:])})
+    for key in ("warp", "certainty", "warp_rev", "certainty_rev"):
+        assert got[key].shape == tuple(want[key].shape)
+        diff = np.abs(got[key] - want[key].numpy()).max()
+        assert diff <= 1e-4, f"{key}: max abs diff {diff}"
+    assert got["warp"].shape == (2, *size, 4)
+    # the query grid half of warp is the constant pixel-centre grid
+    h, w = size
+    assert np.allclose(got["warp"][0, 0, 0, :2], [-1 + 1 / w, -1 + 1 / h], atol=1e-6)
+    # a different batch size runs through the same graph (B is dynamic)
+    one = run_ort(ort_session(onnx_path), images[:1], images[2:3])
+    assert np.abs(one["warp"][0] - got["warp"][1]).max() <= 1e-4
