@@ -107,6 +107,7 @@ class SparseMatcher:
         "size_multiple": 32,  # extractor graphs need sides divisible by their stride
         "min_score": 0.1,  # matcher confidence threshold (LightGlue's filter_threshold)
         "min_cossim": 0.82,  # mutual-nearest-neighbour matcher only (XFeat's default)
+        "max_keypoints": None,  # keep the best N keypoints per image (matcher cost grows with N0 * N1)
         "cache_map_features": True,
     }
 
@@ -128,6 +129,9 @@ class SparseMatcher:
         resized = resize_image(image, *wh)
         out = self.extractor(image=to_tensor(resized))
         kpts, scores, desc = out["keypoints"][0], out["scores"][0], out["descriptors"][0]
+        if self.conf["max_keypoints"] and len(scores) > self.conf["max_keypoints"]:
+            best = np.sort(np.argsort(-scores, kind="stable")[: self.conf["max_keypoints"]])
+            kpts, scores, desc = kpts[best], scores[best], desc[best]
         keep = scores > 0  # padding keypoints of the fixed-K graph have score 0
         return {
             "keypoints_work": kpts.astype(np.float32),  # as the matcher sees them
@@ -291,9 +295,8 @@ PIPELINES = {
     # name: (extractor model, matcher model or None for mutual nearest neighbours)
     "xfeat+lighterglue": ("xfeat", "lighterglue"),
     "disk+lightglue": ("disk", "lightglue"),
-    "aliked+lightglue": ("aliked", "lightglue_aliked"),
     "xfeat+mnn": ("xfeat", None),
-    "xfeat*": ("xfeat_star", "xfeat_star_matcher"),
+    "xfeat*": ("xfeat_dense", "xfeat_dense_match"),  # semi-dense XFeat: dense extractor + MNN-and-refine graph
 }
 DENSE_PIPELINES = {"roma": "roma", "tiny_roma": "tiny_roma"}
 
