@@ -15,12 +15,14 @@ import platform
 import time
 
 import numpy as np
+from imloc.maps.errors import InputError
 from imloc.maps.geometry import pose_errors
 from imloc.runtime.pose import RansacOptions, estimate_absolute_pose
 from imloc.runtime.pose.synthetic import make_scene
 from imloc.tools.jsonout import emit_json
 from tqdm import tqdm
 
+METHODS = ("numpy", "opencl", "poselib", "opencv")
 SUCCESS_ROT_DEG = 5.0
 SUCCESS_TRANS_M = 0.1
 FULL = {"n": (1_000, 10_000, 100_000), "outliers": (0.2, 0.5, 0.8, 0.9), "seeds": 5, "weighted_n": (10_000,)}
@@ -32,6 +34,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", metavar="FILE", help="also write the JSON here")
     p.add_argument("--quick", action="store_true", help="fewer sizes, outlier ratios and seeds")
     p.add_argument("--methods", default="numpy,opencl,poselib,opencv", help="comma-separated subset")
+    p.add_argument("--n", help="override the sizes, e.g. 1000,10000")
+    p.add_argument("--outliers", help="override the outlier ratios, e.g. 0.5,0.9")
+    p.add_argument("--seeds", type=int, help="override the number of seeds")
+    p.add_argument("--no-weighted", action="store_true", help="skip the confidence-weighted cases")
     p.set_defaults(func=run)
 
 
@@ -98,8 +104,21 @@ def _machine(methods: list[str]) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    grid = QUICK if args.quick else FULL
+    grid = dict(QUICK if args.quick else FULL)
+    if args.n:
+        grid["n"] = grid["weighted_n"] = tuple(_positive_ints(args.n, "--n"))
+    if args.outliers:
+        grid["outliers"] = tuple(_ratios(args.outliers))
+    if args.seeds is not None:
+        if args.seeds < 1:
+            raise InputError(f"--seeds must be >= 1, got {args.seeds}")
+        grid["seeds"] = args.seeds
+    if args.no_weighted:
+        grid["weighted_n"] = ()
     methods = _available([m.strip() for m in args.methods.split(",") if m.strip()])
+    unknown = sorted(set(methods) - set(METHODS))
+    if unknown:
+        raise InputError(f"unknown method(s) {unknown}; known: {', '.join(METHODS)}")
     machine = _machine(methods)
     cases = [(n, o, False) for n in grid["n"] for o in grid["outliers"]]
     cases += [(n, o, True) for n in grid["weighted_n"] for o in grid["outliers"]]
@@ -137,6 +156,26 @@ def run(args: argparse.Namespace) -> int:
     _print_table(rows)
     emit_json(report, args.json)
     return 0
+
+
+def _positive_ints(text: str, flag: str) -> list[int]:
+    try:
+        values = [int(v) for v in text.split(",")]
+    except ValueError:
+        raise InputError(f"{flag} takes comma-separated integers, got {text!r}") from None
+    if any(v < 4 for v in values):
+        raise InputError(f"{flag}: sizes must be >= 4, got {text!r}")
+    return values
+
+
+def _ratios(text: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise InputError(f"--outliers takes comma-separated ratios, got {text!r}") from None
+    if any(not 0.0 <= v < 1.0 for v in values):
+        raise InputError(f"--outliers: ratios must be in [0, 1), got {text!r}")
+    return values
 
 
 def _add_ratios(rows: list[dict]) -> None:
