@@ -6,11 +6,11 @@ H and W are symbolic unless the model's resize policy is "fixed" (then the graph
 
 from __future__ import annotations
 
-import hashlib
 import os
 from pathlib import Path
 
 import torch
+from imloc.export.manifest import sha256_file, update_manifest
 from torch import nn
 
 ONNX_OPSET = 17
@@ -32,14 +32,6 @@ def example_size(policy: dict) -> tuple[int, int]:
     from imloc.runtime.retrieval import policy_size  # the runtime's rule, so export and runtime agree
 
     return policy_size(policy, 640, 480)
-
-
-def sha256_file(path: str | os.PathLike) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def export_retrieval(
@@ -87,23 +79,6 @@ def export_retrieval(
     }
 
 
-def add_to_manifest(models_dir: str | os.PathLike, name: str, entry: dict) -> None:
-    """Merge one entry into `models_dir/manifest.json` (atomic replace). Stand-in until the export stage's
-    manifest writer is used for retrieval models too."""
-    import json
-    import tempfile
-
-    models_dir = Path(models_dir)
-    path = models_dir / "manifest.json"
-    manifest = json.loads(path.read_text()) if path.is_file() else {"format": "imloc-models", "version": 1,
-                                                                      "models": {}}
-    manifest.setdefault("models", {})[name] = entry
-    fd, tmp = tempfile.mkstemp(dir=models_dir, prefix="manifest.json", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(manifest, f, indent=2)
-    os.replace(tmp, path)
-
-
 def export_default_retrieval(models_dir: str | os.PathLike, names: list[str] | None = None) -> list[str]:
     """Export the XFeat-pooling retrieval variants (shipped weights) into a models folder."""
     from imloc.export.models import default_retrieval as dr
@@ -115,5 +90,5 @@ def export_default_retrieval(models_dir: str | os.PathLike, names: list[str] | N
         entry = export_retrieval(model, Path(models_dir) / f"{name}.onnx", model.conf["resize"], model.descriptor_dim,
                                  config={"default": name == dr.DEFAULT_NAME, "variant": dr.VARIANTS[name]},
                                  weights=shipped_weights())
-        add_to_manifest(models_dir, name, entry)
+        update_manifest(models_dir, {name: entry})
     return names

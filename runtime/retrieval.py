@@ -10,14 +10,13 @@ original image would have been, so queries and map images are described at the s
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
 import numpy as np
 from imloc.maps.errors import InputError, ModelError
 from imloc.runtime.images import resize_image, to_rgb8, to_tensor
-from imloc.runtime.models import PROVIDERS, OnnxModel
+from imloc.runtime.models import PROVIDERS, OnnxModel, read_manifest
 
 
 def policy_size(policy: dict, width: int, height: int) -> tuple[int, int]:
@@ -35,24 +34,8 @@ def policy_size(policy: dict, width: int, height: int) -> tuple[int, int]:
 
 
 def read_models(models_dir: str | os.PathLike) -> dict:
-    """The manifest as a dict; through the export stage's reader when present, else the JSON itself."""
-    try:
-        from imloc.runtime.models import read_manifest
-
-        return read_manifest(models_dir)
-    except ModuleNotFoundError as e:
-        if e.name != "imloc.runtime.manifest":
-            raise
-    path = Path(models_dir) / "manifest.json"
-    if not path.is_file():
-        raise ModelError(f"no models manifest at {path} (run `imloc export` first)")
-    try:
-        manifest = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise ModelError(f"models manifest {path} is unreadable: {e}") from None
-    if not isinstance(manifest, dict) or not isinstance(manifest.get("models"), dict):
-        raise ModelError(f"models manifest {path} lists no models")
-    return manifest
+    """The validated manifest of a models folder as a dict (every listed graph checked against its sha256)."""
+    return read_manifest(models_dir)
 
 
 def retrieval_models(manifest: dict) -> list[str]:

@@ -1,5 +1,6 @@
 """Torch-free retrieval pieces: resize policy, cosine top-K with a pose prior, default model choice, metrics."""
 
+import hashlib
 import json
 
 import numpy as np
@@ -70,15 +71,21 @@ def test_default_retrieval_name_rules():
 def test_retriever_errors_name_the_problem(tmp_path):
     with pytest.raises(ModelError, match="manifest"):
         Retriever(tmp_path)
-    (tmp_path / "manifest.json").write_text(json.dumps({"format": "imloc-models", "version": 1, "models": {
-        "xfeat": {"kind": "extractor", "file": "xfeat.onnx"},
-        "r": {"kind": "retrieval", "file": "missing.onnx", "config": {"descriptor_dim": 4,
-                                                                       "resize": {"mode": "fixed", "size": [8, 8]}}}}}))
+    io = {"inputs": [{"name": "image", "shape": [1, 3, "H", "W"], "dtype": "float32"}],
+          "outputs": [{"name": "descriptor", "shape": [1, 4], "dtype": "float32"}], "opset": 17}
+    models = {"xfeat": {"kind": "extractor", "file": "x.onnx", "config": {}, "sha256": "", **io},
+              "r": {"kind": "retrieval", "file": "r.onnx", "sha256": "",
+                    "config": {"descriptor_dim": 4, "resize": {"mode": "fixed", "size": [8, 8]}}, **io}}
+    for f in ("x.onnx", "r.onnx"):
+        (tmp_path / f).write_bytes(b"")
+    for entry in models.values():
+        entry["sha256"] = hashlib.sha256(b"").hexdigest()
+    (tmp_path / "manifest.json").write_text(json.dumps({"format": "imloc-models", "version": 1, "models": models}))
     with pytest.raises(ModelError, match="not a retrieval model"):
         Retriever(tmp_path, "xfeat")
     with pytest.raises(ModelError, match="no model 'nope'"):
         Retriever(tmp_path, "nope")
-    with pytest.raises(ModelError, match="not found"):
+    with pytest.raises(ModelError, match="cannot load"):  # an empty .onnx file
         Retriever(tmp_path)
 
 
