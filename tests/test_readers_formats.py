@@ -149,7 +149,7 @@ def _kapture_scene(root, with_depth=True):
     for ts, (R, t) in enumerate(truth[:3]):
         R_rig = cam_from_rig[0].T @ R  # rig_from_world = inv(cam_from_rig) @ cam_from_world
         t_rig = cam_from_rig[0].T @ (t - cam_from_rig[1])
-        lines.append(_csv_line(ts, "rig", *_qt(R_rig, t_rig)))
+        lines.append(_csv_line(f"{ts:04d}", "rig", *_qt(R_rig, t_rig)))  # "0001" and "1" are one time
     lines.append(_csv_line(3, "cam", *_qt(*truth[3])))
     (s / "trajectories.txt").write_text("\n".join(lines) + "\n")
     records = ["# kapture format: 1.1"] + [_csv_line(ts, "cam", f"cam/{ts:03d}.png") for ts in range(5)]
@@ -397,3 +397,34 @@ def test_unknown_format_and_missing_path(tmp_path):
         read_dataset(tmp_path / "missing", "colmap")
     with pytest.raises(DatasetError, match=r"cannot tell the dataset format"):
         read_dataset(tmp_path, "auto")
+
+
+def test_undistort_distorted_frames(tmp_path):
+    """A checkerboard seen through SIMPLE_RADIAL distortion comes back straight."""
+    from imloc.maps.readers.undistort import undistort_dataset
+
+    w, h, f, k = 96, 72, 80.0, -0.3
+    cam = Camera("SIMPLE_RADIAL", w, h, (f, (w - 1) / 2, (h - 1) / 2, k))
+    # render a distorted image of a vertical edge at normalized x = 0.5: colour by undistorted x
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    xd, yd = (u - cam.params[1]) / f, (v - cam.params[2]) / f
+    xu = xd.copy()
+    yu = yd.copy()
+    for _ in range(20):  # invert x_d = x_u (1 + k r_u^2)
+        r2 = xu**2 + yu**2
+        xu, yu = xd / (1 + k * r2), yd / (1 + k * r2)
+    image = np.where(xu > 0.5, 255, 0).astype(np.uint8)
+    cv2.imwrite(str(tmp_path / "a.png"), np.dstack([image] * 3))
+    listing = tmp_path / "l.txt"
+    listing.write_text(f"mapping a a.png SIMPLE_RADIAL {w} {h} {f} {(w - 1) / 2} {(h - 1) / 2} {k} 1 0 0 0 0 0 0\n")
+    ds = undistort_dataset(read_dataset(listing, "list"))
+    frame = ds.mapping[0]
+    assert frame.camera == Camera("PINHOLE", w, h, (f, f, (w - 1) / 2, (h - 1) / 2))
+    out = frame.load_image()[..., 0]
+    edge_col = (w - 1) / 2 + 0.5 * f  # a straight column once undistorted
+    rows = range(8, h - 8)
+    cols = np.array([np.argmax(out[r] > 127) for r in rows])
+    assert np.abs(cols - edge_col).max() <= 1.5  # first pixel past the edge, +-1 px of resampling
+    raw_cols = np.array([np.argmax(image[r] > 127) for r in rows])
+    assert np.abs(raw_cols - edge_col).max() >= 4  # the distorted edge was far off and bent
+    assert frame.load_depth() is None

@@ -51,6 +51,14 @@ def _csv(path: Path, min_fields: int, root: Path) -> list[tuple[int, list[str]]]
     return rows
 
 
+def _timestamp(text: str, where: str) -> int:
+    """kapture timestamps are integers; "0001" and "1" are the same record time."""
+    try:
+        return int(text)
+    except ValueError:
+        raise DatasetError(f"{where}: timestamp {text!r} is not an integer") from None
+
+
 def _se3(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, t
@@ -88,12 +96,12 @@ class _Kapture:
                 raise DatasetError(f"{where}: {e}") from None
             (self.cameras if sensor_type == "camera" else self.depth_sensors)[sensor_id] = camera
 
-        self.trajectories: dict[tuple[str, str], np.ndarray] = {}
+        self.trajectories: dict[tuple[int, str], np.ndarray] = {}
         traj_txt = sensors_dir / "trajectories.txt"
         if traj_txt.is_file():
             for number, f in _csv(traj_txt, 9, root):
                 R, t = rigid_from_qt(f[2:9], f"sensors/trajectories.txt line {number}")
-                self.trajectories[f[0], f[1]] = _se3(R, t)
+                self.trajectories[_timestamp(f[0], f"sensors/trajectories.txt line {number}"), f[1]] = _se3(R, t)
 
         self.rig_of: dict[str, tuple[str, np.ndarray]] = {}  # sensor -> (rig, sensor_from_rig)
         rigs_txt = sensors_dir / "rigs.txt"
@@ -111,17 +119,18 @@ class _Kapture:
         for number, f in _csv(records_txt, 3, root):
             if f[1] not in self.cameras:
                 raise DatasetError(f"sensors/records_camera.txt line {number}: camera {f[1]} is not in sensors.txt")
-            self.records.append((f[0], f[1], f[2]))
+            self.records.append((_timestamp(f[0], f"sensors/records_camera.txt line {number}"), f[1], f[2]))
 
-        self.depth_records: dict[str, list[tuple[str, str]]] = {}
+        self.depth_records: dict[int, list[tuple[str, str]]] = {}
         depth_txt = sensors_dir / "records_depth.txt"
         if depth_txt.is_file():
             for number, f in _csv(depth_txt, 3, root):
                 if f[1] not in self.depth_sensors and f[1] not in self.cameras:
                     raise DatasetError(f"sensors/records_depth.txt line {number}: sensor {f[1]} is not in sensors.txt")
-                self.depth_records.setdefault(f[0], []).append((f[1], f[2]))
+                ts = _timestamp(f[0], f"sensors/records_depth.txt line {number}")
+                self.depth_records.setdefault(ts, []).append((f[1], f[2]))
 
-    def pose(self, timestamp: str, device: str, depth: int = 0) -> np.ndarray | None:
+    def pose(self, timestamp: int, device: str, depth: int = 0) -> np.ndarray | None:
         """device_from_world at `timestamp` (4x4), through rigs if needed; None when unknown."""
         if (timestamp, device) in self.trajectories:
             return self.trajectories[timestamp, device]
@@ -132,7 +141,7 @@ class _Kapture:
                 return device_from_rig @ rig_from_world
         return None
 
-    def camera_from_depth(self, timestamp: str, camera: str, depth_sensor: str) -> np.ndarray | None:
+    def camera_from_depth(self, timestamp: int, camera: str, depth_sensor: str) -> np.ndarray | None:
         if camera == depth_sensor:
             return np.eye(4)
         cam_w, dep_w = self.pose(timestamp, camera), self.pose(timestamp, depth_sensor)
@@ -146,7 +155,7 @@ class _Kapture:
             return self.rig_of[camera][1] @ np.linalg.inv(self.rig_of[depth_sensor][1])
         return None
 
-    def depth_loader(self, timestamp: str, camera_id: str, image_name: str):
+    def depth_loader(self, timestamp: int, camera_id: str, image_name: str):
         candidates = self.depth_records.get(timestamp, [])
         if not candidates:
             return None
