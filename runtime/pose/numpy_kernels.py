@@ -31,29 +31,50 @@ def score_hypotheses(
         if n == 0:
             continue
         Rk, tk = (R, t) if data.single_camera else data.camera_poses(R, t, k)
+        D = _design(data, sl)
+        thr2, w = data.thr2[sl], data.w[sl]
+        Q = _fused_rows(Rk, tk)  # [M, 3, 12]
+        chunk = max(1, _BLOCK_ELEMENTS // (3 * n))
+        for s in range(0, M, chunk):
+            # One product gives a = X - u Z, b = Y - v Z and Z per (hypothesis, point); r^2 = (a^2 + b^2) / Z^2.
+            Y = (Q[s : s + chunk].reshape(-1, 12) @ D).reshape(-1, 3, n)
+            a, b, z = Y[:, 0], Y[:, 1], Y[:, 2]
+            a *= a
+            b *= b
+            a += b
+            z2 = z * z
+            with np.errstate(divide="ignore", invalid="ignore"):
+                a /= z2
+            inl = (a < thr2) & (z > 0)
+            r2 = np.where(inl, a, thr2)
+            score[s : s + chunk] += r2 @ w
+            count[s : s + chunk] += np.count_nonzero(inl, axis=1)
+    return score, count
+
+
+def _design(data: Correspondences, sl: slice) -> np.ndarray:
+    """[12, n] rows X~, u X~, v X~ (X~ homogeneous world point, (u, v) its image point), cached per data."""
+    cache = data.__dict__.setdefault("_np_design", {})
+    key = (sl.start, sl.stop)
+    if key not in cache:
+        n = sl.stop - sl.start
         Xh = np.empty((4, n))
         Xh[:3] = data.X[sl].T
         Xh[3] = 1.0
-        x, thr2, w = data.x[sl], data.thr2[sl], data.w[sl]
-        P = np.concatenate([Rk, tk[:, :, None]], axis=2)  # [M, 3, 4]
-        chunk = max(1, _BLOCK_ELEMENTS // (3 * n))
-        for s in range(0, M, chunk):
-            Y = (P[s : s + chunk].reshape(-1, 4) @ Xh).reshape(-1, 3, n)
-            z = Y[:, 2]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                iz = 1.0 / z
-                u = Y[:, 0] * iz
-                u -= x[:, 0]
-                v = Y[:, 1] * iz
-                v -= x[:, 1]
-                u *= u
-                v *= v
-                u += v
-            inl = (u < thr2) & (z > 0)
-            r2 = np.where(inl, u, thr2)
-            score[s : s + chunk] += r2 @ w
-            count[s : s + chunk] += inl.sum(axis=1)
-    return score, count
+        cache[key] = np.concatenate([Xh, data.x[sl, 0] * Xh, data.x[sl, 1] * Xh])
+    return cache[key]
+
+
+def _fused_rows(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """[M, 3, 12] rows so that rows @ design = (X - u Z, Y - v Z, Z) in camera coordinates."""
+    P = np.concatenate([R, t[:, :, None]], axis=2)  # [M, 3, 4]
+    Q = np.zeros((len(R), 3, 12))
+    Q[:, 0, 0:4] = P[:, 0]
+    Q[:, 0, 4:8] = -P[:, 2]
+    Q[:, 1, 0:4] = P[:, 1]
+    Q[:, 1, 8:12] = -P[:, 2]
+    Q[:, 2, 0:4] = P[:, 2]
+    return Q
 
 
 def squared_residuals(R: np.ndarray, t: np.ndarray, data: Correspondences) -> np.ndarray:

@@ -67,6 +67,73 @@ def p3p(x: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarra
         E0, E1, sig1, sig2 = _eig3x3_known_zero(D0)
         s = np.sqrt(-sig2 / sig1)
 
+        # Inverse of [dX12, dX13, dX12 x dX13] (columns) from cross products; collinear or coincident
+        # world points make it singular and those samples get no solution.
+        A0, A1 = dX12, dX13
+        A2 = np.cross(A0, A1)
+        det = np.einsum("bi,bi->b", A2, A2)
+        scale = np.maximum(a12, a13)
+        solvable = np.isfinite(det) & (det > 1e-12 * scale * scale)
+        XX = np.stack([np.cross(A1, A2), np.cross(A2, A0), A2], axis=1) / np.where(solvable, det, np.nan)[:, None, None]
+
+        lams, oks = [], []
+        for sign in (1.0, -1.0):
+            u = E0 - (sign * s)[:, None] * E1  # [B, 3]: u . lambda = 0
+            for lam, ok in _depths_from_line(u, a12, a13, a23, b12, b13, b23):
+                lams.append(lam)
+                oks.append(ok & solvable)
+        valid = np.stack(oks, axis=1)  # [B, 4]
+        b_idx, slot = np.nonzero(valid)
+        lam = np.stack(lams, axis=1)[b_idx, slot]  # only the candidates that exist
+        lam = _refine_depths(lam, a12[b_idx], a13[b_idx], a23[b_idx], b12[b_idx], b13[b_idx], b23[b_idx])
+        xb, Xb = x[b_idx], X[b_idx]
+        v1 = lam[:, 0:1] * xb[:, 0] - lam[:, 1:2] * xb[:, 1]
+        v2 = lam[:, 0:1] * xb[:, 0] - lam[:, 2:3] * xb[:, 2]
+        R = _stack_columns(v1, v2, np.cross(v1, v2)) @ XX[b_idx]
+        t = lam[:, 0:1] * xb[:, 0] - np.einsum("bij,bj->bi", R, Xb[:, 0])
+        good = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(axis=1)
+        valid[b_idx[~good], slot[~good]] = False
+        R_out[b_idx[good], slot[good]] = R[good]
+        t_out[b_idx[good], slot[good]] = t[good]
+    return R_out, t_out, valid
+
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        dX12, dX13, dX23 = X[:, 0] - X[:, 1], X[:, 0] - X[:, 2], X[:, 1] - X[:, 2]
+        a12, a13, a23 = (np.einsum("bi,bi->b", d, d) for d in (dX12, dX13, dX23))
+        b12 = np.einsum("bi,bi->b", x[:, 0], x[:, 1])
+        b13 = np.einsum("bi,bi->b", x[:, 0], x[:, 2])
+        b23 = np.einsum("bi,bi->b", x[:, 1], x[:, 2])
+
+        zero = np.zeros(B)
+        D1 = np.stack(
+            [
+                np.stack([a23, -a23 * b12, zero], -1),
+                np.stack([-a23 * b12, a23 - a12, a12 * b23], -1),
+                np.stack([zero, a12 * b23, -a12], -1),
+            ],
+            -2,
+        )
+        D2 = np.stack(
+            [
+                np.stack([a23, zero, -a23 * b13], -1),
+                np.stack([zero, -a13, a13 * b23], -1),
+                np.stack([-a23 * b13, a13 * b23, a23 - a13], -1),
+            ],
+            -2,
+        )
+        DX1, DX2 = _adjugate_columns(D1), _adjugate_columns(D2)
+
+        # det(D1 + gamma * D2) = c3 gamma^3 + c2 gamma^2 + c1 gamma + c0; one real root is enough.
+        c3 = np.einsum("bi,bi->b", D2[:, :, 0], DX2[:, :, 0])
+        c2 = np.einsum("bij,bij->b", D1, DX2) / c3
+        c1 = np.einsum("bij,bij->b", D2, DX1) / c3
+        c0 = np.einsum("bi,bi->b", D1[:, :, 0], DX1[:, :, 0]) / c3
+        gamma = _one_cubic_root(c2, c1, c0)
+
+        D0 = D1 + gamma[:, None, None] * D2
+        E0, E1, sig1, sig2 = _eig3x3_known_zero(D0)
+        s = np.sqrt(-sig2 / sig1)
+
         # Collinear or coincident world points make this singular: those samples get no solution.
         A = _stack_columns(dX12, dX13, np.cross(dX12, dX13))
         det = np.linalg.det(A)
@@ -183,7 +250,7 @@ def _depths_from_line(u, a12, a13, a23, b12, b13, b23):
         yield lam, ok
 
 
-def _refine_depths(lam, a12, a13, a23, b12, b13, b23, iterations: int = 5):
+def _refine_depths(lam, a12, a13, a23, b12, b13, b23, iterations: int = 3):
     """Newton steps on the three distance equations (closed-form inverse Jacobian)."""
     l1, l2, l3 = lam[:, 0].copy(), lam[:, 1].copy(), lam[:, 2].copy()
     for _ in range(iterations):
