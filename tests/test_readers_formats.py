@@ -249,7 +249,7 @@ def _cambridge_scene(root, nvm=True):
 def test_cambridge_nvm(tmp_path):
     truth = _cambridge_scene(tmp_path)
     assert detect_format(tmp_path) == "cambridge"
-    with pytest.warns(UserWarning, match="skipped 1 images"):
+    with pytest.warns(UserWarning, match="skipped 1 images outside the reconstruction"):
         ds = read_dataset(tmp_path, "cambridge")
     assert [f.name for f in ds.mapping] == ["seq1/frame00001.png", "seq1/frame00002.png"]
     assert [f.name for f in ds.queries] == ["seq2/frame00001.png"]

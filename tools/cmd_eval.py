@@ -49,6 +49,7 @@ def ground_truth(dataset: Dataset) -> list:
 
 def evaluate_file(results_path: Path, dataset: Dataset) -> PoseErrors:
     """Errors of every query of `dataset` for one results file (unknown names are an InputError)."""
+    truth = ground_truth(dataset)
     results = read_results(results_path)
     aliases = {}
     for q in dataset.queries:
@@ -66,7 +67,7 @@ def evaluate_file(results_path: Path, dataset: Dataset) -> PoseErrors:
         if aliases[name] in estimates:
             raise InputError(f"{results_path.name} line {results.line_of[name]}: query {aliases[name]} given twice")
         estimates[aliases[name]] = pose
-    return compute_errors(estimates, ground_truth(dataset))
+    return compute_errors(estimates, truth)
 
 
 def thresholds_from_args(args: argparse.Namespace, dataset: Dataset) -> list[tuple[float, float]]:

@@ -13,8 +13,9 @@ each image gets a PINHOLE camera with the NVM focal length (it refers to the ima
 resolution; the NVM lists the images as .jpg) and the principal point at the image centre; the
 NVM's single radial term is small and ignored. Without an NVM, a COLMAP model in `sparse/`,
 `model/` or `empty_all/` (hloc's Cambridge models, 1024 px) gives the cameras, rescaled to each
-image file's size the way hloc does. Images that the reconstruction does not contain are skipped
-(DSAC* does the same: their poses are unreliable), with a warning counting them.
+image file's size the way hloc does. Images that the reconstruction does not contain, and poses with
+a translation above 1e4 (failed reconstructions), are skipped as DSAC* does, with a warning counting
+them.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from .base import Dataset, Frame, camera_from_colmap, image_size, sort_frames
 
 HEADER_LINES = 3
 COLMAP_DIRS = ("sparse", "model", "empty_all")
+OUTLIER_TRANSLATION = 1e4  # a few poses in the files are reconstruction failures (DSAC* drops them too)
 
 
 def _read_pose_list(path: Path) -> list[tuple[str, np.ndarray, np.ndarray]]:
@@ -132,7 +134,8 @@ def read_cambridge(root: Path, split: str | None = None) -> Dataset:
         for name, R, t in entries:
             path = root / name
             key = _stem(name)
-            if (focals is not None and key not in focals) or (colmap is not None and key not in colmap):
+            outlier = np.abs(t).max() > OUTLIER_TRANSLATION
+            if outlier or (focals is not None and key not in focals) or (colmap is not None and key not in colmap):
                 skipped += 1
                 continue
             if path.parent not in sizes:
@@ -148,7 +151,9 @@ def read_cambridge(root: Path, split: str | None = None) -> Dataset:
 
     mapping, queries = make(train), make(test)
     if skipped:
-        warnings.warn(f"{root.name}: skipped {skipped} images that the reconstruction does not contain", stacklevel=2)
+        warnings.warn(
+            f"{root.name}: skipped {skipped} images outside the reconstruction or with outlier poses", stacklevel=2
+        )
     names = [f.name for f in mapping + queries]
     if len(set(names)) != len(names):
         raise DatasetError(f"{root.name}: an image is listed twice in dataset_train.txt / dataset_test.txt")
