@@ -154,6 +154,9 @@ def test_statuses_for_hopeless_inputs():
         (lambda a: {**a, "weights": np.ones(49)}, "weights"),
         (lambda a: {**a, "options": {"max_reproj_eror": 8}}, "unknown RansacOptions"),
         (lambda a: {**a, "options": {"success_prob": 1.5}}, "success_prob"),
+        (lambda a: {**a, "options": {"max_iterations": "many"}}, "type int"),
+        (lambda a: {**a, "options": {"final_refinement": 1}}, "type bool"),
+        (lambda a: {**a, "options": 12}, "options must be"),
         (lambda a: {**a, "backend": "cuda"}, "backend"),
     ],
 )

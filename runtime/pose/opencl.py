@@ -13,6 +13,11 @@ from .data import Correspondences
 
 _TRIU = np.triu_indices(6)
 _CHUNK = 256  # points per work-item
+_LOCAL = 64  # fixed work-group size: one compiled kernel variant
+
+
+def _padded(count: int) -> tuple[int]:
+    return (max(_LOCAL, -(-count // _LOCAL) * _LOCAL),)
 
 
 class OpenCLUnavailable(RuntimeError):
@@ -94,8 +99,9 @@ def make_opencl_kernels() -> Kernels:
         count = np.empty(M * nchunks, dtype=np.int32)
         s_buf = cl.Buffer(dev.ctx, cl.mem_flags.WRITE_ONLY, score.nbytes)
         c_buf = cl.Buffer(dev.ctx, cl.mem_flags.WRITE_ONLY, count.nbytes)
-        dev.k_score(dev.queue, (M, nchunks), None, poses, np.int32(len(data.cam_slices)), b["X"], b["x"], b["w"],
-                    b["thr2"], b["cam"], rows_buf, np.int32(n), np.int32(nchunks), s_buf, c_buf)
+        dev.k_score(dev.queue, _padded(M * nchunks), (_LOCAL,), poses, np.int32(len(data.cam_slices)), b["X"],
+                    b["x"], b["w"], b["thr2"], b["cam"], rows_buf, np.int32(n), np.int32(M), np.int32(nchunks),
+                    s_buf, c_buf)
         cl.enqueue_copy(dev.queue, score, s_buf)
         cl.enqueue_copy(dev.queue, count, c_buf).wait()
         return score.reshape(M, nchunks).sum(axis=1), count.reshape(M, nchunks).sum(axis=1).astype(np.int64)
@@ -108,7 +114,7 @@ def make_opencl_kernels() -> Kernels:
         poses = dev.to_device(_camera_poses(R[None], t[None], data).reshape(-1))
         r2 = np.empty(n)
         out = cl.Buffer(dev.ctx, cl.mem_flags.WRITE_ONLY, r2.nbytes)
-        dev.k_resid(dev.queue, (n,), None, poses, b["X"], b["x"], b["cam"], np.int32(n), out)
+        dev.k_resid(dev.queue, _padded(n), (_LOCAL,), poses, b["X"], b["x"], b["cam"], np.int32(n), out)
         cl.enqueue_copy(dev.queue, r2, out).wait()
         return r2
 
@@ -124,7 +130,7 @@ def make_opencl_kernels() -> Kernels:
         poses = dev.to_device(_camera_poses(R[None], t[None], data).reshape(-1))
         part = np.empty(nchunks * 28)
         out = cl.Buffer(dev.ctx, cl.mem_flags.WRITE_ONLY, part.nbytes)
-        dev.k_normal(dev.queue, (nchunks,), None, rig, b["cam_R"], poses, b["X"], b["x"], b["w"], s_buf[1],
+        dev.k_normal(dev.queue, _padded(nchunks), (_LOCAL,), rig, b["cam_R"], poses, b["X"], b["x"], b["w"], s_buf[1],
                      b["cam"], np.int32(n), np.int32(nchunks), np.int32(loss == "cauchy"), out)
         cl.enqueue_copy(dev.queue, part, out).wait()
         total = part.reshape(nchunks, 28).sum(axis=0)

@@ -36,6 +36,11 @@ class RansacOptions:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            wanted = bool if f.type == "bool" else (int, np.integer) if f.type == "int" else (int, float, np.number)
+            if isinstance(v, bool) != (f.type == "bool") or not isinstance(v, wanted):
+                raise InputError(f"RansacOptions.{f.name} must be of type {f.type}, got {v!r}")
         positive = ("max_reproj_error", "max_iterations", "batch_size", "max_score_points", "dyn_num_trials_mult")
         for name in positive:
             if not np.isfinite(getattr(self, name)) or getattr(self, name) <= 0:
@@ -49,8 +54,6 @@ class RansacOptions:
             raise InputError(f"RansacOptions.success_prob must be in (0, 1), got {self.success_prob!r}")
         if not 0.0 < self.prefilter_keep <= 1.0:
             raise InputError(f"RansacOptions.prefilter_keep must be in (0, 1], got {self.prefilter_keep!r}")
-        if not isinstance(self.seed, (int, np.integer)):
-            raise InputError(f"RansacOptions.seed must be an integer, got {self.seed!r}")
 
     @classmethod
     def from_dict(cls, d: dict) -> RansacOptions:

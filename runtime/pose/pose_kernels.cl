@@ -1,7 +1,8 @@
 // OpenCL kernels of the pose loop (double precision), same meaning as numpy_kernels.py.
 // Points are stored as separate arrays: X [n*3] world, x [n*2] focal-normalised, w [n], thr2 [n],
 // cam [n] (camera index). A pose is 12 doubles: R row-major then t. Each work-item reduces a
-// contiguous chunk of points and writes partial sums; the host adds the partials.
+// contiguous chunk of points and writes partial sums; the host adds the partials. Launches are 1-D
+// with a fixed work-group size and padded global sizes (PoCL compiles one variant per local size).
 #pragma OPENCL EXTENSION cl_khr_fp64 : enable
 
 // score[h * nchunks + c], count[...]: MSAC partial sums of hypothesis h over chunk c of the n points
@@ -11,9 +12,12 @@ __kernel void score_hypotheses(__global const double *poses, const int num_cams,
                                __global const double *X, __global const double *x,
                                __global const double *w, __global const double *thr2,
                                __global const int *cam, __global const int *rows, const int n,
-                               const int nchunks, __global double *score, __global int *count) {
-    const int h = get_global_id(0);
-    const int c = get_global_id(1);
+                               const int num_hyp, const int nchunks, __global double *score,
+                               __global int *count) {
+    const int gid = get_global_id(0);
+    if (gid >= num_hyp * nchunks) return;
+    const int h = gid / nchunks;
+    const int c = gid % nchunks;
     const int chunk = (n + nchunks - 1) / nchunks;
     const int start = c * chunk;
     const int stop = min(n, start + chunk);
@@ -69,6 +73,7 @@ __kernel void normal_equations(__global const double *rig, __global const double
                                __global const double *scale2, __global const int *cam, const int n,
                                const int nchunks, const int cauchy, __global double *out) {
     const int c = get_global_id(0);
+    if (c >= nchunks) return;
     const int chunk = (n + nchunks - 1) / nchunks;
     const int start = c * chunk;
     const int stop = min(n, start + chunk);
