@@ -177,7 +177,8 @@ def _precheck(data: Correspondences) -> str | None:
         return "too_few_correspondences"
     X = data.X[usable]
     extent = np.abs(X).max() + 1.0
-    s = np.linalg.svd(X - X.mean(axis=0), compute_uv=False)
+    Xc = X - X.mean(axis=0)
+    s = np.sqrt(np.maximum(np.linalg.eigvalsh(Xc.T @ Xc)[::-1], 0.0))  # singular values of Xc
     if s[0] < 1e-9 * extent or s[1] < 1e-9 * s[0] * len(X) ** 0.5:
         return "degenerate"  # all 3D points identical or on one line
     if np.ptp(data.x[usable], axis=0).max() < 1e-12:

@@ -123,11 +123,15 @@ def normal_equations(
         else:
             cost += float(w @ np.where(front, s2 * np.log1p(r2 / s2), 0.0))
             wt = np.where(front, w / (1.0 + r2 / s2), 0.0)
+        # J = [Jx | Jy] per point: the two rows of d(projection)/d(params), side by side.
+        J = np.empty((n, 12))
         if data.single_camera:
             # Closed-form rows for the camera frame itself (the common case, and the fast one).
             pxy = px * py
-            Jx = np.stack([-pxy, 1.0 + px * px, -py, iz, np.zeros(n), -px * iz], axis=1)
-            Jy = np.stack([-(1.0 + py * py), pxy, px, np.zeros(n), iz, -py * iz], axis=1)
+            J[:, 0], J[:, 1], J[:, 2] = -pxy, 1.0 + px * px, -py
+            J[:, 3], J[:, 4], J[:, 5] = iz, 0.0, -px * iz
+            J[:, 6], J[:, 7], J[:, 8] = -(1.0 + py * py), pxy, px
+            J[:, 9], J[:, 10], J[:, 11] = 0.0, iz, -py * iz
         else:
             # Rows of d(projection)/d(camera point), rotated back into the rig frame.
             A = np.zeros((n, 2, 3))
@@ -136,9 +140,11 @@ def normal_equations(
             A[:, 1, 1] = iz
             A[:, 1, 2] = -py * iz
             A = A @ data.cam_R[k]
-            J = np.concatenate([np.cross(Xr[sl][:, None, :], A), A], axis=2)
-            Jx, Jy = J[:, 0], J[:, 1]
-        Jxw, Jyw = Jx * wt[:, None], Jy * wt[:, None]
-        H += Jxw.T @ Jx + Jyw.T @ Jy
-        g += Jxw.T @ rx + Jyw.T @ ry
+            Xk_r = Xr[sl]
+            J[:, 0:3], J[:, 3:6] = np.cross(Xk_r, A[:, 0]), A[:, 0]
+            J[:, 6:9], J[:, 9:12] = np.cross(Xk_r, A[:, 1]), A[:, 1]
+        Jw = J * wt[:, None]
+        HH = Jw.T @ J
+        H += HH[:6, :6] + HH[6:, 6:]
+        g += Jw[:, :6].T @ rx + Jw[:, 6:].T @ ry
     return cost, H, g
