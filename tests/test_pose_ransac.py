@@ -183,3 +183,42 @@ def test_options_from_dict_and_required_iterations():
     assert required_iterations(0.5, opt) == pytest.approx(3 * np.log(1e-4) / np.log(1 - 0.125))
     assert required_iterations(1.0, opt) == 0
     assert required_iterations(0.0, opt) == float("inf")
+
+
+def _exact_data(n=400, seed=12):
+    from imloc.runtime.pose.data import Correspondences
+
+    rng = np.random.default_rng(seed)
+    R, t = random_rotation(rng), rng.normal(0, 0.5, 3)
+    Xc = rng.uniform(-1, 1, (n, 3)) * [2, 1.5, 0] + [0, 0, 1] * rng.uniform(1, 6, (n, 1))
+    X = (Xc - t) @ R
+    x = Xc[:, :2] / Xc[:, 2:]
+    data = Correspondences(x, X, rng.uniform(0.2, 1, n), np.full(n, (12 / 525) ** 2), np.eye(3)[None],
+                           np.zeros((1, 3)), [slice(0, n)])
+    return data, R, t
+
+
+def test_points_behind_the_camera_are_outliers():
+    from imloc.runtime.pose import numpy_kernels
+
+    data, R, t = _exact_data()
+    score, count = numpy_kernels.score_hypotheses(R[None], t[None], data)
+    assert count[0] == len(data) and score[0] < 1e-20
+    # The same rays through the camera centre but behind it: zero image residual, still outliers.
+    behind = np.diag([-1.0, -1.0, -1.0]) @ R, -t
+    score, count = numpy_kernels.score_hypotheses(behind[0][None], behind[1][None], data)
+    np.testing.assert_allclose(numpy_kernels.squared_residuals(*behind, data), np.inf)
+    assert count[0] == 0 and score[0] == pytest.approx(np.sum(data.w * data.thr2))
+
+
+@pytest.mark.parametrize("loss", ["truncated", "cauchy"])
+def test_refinement_converges_from_a_perturbed_pose(loss):
+    from imloc.runtime.pose import numpy_kernels
+    from imloc.runtime.pose.refine import refine_pose, so3_exp
+
+    data, R, t = _exact_data()
+    R0, t0 = so3_exp(np.array([0.01, -0.02, 0.015])) @ R, t + [0.02, -0.01, 0.03]
+    scale2 = data.thr2 * (100.0 if loss == "truncated" else 1.0)
+    R1, t1, cost = refine_pose(R0, t0, data, numpy_kernels.normal_equations, loss, scale2, 50)
+    dt, dr = pose_errors(R1, t1, R, t)
+    assert dr < 1e-6 and dt < 1e-6 and cost < 1e-12
