@@ -41,29 +41,33 @@ def gp3p(origins: np.ndarray, directions: np.ndarray, X: np.ndarray) -> tuple[np
 
         poly, parts = _octic(cn, d, Xn)
         roots = _real_roots(poly)  # [B, 8], NaN where complex
-        l1 = roots
-        U, V, B1, B2s, C1, C2s = parts
+        # Only real roots go on: [K, 1] candidates with their sample index.
+        b_idx, slot = np.nonzero(np.isfinite(roots))
+        l1 = roots[b_idx, slot][:, None]
+        U, V, B1, B2s, C1, C2s = (p[b_idx] for p in parts)
+        cK, dK, XK = cn[b_idx], d[b_idx], Xn[b_idx]
         l3 = -_polyval(V, l1) / _polyval(U, l1)
-        u = _bipolyval(B2s, l1, l3) - _polyval(B1, l1)
-        v = _bipolyval(C2s, l1, l3) - _polyval(C1, l1)
-        l2 = -v / u
-        lam = np.stack([l1, l2, l3], axis=-1)  # [B, 8, 3]
-        lam = _newton(lam, cn, d, Xn)
+        u = _polyval(B2s, l3) - _polyval(B1, l1)
+        v = _polyval(C2s, l3) - _polyval(C1, l1)
+        lam = np.stack([l1, -v / u, l3], axis=-1)  # [K, 1, 3]
+        lam = _newton(lam, cK, dK, XK)
 
-        P = cn[:, None] + lam[..., None] * d[:, None]  # [B, 8, 3, 3] points on the rays
-        R, t = _rigid_from_points(np.broadcast_to(Xn[:, None], P.shape), P)
-        resid = _constraint_residuals(lam, cn, d, Xn)
+        P = cK[:, None] + lam[..., None] * dK[:, None]  # [K, 1, 3, 3] points on the rays
+        R, t = _rigid_from_points(np.broadcast_to(XK[:, None], P.shape), P)
+        resid = _constraint_residuals(lam, cK, dK, XK)
         ok = (
             np.isfinite(lam).all(-1)
             & (lam > 0).all(-1)
             & (resid < 1e-6)
             & np.isfinite(R).all((-1, -2))
             & np.isfinite(t).all(-1)
-        )
+        )[:, 0]
+        R, t = R[:, 0], t[:, 0]
         # Undo the conditioning: X_rig = R (X - Xm) + s t' + cm.
-        t = scale[:, None, :, 0] * t + cm - np.einsum("bkij,bj->bki", R, Xm[:, 0])
-        R_out[ok], t_out[ok] = R[ok], t[ok]
-        valid = ok
+        t = scale[b_idx, 0] * t + cm[b_idx, 0] - np.einsum("kij,kj->ki", R, Xm[b_idx, 0])
+        R_out[b_idx[ok], slot[ok]] = R[ok]
+        t_out[b_idx[ok], slot[ok]] = t[ok]
+        valid[b_idx[ok], slot[ok]] = True
     return R_out, t_out, valid
 
 
@@ -138,11 +142,6 @@ def _polyval(p: np.ndarray, x: np.ndarray) -> np.ndarray:
     for i in range(p.shape[1] - 1, -1, -1):
         out = out * x + p[:, i : i + 1]
     return out
-
-
-def _bipolyval(p_l3: np.ndarray, l1: np.ndarray, l3: np.ndarray) -> np.ndarray:
-    """A polynomial in l3 only ([B, n]) at l3 (l1 unused; kept for readability at the call site)."""
-    return _polyval(p_l3, l3)
 
 
 def _real_roots(poly: np.ndarray) -> np.ndarray:
