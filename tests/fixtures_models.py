@@ -1,1 +1,38 @@
-"""Exported ONNX models for runtime tests (owner: the export stage)."""
+"""Exported ONNX models for runtime tests (owner: the export stage).
+
+`models_dir`: one folder per test session holding the small shipped models exported with the real
+`imloc.export.onnx_export.export_model` (fp32, padded convs, default resolution 480x640) and their
+manifest. Exported once, shared by every test that asks for it; do not write into it.
+Set IMLOC_TEST_MODELS=/path to reuse a folder across sessions (exported there if its manifest lacks a model).
+"""
+
+import os
+from pathlib import Path
+
+import pytest
+
+# Models the fixture exports: the sparse matchers (always), plus whatever other helpers register here.
+FIXTURE_MODELS = ["xfeat", "lighterglue", "disk", "lightglue"]
+
+
+def _export_missing(folder: Path, names: list[str]) -> Path:
+    from imloc.export.onnx_export import export_model
+    from imloc.export.registry import available
+    from imloc.runtime.manifest import load_manifest
+
+    have = set()
+    if (folder / "manifest.json").is_file():
+        have = set(load_manifest(folder)["models"])
+    for name in names:
+        if name in available() and name not in have:
+            export_model(name, folder, log=lambda m: None)
+    return folder
+
+
+@pytest.fixture(scope="session")
+def models_dir(tmp_path_factory) -> Path:
+    """Folder with manifest.json + xfeat, lighterglue, disk, lightglue .onnx (fp32, 480x640 defaults)."""
+    reuse = os.environ.get("IMLOC_TEST_MODELS")
+    folder = Path(reuse) if reuse else tmp_path_factory.mktemp("models")
+    folder.mkdir(parents=True, exist_ok=True)
+    return _export_missing(folder, FIXTURE_MODELS)

@@ -1,0 +1,152 @@
+"""Common export path: build the torch module, trace it to ONNX (TorchScript exporter, opset 17),
+check the graph, pad convolution channels, optionally convert to float16, and describe it for the manifest."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import onnx
+import torch
+from imloc.export.manifest import sha256_file, update_manifest
+from imloc.export.registry import get_spec
+from imloc.export.spec import ExportSpec
+from imloc.maps.errors import ModelError
+
+OPSET = 17
+
+
+def package_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("imloc-edge")
+    except PackageNotFoundError:
+        return "0+unknown"
+
+
+def trace_to_onnx(module: torch.nn.Module, inputs: tuple, spec: ExportSpec, path: Path, opset: int = OPSET) -> None:
+    """torch.onnx.export with the spec's names and dynamic axes; exporter chatter silenced."""
+    with warnings.catch_warnings(), torch.no_grad():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            module,
+            inputs,
+            str(path),
+            input_names=[io.name for io in spec.inputs],
+            output_names=[io.name for io in spec.outputs],
+            dynamic_axes=spec.dynamic_axes,
+            opset_version=opset,
+            do_constant_folding=True,
+            dynamo=False,
+        )
+
+
+def to_float16(model: onnx.ModelProto) -> onnx.ModelProto:
+    """Weights and compute in float16, graph inputs and outputs kept float32 (so the runtime's contract
+    does not change). Uses onnxruntime's converter (the onnxconverter-common code)."""
+    from onnxruntime.transformers.float16 import convert_float_to_float16
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        # TopK/GridSample/ArgMax-heavy post-processing stays float32: fp16 there changes which keypoints win.
+        return convert_float_to_float16(
+            model, keep_io_types=True, op_block_list=["TopK", "GridSample", "ArgMax", "ReduceMax", "Range"]
+        )
+
+
+def export_model(
+    name: str,
+    out_dir: str | os.PathLike,
+    conf: dict | None = None,
+    weights: str | os.PathLike | None = None,
+    resolution: tuple[int, int] | None = None,
+    fp16: bool = False,
+    pad: bool = True,
+    opset: int = OPSET,
+    log=print,
+) -> dict:
+    """Export registry model `name` into `out_dir` and record it in the manifest. Returns the manifest entry.
+    The entry is named `name`, or `name_fp16` for the float16 variant."""
+    if opset < 17:
+        raise ModelError(f"opset {opset} is too old: these graphs need >= 17 (GridSample, LayerNormalization)")
+    spec = get_spec(name)
+    unknown = set(conf or {}) - set(spec.default_conf)
+    if unknown:
+        raise ModelError(f"{name}: unknown config keys {sorted(unknown)}; known: {sorted(spec.default_conf)}")
+    conf = {**spec.default_conf, **(conf or {})}
+    resolution = tuple(resolution or spec.default_resolution)
+    if weights is None:
+        if spec.shipped_weights is None:
+            raise ModelError(f"{name}: no weights ship with the packages; pass --weights PATH")
+        weights_path = spec.shipped_weights()
+    else:
+        weights_path = Path(weights)
+    if not Path(weights_path).is_file():
+        raise ModelError(f"{name}: weights file not found: {weights_path}")
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    entry_name = f"{name}_fp16" if fp16 else name
+    t0 = time.perf_counter()
+    log(f"[{entry_name}] building {spec.description or name}")
+    module = spec.build(conf, str(weights_path))
+    inputs = spec.example_inputs(conf, resolution)
+
+    fd, tmp = tempfile.mkstemp(dir=out_dir, prefix=f".{entry_name}.", suffix=".onnx")
+    os.close(fd)
+    tmp = Path(tmp)
+    try:
+        log(f"[{entry_name}] tracing at {resolution[0]}x{resolution[1]}, opset {opset}")
+        trace_to_onnx(module, inputs, spec, tmp, opset)
+        model = onnx.load(str(tmp))
+        onnx.checker.check_model(model)
+        padded_convs = 0
+        if pad:
+            from imloc.export.padding import pad_conv_channels
+
+            model, padded_convs = pad_conv_channels(model)
+            log(f"[{entry_name}] padded {padded_convs} convolutions to channel multiples of 8")
+        if fp16:
+            model = to_float16(model)
+        onnx.checker.check_model(model)
+        onnx.save(model, str(tmp))
+        final = out_dir / f"{entry_name}.onnx"
+        os.replace(tmp, final)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+    entry = {
+        "kind": spec.kind,
+        "file": final.name,
+        "opset": opset,
+        "inputs": spec.io_dicts("inputs", conf),
+        "outputs": spec.io_dicts("outputs", conf),
+        "dynamic_axes": {k: {str(a): s for a, s in v.items()} for k, v in spec.dynamic_axes.items()},
+        "resolution": list(resolution),
+        "config": {**conf, **spec.extra, **({"pairs_with": spec.pairs_with} if spec.pairs_with else {})},
+        "precision": "fp16" if fp16 else "fp32",
+        "padded_convs": padded_convs,
+        "sha256": sha256_file(final),
+        "weights": Path(weights_path).name,
+        "weights_sha256": sha256_file(weights_path),
+        "package_version": package_version(),
+        "exported_with": {"torch": torch.__version__, "onnx": onnx.__version__},
+    }
+    update_manifest(out_dir, {entry_name: entry})
+    size_mb = final.stat().st_size / 1e6
+    log(f"[{entry_name}] wrote {final} ({size_mb:.1f} MB) in {time.perf_counter() - t0:.1f} s")
+    return entry
+
+
+def run_onnx(path: str | os.PathLike, feeds: dict[str, np.ndarray], threads: int | None = None) -> list[np.ndarray]:
+    """One ORT CPU run with the runtime's default session options (for parity checks)."""
+    import onnxruntime as ort
+    from imloc.runtime.manifest import session_options
+
+    session = ort.InferenceSession(str(path), session_options(threads), providers=["CPUExecutionProvider"])
+    return session.run(None, feeds)

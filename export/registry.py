@@ -1,0 +1,48 @@
+"""Model name -> exporter. To add a model: write `SPEC = ExportSpec(...)` in its module under
+`imloc.export.models` and add one line to `MODELS`. Modules are imported only when asked for."""
+
+from __future__ import annotations
+
+import importlib
+
+from imloc.export.spec import ExportSpec
+from imloc.maps.errors import ModelError
+
+MODELS: dict[str, str] = {
+    "xfeat": "imloc.export.models.xfeat:SPEC",
+    "lighterglue": "imloc.export.models.lighterglue:SPEC",
+    "disk": "imloc.export.models.disk:SPEC",
+    "lightglue": "imloc.export.models.lightglue:SPEC",
+    "xfeat_dense": "imloc.export.models.xfeat_dense:SPEC",
+    "xfeat_dense_match": "imloc.export.models.xfeat_dense:MATCH_SPEC",
+}
+
+
+def get_spec(name: str) -> ExportSpec:
+    if name not in MODELS:
+        raise ModelError(f"unknown model {name!r}; known: {', '.join(MODELS)}")
+    module_name, attr = MODELS[name].split(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as e:
+        raise ModelError(f"exporter for {name!r} needs {e.name!r}, which is not installed") from None
+    return getattr(module, attr)
+
+
+def available() -> list[str]:
+    """Names whose exporter module exists in this checkout (others may still be in progress)."""
+    names = []
+    for name, target in MODELS.items():
+        if importlib.util.find_spec(target.split(":")[0]) is not None:
+            names.append(name)
+    return names
+
+
+def shipped() -> list[str]:
+    """Exporters whose weights are installed with the packages (no download, no user file)."""
+    out = []
+    for name in available():
+        spec = get_spec(name)
+        if spec.shipped_weights is not None and spec.shipped_weights().is_file():
+            out.append(name)
+    return out

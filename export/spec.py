@@ -1,0 +1,47 @@
+"""What an exporter declares: how to build the torch module, example inputs for tracing, the graph's
+input/output contract for the manifest, and which axes stay dynamic."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+
+@dataclass(frozen=True)
+class IO:
+    name: str
+    shape: list  # ints, or strings for symbolic sizes ("H", "K0"); "{key}" is filled from the config
+    dtype: str
+    meaning: str
+
+
+@dataclass(frozen=True)
+class ExportSpec:
+    name: str
+    kind: str  # extractor | matcher | dense_matcher | retrieval (docs/ARCHITECTURE.md)
+    build: Callable[[dict, str | None], torch.nn.Module]  # (config, weights path or None) -> eval module
+    default_conf: dict
+    example_inputs: Callable[[dict, tuple[int, int]], tuple[torch.Tensor, ...]]  # (config, (H, W))
+    inputs: list[IO]
+    outputs: list[IO]
+    dynamic_axes: dict[str, dict[int, str]]
+    shipped_weights: Callable[[], Path] | None = None  # None: no weights ship with the packages
+    default_resolution: tuple[int, int] = (480, 640)  # (H, W) used for tracing and parity
+    pairs_with: str | None = None
+    description: str = ""
+    extra: dict = field(default_factory=dict)  # copied into the manifest config
+
+    def io_dicts(self, which: str, conf: dict) -> list[dict]:
+        items = self.inputs if which == "inputs" else self.outputs
+        return [
+            {
+                "name": io.name,
+                "shape": [conf[s[1:-1]] if isinstance(s, str) and s.startswith("{") else s for s in io.shape],
+                "dtype": io.dtype,
+                "meaning": io.meaning,
+            }
+            for io in items
+        ]

@@ -1,0 +1,112 @@
+"""Reading `models/manifest.json` (written by `imloc export`) without torch, and the ONNX Runtime
+session options the runtime should use for those graphs.
+
+Manifest format (docs/ARCHITECTURE.md, "Export"):
+    {"format": "imloc-models", "version": 1, "models": {NAME: ENTRY, ...}}
+ENTRY: kind, file, opset, inputs, outputs (name, shape, dtype, meaning), resolution [H, W], config,
+sha256 (of the .onnx file), weights_sha256, package_version, precision, padded.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+from imloc.maps.errors import ModelError
+
+MANIFEST_NAME = "manifest.json"
+FORMAT = "imloc-models"
+VERSION = 1
+KINDS = ("extractor", "matcher", "dense_matcher", "retrieval")
+REQUIRED_KEYS = ("kind", "file", "opset", "inputs", "outputs", "config", "sha256")
+
+
+def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def validate_manifest(manifest: dict, where: str = "manifest") -> None:
+    """Structure checks only (no files touched). Raises ModelError naming the first problem."""
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        raise ModelError(f"{where}: not an imloc models manifest (format must be {FORMAT!r})")
+    if manifest.get("version") != VERSION:
+        raise ModelError(f"{where}: unsupported manifest version {manifest.get('version')!r} (expected {VERSION})")
+    models = manifest.get("models")
+    if not isinstance(models, dict):
+        raise ModelError(f"{where}: 'models' must be an object")
+    for name, entry in models.items():
+        if not isinstance(entry, dict):
+            raise ModelError(f"{where}: model {name!r} is not an object")
+        missing = [k for k in REQUIRED_KEYS if k not in entry]
+        if missing:
+            raise ModelError(f"{where}: model {name!r} lacks {', '.join(missing)}")
+        if entry["kind"] not in KINDS:
+            raise ModelError(f"{where}: model {name!r} has unknown kind {entry['kind']!r}")
+        for side in ("inputs", "outputs"):
+            for io in entry[side]:
+                if not {"name", "shape", "dtype"} <= set(io):
+                    raise ModelError(f"{where}: model {name!r} {side} entry {io!r} needs name, shape, dtype")
+
+
+def load_manifest(models_dir: str | os.PathLike, verify: bool = True) -> dict:
+    """Read and validate `models_dir/manifest.json`. With `verify`, every listed graph must exist and
+    match its sha256 (a stale or truncated .onnx is reported, not run). Returns the manifest dict."""
+    models_dir = Path(models_dir)
+    path = models_dir / MANIFEST_NAME
+    if not path.is_file():
+        raise ModelError(f"no {MANIFEST_NAME} in {models_dir} (run `imloc export`)")
+    try:
+        manifest = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ModelError(f"{path}: not valid JSON ({e})") from None
+    validate_manifest(manifest, str(path))
+    if verify:
+        for name, entry in manifest["models"].items():
+            graph = models_dir / entry["file"]
+            if not graph.is_file():
+                raise ModelError(f"{path}: model {name!r} file {entry['file']} is missing")
+            if sha256_file(graph) != entry["sha256"]:
+                raise ModelError(f"{path}: model {name!r} file {entry['file']} does not match its sha256 (re-export)")
+    return manifest
+
+
+def model_entry(manifest: dict, name: str) -> dict:
+    try:
+        return manifest["models"][name]
+    except KeyError:
+        have = ", ".join(sorted(manifest["models"])) or "none"
+        raise ModelError(f"model {name!r} is not in the manifest (have: {have})") from None
+
+
+def session_options(threads: int | None = None):
+    """ONNX Runtime options measured best for these graphs on CPU (see `imloc bench export`):
+    full graph optimisation, sequential execution, intra-op threads = all cores unless given."""
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.intra_op_num_threads = threads or (os.cpu_count() or 1)
+    options.inter_op_num_threads = 1
+    options.log_severity_level = 3
+    return options
+
+
+def open_session(models_dir: str | os.PathLike, name: str, manifest: dict | None = None, threads: int | None = None,
+                 providers: list[str] | None = None):
+    """An onnxruntime.InferenceSession for model `name` with the default options."""
+    import onnxruntime as ort
+
+    manifest = manifest or load_manifest(models_dir)
+    entry = model_entry(manifest, name)
+    return ort.InferenceSession(
+        str(Path(models_dir) / entry["file"]),
+        session_options(threads),
+        providers=providers or ["CPUExecutionProvider"],
+    )

@@ -1,0 +1,66 @@
+"""ONNX Runtime (CPU) vs the upstream torch implementations on real 7-Scenes frames (640x480)."""
+
+import numpy as np
+import pytest
+import torch
+from imloc.export.parity import (
+    ReferenceDISK,
+    ReferenceMatcher,
+    ReferenceXFeat,
+    compare_extractor,
+    compare_matcher,
+    load_rgb,
+    to_input,
+)
+from imloc.runtime.manifest import load_manifest, open_session
+
+FRAMES = ("frame-000000", "frame-000012")
+EXTRACTORS = {"xfeat": ReferenceXFeat, "disk": ReferenceDISK}
+TOL = 1e-4
+
+
+def frames(seven_scenes):
+    return [to_input(load_rgb(seven_scenes / "frames" / f"{f}.color.jpg")) for f in FRAMES]
+
+
+@pytest.mark.parametrize("name", ["xfeat", "disk"])
+def test_extractor_matches_torch(models_dir, seven_scenes, name):
+    manifest = load_manifest(models_dir)
+    conf = manifest["models"][name]["config"]
+    session = open_session(models_dir, name, manifest)
+    reference = EXTRACTORS[name](None, conf["num_keypoints"])
+    for image in frames(seven_scenes)[:1]:
+        out = session.run(None, {"image": image})
+        assert out[0].shape == (1, conf["num_keypoints"], 2)
+        assert out[2].shape == (1, conf["num_keypoints"], conf["descriptor_dim"])
+        result = compare_extractor(out, reference(image))
+        assert result["same_keypoints"], result
+        assert result["max_abs_diff"] <= TOL, result
+        norms = np.linalg.norm(out[2][0][out[1][0] > 0], axis=-1)
+        np.testing.assert_allclose(norms, 1.0, atol=1e-5)
+
+
+@pytest.mark.parametrize("name", ["lighterglue", "lightglue"])
+def test_matcher_matches_torch(models_dir, seven_scenes, name):
+    manifest = load_manifest(models_dir)
+    extractor = manifest["models"][name]["config"]["pairs_with"]
+    ex = open_session(models_dir, extractor, manifest)
+    feats = []
+    for image in frames(seven_scenes):
+        k, s, d = ex.run(None, {"image": image})
+        keep = s[0] > 0
+        feats.append((k[:, keep], d[:, keep]))
+    (k0, d0), (k1, d1) = feats
+    size = np.array([[640.0, 480.0]], np.float32)
+    feeds = {"kpts0": k0, "kpts1": k1, "desc0": d0, "desc1": d1, "size0": size, "size1": size.copy()}
+    out = open_session(models_dir, name, manifest).run(None, feeds)
+    assert out[0].dtype == np.int64 and out[0].shape == (1, k0.shape[1])
+    ref = ReferenceMatcher(name, None)(k0, k1, d0, d1, size, size)
+    exact = ReferenceMatcher(name, None, dtype=torch.float64)(k0, k1, d0, d1, size, size)
+    result = compare_matcher(out, ref, exact)
+    assert result["num_matches"] > 200, result  # consecutive-ish frames of one scene: plenty of matches
+    assert result["num_different_matches"] == 0, result
+    # Scores: at 2-4K keypoints float32 rounding alone moves them by ~2e-4 (torch fp32 vs fp64), so the graph
+    # must be as close to the float64 answer as torch fp32 is (and within 1e-3 of torch fp32)
+    assert result["onnx_vs_float64"] <= max(TOL, 2 * result["torch_vs_float64"]), result
+    assert result["max_abs_diff"] <= 1e-3, result
