@@ -26,10 +26,8 @@ def _random_state(seed=0):
     torch.manual_seed(seed)
     model = NetVLAD({"whiten_dim": WHITEN})
     state = {k: v.clone() for k, v in model.state_dict().items()}
-    for k, v in state.items():
-        if k.endswith(".weight") and k.startswith("backbone"):
-            state[k] = v * 1.0  # default (Kaiming-uniform) init keeps activations in range
-        elif k.endswith("bias"):
+    for k, v in state.items():  # conv weights keep their (Kaiming-uniform) init: activations stay in range
+        if k.endswith("bias"):
             state[k] = 0.01 * torch.randn_like(v)
     state["netvlad.score_proj.weight"] = 3 * torch.randn_like(state["netvlad.score_proj.weight"])
     state["mean"] = torch.from_numpy(MEAN)
@@ -125,6 +123,7 @@ def test_without_whitening(official, tmp_path):
     assert model.descriptor_dim == 512 * 64 and model.whiten is None
 
 
+@pytest.mark.slow  # VGG16 export: ~25 s on 2 cores
 def test_onnx_parity_on_real_frame(official, seven_scenes):
     from imloc.export.manifest import update_manifest
     from imloc.export.retrieval_export import export_retrieval
