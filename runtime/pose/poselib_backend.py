@@ -44,7 +44,9 @@ def estimate_with_poselib(points2d_list, points3d_list, Ks, rig_poses, opt: Rans
     t0 = time.perf_counter()
     p2 = [np.ascontiguousarray(p, dtype=np.float64) for p in points2d_list]
     p3 = [np.ascontiguousarray(p, dtype=np.float64) for p in points3d_list]
-    bundle = {"max_iterations": opt.final_iterations if opt.final_refinement else 0}
+    # Final refinement as ours: Cauchy loss, scale final_loss_scale * threshold (pixels; PoseLib divides by f).
+    bundle = {"max_iterations": opt.final_iterations if opt.final_refinement else 0, "loss_type": "CAUCHY",
+              "loss_scale": opt.final_loss_scale * opt.max_reproj_error}
     if generalized:
         ext = [_pose(poselib, R, t) for R, t in rig_poses]
         pose, info = poselib.estimate_generalized_absolute_pose(
