@@ -1,13 +1,16 @@
 """7-Scenes reader on the real redkitchen data, depth registration, and error messages on broken copies."""
 
 import shutil
+import time
 
+import cv2
 import numpy as np
 import pytest
 from imloc.maps.errors import DatasetError
 from imloc.maps.geometry import camera_center
 from imloc.maps.readers import detect_format, read_dataset
-from imloc.maps.readers.registration import register_depth
+from imloc.maps.readers.base import read_depth_file
+from imloc.maps.readers.registration import depth_agreement, register_depth
 
 
 def test_split_s25(seven_scenes):
@@ -41,18 +44,8 @@ def test_unknown_split_lists_available(seven_scenes):
 
 def _lift_and_compare(fi, di, fj, dj):
     """Median relative disagreement of frame i's depth, moved into frame j, with frame j's depth."""
-    K = fi.camera.K
-    v, u = np.nonzero(di > 0)
-    z = di[v, u]
-    X = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=1)
-    Xj = ((X - fi.t) @ fi.R) @ fj.R.T + fj.t
-    uj = np.rint(K[0, 0] * Xj[:, 0] / Xj[:, 2] + K[0, 2]).astype(int)
-    vj = np.rint(K[1, 1] * Xj[:, 1] / Xj[:, 2] + K[1, 2]).astype(int)
-    ok = (Xj[:, 2] > 0) & (uj >= 0) & (uj < dj.shape[1]) & (vj >= 0) & (vj < dj.shape[0])
-    ref = dj[vj[ok], uj[ok]]
-    pred = Xj[ok, 2][ref > 0]
-    ref = ref[ref > 0]
-    return float(np.median(np.abs(pred - ref) / ref)), len(ref)
+    out = depth_agreement(fi.camera.K, fi.R, fi.t, di, fj.camera.K, fj.R, fj.t, dj)
+    return out["median_rel"], out["num"]
 
 
 @pytest.fixture(scope="module")
@@ -74,8 +67,6 @@ def test_registered_depth_is_consistent_across_frames(all_frames, i, j):
 
 def test_registration_is_better_than_raw_depth(all_frames):
     """Registration must matter: raw depth-camera pixels read as colour pixels agree worse across frames."""
-    from imloc.maps.readers.base import read_depth_file
-
     fi, fj = all_frames["frame-000100"], all_frames["frame-000105"]
     registered, _ = _lift_and_compare(fi, fi.load_depth(), fj, fj.load_depth())
     raw_i = read_depth_file(fi.image_path.with_name("frame-000100.depth.png"))
@@ -144,3 +135,45 @@ def test_unreadable_image_is_named(seven_scenes, tmp_path):
     ds = read_dataset(root, "7scenes", "a")
     with pytest.raises(DatasetError, match=r"frame-000001.color.jpg cannot be decoded"):
         ds.queries[0].load_image()
+
+
+def _measure_fill(seven_scenes, all_frames, fill):
+    """Cross-frame agreement, interior holes and time of one fill over 40 pairs 5 and 12 frames apart."""
+    K_c = np.loadtxt(seven_scenes / "color-intrinsics.txt")
+    K_d = np.loadtxt(seven_scenes / "depth-intrinsics.txt")
+    T = np.loadtxt(seven_scenes / "depth-to-color.txt")
+    cache, seconds = {}, []
+
+    def registered(name):
+        if name not in cache:
+            raw = read_depth_file(seven_scenes / "frames" / f"{name}.depth.png")
+            t0 = time.perf_counter()
+            cache[name] = register_depth(raw, K_d, T, K_c, (640, 480), fill)
+            seconds.append(time.perf_counter() - t0)
+        return cache[name]
+
+    rel, within, holes = [], [], []
+    for i in range(0, 1000, 50):
+        for k in (5, 12):
+            a, b = all_frames[f"frame-{i:06d}"], all_frames[f"frame-{i + k:06d}"]
+            out = depth_agreement(K_c, a.R, a.t, registered(a.name), K_c, b.R, b.t, registered(b.name))
+            rel.append(out["median_rel"])
+            within.append(out["within_2pct"])
+        valid = (registered(f"frame-{i:06d}") > 0).astype(np.float32)
+        interior = cv2.blur(valid, (7, 7)) > 0.5
+        holes.append(1 - valid[interior].mean())
+    return dict(
+        median_rel=np.median(rel), within_2pct=np.mean(within), holes=np.mean(holes), ms=1e3 * np.median(seconds)
+    )
+
+
+@pytest.mark.slow
+def test_hole_fill_choice(seven_scenes, all_frames):
+    """The measurement behind the default fill (docs/ARCHITECTURE.md).
+    Run with `pytest -m slow tests/test_readers_7scenes.py -k hole_fill -s` to print the numbers."""
+    stats = {fill: _measure_fill(seven_scenes, all_frames, fill) for fill in ("nearest", "splat")}
+    for fill, st in stats.items():
+        print(fill, {k: round(float(v), 5) for k, v in st.items()})
+    assert stats["nearest"]["median_rel"] < 0.01
+    assert stats["nearest"]["within_2pct"] >= stats["splat"]["within_2pct"]
+    assert stats["splat"]["holes"] < stats["nearest"]["holes"]

@@ -11,7 +11,8 @@ to its nearest colour pixel; `fill="splat"` writes it to the 2x2 pixels around i
 projection (still z-buffered). Measured on 7-Scenes redkitchen (40 frame pairs 5 and 12 frames
 apart, registered depth lifted and projected into the other frame with the GT poses):
 nearest: median relative disagreement 0.372 %, 96.8 % of pixels within 2 %, 0.97 % interior holes,
-54 ms per frame; splat: 0.373 %, 96.4 %, 0.66 % holes, 150 ms. The splat fattens foreground edges
+54 ms per frame; splat: 0.373 %, 96.4 %, 0.66 % holes, 150 ms (idle 2-core machine; reproduce with
+`pytest -m slow tests/test_readers_7scenes.py -k hole_fill -s`). The splat fattens foreground edges
 by a pixel for a third fewer (already rare) holes, so nearest is the default. A depth sensor with
 a shorter focal than the colour camera is registered onto a colour grid of its own density and
 upsampled (nearest), so it does not come out as a sparse dot pattern.
@@ -81,3 +82,36 @@ def register_depth(
     np.minimum.at(zbuf, flat, zs[inside])
     zbuf[~np.isfinite(zbuf)] = 0.0
     return zbuf.reshape(height, width).astype(np.float32)
+
+
+def depth_agreement(
+    K_a: np.ndarray,
+    R_a: np.ndarray,
+    t_a: np.ndarray,
+    depth_a: np.ndarray,
+    K_b: np.ndarray,
+    R_b: np.ndarray,
+    t_b: np.ndarray,
+    depth_b: np.ndarray,
+) -> dict:
+    """Lift frame a's depth with its pose, project into frame b and compare with b's depth there.
+
+    Returns {"median_rel": median |z_pred - z_b| / z_b, "within_2pct": fraction, "num": pixels compared}
+    (nearest pixel in b; pixels where b has no depth are skipped). Poses are world-to-camera."""
+    v, u = np.nonzero(depth_a > 0)
+    z = depth_a[v, u].astype(np.float64)
+    X = np.stack([(u - K_a[0, 2]) / K_a[0, 0] * z, (v - K_a[1, 2]) / K_a[1, 1] * z, z], axis=1)
+    Xb = ((X - t_a) @ R_a) @ R_b.T + t_b
+    zb = Xb[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ub = np.rint(K_b[0, 0] * Xb[:, 0] / zb + K_b[0, 2])
+        vb = np.rint(K_b[1, 1] * Xb[:, 1] / zb + K_b[1, 2])
+    h, w = depth_b.shape
+    ok = (zb > 0) & (ub >= 0) & (ub < w) & (vb >= 0) & (vb < h)
+    ref = depth_b[vb[ok].astype(np.int64), ub[ok].astype(np.int64)]
+    pred = zb[ok][ref > 0]
+    ref = ref[ref > 0]
+    if len(ref) == 0:
+        return {"median_rel": float("nan"), "within_2pct": 0.0, "num": 0}
+    rel = np.abs(pred - ref) / ref
+    return {"median_rel": float(np.median(rel)), "within_2pct": float(np.mean(rel < 0.02)), "num": int(len(ref))}
