@@ -103,6 +103,9 @@ class DinoVisionTransformer(nn.Module):
         "patch_size": 14,
         "num_register_tokens": 0,  # 4 for the *_reg4 checkpoints
         "interpolate_offset": 0.1,  # the official code adds it to the patch grid before computing the scale
+        "embed_dim": None,  # None: the architecture's; set only for reduced test models
+        "depth": None,
+        "num_heads": None,
     }
 
     def __init__(self, conf: dict | None = None):
@@ -110,7 +113,8 @@ class DinoVisionTransformer(nn.Module):
         self.conf = conf = {**self.default_conf, **(conf or {})}
         if conf["arch"] not in ARCHS:
             raise ModelError(f"unknown DINOv2 architecture {conf['arch']!r}; expected one of {sorted(ARCHS)}")
-        arch = ARCHS[conf["arch"]]
+        # reduced test configurations may override the size of a named architecture
+        arch = {**ARCHS[conf["arch"]], **{k: conf[k] for k in ("embed_dim", "depth", "num_heads") if conf.get(k)}}
         dim, p = arch["embed_dim"], conf["patch_size"]
         self.embed_dim, self.patch_size = dim, p
         self.num_registers = conf["num_register_tokens"]
@@ -194,20 +198,26 @@ def read_checkpoint(path: str | Path, what: str) -> dict[str, torch.Tensor]:
     return state
 
 
-def load_checked(model: nn.Module, state: dict[str, torch.Tensor], what: str, max_listed: int = 8) -> nn.Module:
-    """Strict load that names missing/unexpected keys and shape mismatches in one ModelError."""
-    own = model.state_dict()
+def state_problems(own: dict[str, torch.Tensor], state: dict[str, torch.Tensor], max_listed: int = 8) -> str:
+    """'' if `state` has exactly the keys and shapes of `own`, else a message naming missing/unexpected keys
+    and shape mismatches."""
     missing = [k for k in own if k not in state]
     unexpected = [k for k in state if k not in own]
-    shapes = [f"{k} {tuple(state[k].shape)} != {tuple(v.shape)}" for k, v in own.items() if k in state
-              and tuple(state[k].shape) != tuple(v.shape)]
+    shapes = [f"{k} {tuple(state[k].shape)} != {tuple(v.shape)}" for k, v in own.items()
+              if k in state and tuple(state[k].shape) != tuple(v.shape)]
     problems = []
     for label, items in (("missing keys", missing), ("unexpected keys", unexpected), ("shape mismatches", shapes)):
         if items:
             more = f" (+{len(items) - max_listed} more)" if len(items) > max_listed else ""
             problems.append(f"{len(items)} {label}: {', '.join(items[:max_listed])}{more}")
+    return "; ".join(problems)
+
+
+def load_checked(model: nn.Module, state: dict[str, torch.Tensor], what: str) -> nn.Module:
+    """Strict load that names missing/unexpected keys and shape mismatches in one ModelError."""
+    problems = state_problems(model.state_dict(), state)
     if problems:
-        raise ModelError(f"{what} checkpoint does not match the architecture: " + "; ".join(problems))
+        raise ModelError(f"{what} checkpoint does not match the architecture: {problems}")
     model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
     return model
 
