@@ -94,9 +94,9 @@ def test_onnx_parity_on_7scenes(tiny_checkpoint, seven_scenes, tmp_path):
     images = load_frames(seven_scenes, ["frame-000100", "frame-000110", "frame-000125"], size)
     model = load_tiny_roma(tiny_checkpoint)
     onnx_path = tmp_path / "tiny_roma.onnx"
-    io = export_dense_matcher(model, onnx_path, *size)
-    assert [o["name"] for o in io["outputs"]] == ["warp", "certainty", "warp_rev", "certainty_rev"]
-    assert conv_channel_report(onnx_path, allow_image_input=True) == []
+    padded = export_dense_matcher(model, onnx_path, *size)
+    assert padded > 0  # tiny RoMa has 1-, 3-, 50- and 130-channel convs
+    assert conv_channel_report(onnx_path) == []  # the padded graph is checked against torch below
     assert float64_report(onnx_path) == []
 
     got = run_ort(ort_session(onnx_path), images[:1], images[1:])

@@ -9,12 +9,26 @@ then holds the result as a constant instead of a Resize with a symbolic scale fa
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from imloc.maps.errors import ModelError
 from torch import nn
+
+
+@contextmanager
+def untraced() -> Iterator[None]:
+    """Run eagerly inside torch.jit tracing: tensors made here become graph constants."""
+    state = torch._C._get_tracing_state()
+    torch._C._set_tracing_state(None)
+    try:
+        yield
+    finally:
+        torch._C._set_tracing_state(state)
+
 
 # Official hub configurations (facebookresearch/dinov2 hubconf: block_chunks=0, init_values=1.0, mlp ffn).
 ARCHS: dict[str, dict] = {
@@ -133,14 +147,14 @@ class DinoVisionTransformer(nn.Module):
     def interpolated_pos_embed(self, grid_h: int, grid_w: int) -> torch.Tensor:
         """[1, 1 + grid_h * grid_w, D] position embedding, computed as the official code does and cached.
 
-        The cache is filled eagerly (never while tracing), so an exported graph holds a constant.
+        Computed eagerly even while tracing, so an exported graph holds a constant. For a fixed input size
+        this is exact: no Resize with a symbolic scale factor in the graph.
         """
+        grid_h, grid_w = int(grid_h), int(grid_w)  # shapes are tensors while tracing; the size is fixed
         key = (grid_h, grid_w)
         if key in self._pos_cache:
             return self._pos_cache[key]
-        if torch.jit.is_tracing():
-            raise RuntimeError(f"call interpolated_pos_embed({grid_h}, {grid_w}) eagerly before tracing")
-        with torch.no_grad():
+        with torch.no_grad(), untraced():
             pos = self.pos_embed.float()
             n = pos.shape[1] - 1
             if n == grid_h * grid_w and grid_h == grid_w:

@@ -10,6 +10,7 @@ from functools import lru_cache
 
 import torch
 import torch.nn.functional as F
+from imloc.export.models.dinov2 import untraced  # noqa: F401  (re-exported for the RoMa modules)
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -17,6 +18,11 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 @lru_cache(maxsize=64)
 def _grid(h: int, w: int) -> torch.Tensor:
+    with untraced():
+        return _grid_eager(h, w)
+
+
+def _grid_eager(h: int, w: int) -> torch.Tensor:
     ys = torch.linspace(-1 + 1 / h, 1 - 1 / h, h)
     xs = torch.linspace(-1 + 1 / w, 1 - 1 / w, w)
     gy, gx = torch.meshgrid(ys, xs, indexing="ij")
@@ -25,15 +31,16 @@ def _grid(h: int, w: int) -> torch.Tensor:
 
 def coords_grid(h: int, w: int) -> torch.Tensor:
     """[2, h, w] pixel-centre coordinates in [-1, 1] (x, y), RoMa's convention. Cached constant."""
-    return _grid(h, w)
+    return _grid(int(h), int(w))  # shapes are tensors while tracing
 
 
 @lru_cache(maxsize=16)
 def _resize_matrix(n_in: int, n_out: int, antialias: bool) -> torch.Tensor:
     # The resize is linear and separable: its matrix is the resize of the identity's columns.
-    eye = torch.eye(n_in).reshape(n_in, 1, n_in, 1)
-    out = F.interpolate(eye, size=(n_out, 1), mode="bicubic", align_corners=False, antialias=antialias)
-    return out.reshape(n_in, n_out).T.contiguous()  # [n_out, n_in]
+    with untraced():
+        eye = torch.eye(n_in).reshape(n_in, 1, n_in, 1)
+        out = F.interpolate(eye, size=(n_out, 1), mode="bicubic", align_corners=False, antialias=antialias)
+        return out.reshape(n_in, n_out).T.contiguous()  # [n_out, n_in]
 
 
 def resize_bicubic(x: torch.Tensor, size: tuple[int, int], antialias: bool = True) -> torch.Tensor:
@@ -44,8 +51,8 @@ def resize_bicubic(x: torch.Tensor, size: tuple[int, int], antialias: bool = Tru
     h, w = size
     if tuple(x.shape[-2:]) == (h, w):
         return x
-    rh = _resize_matrix(x.shape[-2], h, antialias).to(x.dtype)
-    rw = _resize_matrix(x.shape[-1], w, antialias).to(x.dtype)
+    rh = _resize_matrix(int(x.shape[-2]), int(h), antialias).to(x.dtype)
+    rw = _resize_matrix(int(x.shape[-1]), int(w), antialias).to(x.dtype)
     return rh @ x @ rw.T
 
 

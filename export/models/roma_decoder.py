@@ -8,6 +8,7 @@ from functools import lru_cache
 
 import torch
 from imloc.export.models.dinov2 import Block
+from imloc.export.models.roma_common import untraced
 from torch import nn
 
 
@@ -32,9 +33,10 @@ class TransformerDecoder(nn.Module):
 
 @lru_cache(maxsize=4)
 def _anchors(res: int) -> torch.Tensor:
-    g = torch.linspace(-1 + 1 / res, 1 - 1 / res, res)
-    gy, gx = torch.meshgrid(g, g, indexing="ij")
-    return torch.stack((gx, gy), dim=-1).reshape(res * res, 2)  # [res^2, 2]
+    with untraced():
+        g = torch.linspace(-1 + 1 / res, 1 - 1 / res, res)
+        gy, gx = torch.meshgrid(g, g, indexing="ij")
+        return torch.stack((gx, gy), dim=-1).reshape(res * res, 2)  # [res^2, 2]
 
 
 def cls_to_flow_refine(cls: torch.Tensor) -> torch.Tensor:
@@ -44,6 +46,7 @@ def cls_to_flow_refine(cls: torch.Tensor) -> torch.Tensor:
     Rewrite: the weights p_k / sum(p_k) over the 5 gathered anchors equal a softmax over their 5 logits
     (the full softmax's normaliser cancels), so the 4096-way softmax is skipped."""
     _, c, _, _ = cls.shape
+    c = int(c)
     res = round(math.sqrt(c))
     mode = cls.argmax(dim=1)  # [B, h, w]
     index = torch.stack((mode - 1, mode, mode + 1, mode - res, mode + res), dim=1).clamp(0, c - 1)

@@ -1,24 +1,27 @@
-"""ONNX export of the dense matchers (RoMa, tiny RoMa) under the `dense_matcher` graph contract.
+"""ONNX export of the dense matchers (RoMa, tiny RoMa) under the `dense_matcher` graph contract, and their
+registry entries (`TINY_ROMA_SPEC`, `ROMA_SPEC` for `imloc export`).
 
-`query [1,3,H,W]`, `refs [B,3,H,W]` (B dynamic), RGB in [0, 1] -> `warp [B,H',W',4]`, `certainty [B,H',W']`,
-`warp_rev [B,H',W',4]`, `certainty_rev [B,H',W']` (see docs/ARCHITECTURE.md, "RoMa export").
+`query [1,3,H,W]`, `refs [B,3,H,W]` (B dynamic), RGB in [0, 1] -> `warp [B,H,W,4]`, `certainty [B,H,W]`,
+`warp_rev [B,H,W,4]`, `certainty_rev [B,H,W]` (see docs/ARCHITECTURE.md, "RoMa export").
 """
 
 from __future__ import annotations
 
-import copy
 import time
 import warnings
 from pathlib import Path
 
 import numpy as np
+import onnx
 import torch
-from imloc.export.models.roma_padding import pad_conv_channels
+from imloc.export.padding import misaligned_convs, pad_conv_channels
+from imloc.export.spec import IO, ExportSpec
 from imloc.maps.errors import ModelError
 from torch import nn
 
 OUTPUT_NAMES = ["warp", "certainty", "warp_rev", "certainty_rev"]
 OPSET = 17  # GridSample needs >= 16
+DYNAMIC_AXES = {"refs": {0: "B"}, **{k: {0: "B"} for k in OUTPUT_NAMES}}
 
 
 class DenseMatcherGraph(nn.Module):
@@ -33,51 +36,51 @@ class DenseMatcherGraph(nn.Module):
         return tuple(out[k] for k in OUTPUT_NAMES)
 
 
-def export_dense_matcher(
-    matcher: nn.Module, path: str | Path, height: int, width: int, example_refs: int = 2, pad_multiple: int = 8
-) -> dict:
-    """Trace `matcher` at a fixed input size and write an ONNX graph. Returns the graph's io description
-    (manifest `inputs`/`outputs`). pad_multiple: zero-pad conv channels to multiples of it (0: off);
-    the padding is applied to a copy, `matcher` itself is left as it is."""
+def example_inputs(conf: dict, resolution: tuple[int, int], num_refs: int = 2) -> tuple[torch.Tensor, torch.Tensor]:
+    h, w = resolution
+    return torch.rand(1, 3, h, w), torch.rand(num_refs, 3, h, w)
+
+
+def export_dense_matcher(matcher: nn.Module, path: str | Path, height: int, width: int, pad: bool = True) -> int:
+    """Trace `matcher` at a fixed input size into `path` (opset 17), zero-pad conv channels to multiples of 8
+    with the export stage's ONNX pass. Returns the number of padded convs. (`imloc export` does the same
+    through the registry; this direct path serves tests and benchmarks.)"""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    if pad_multiple:
-        matcher = copy.deepcopy(matcher)
-        pad_conv_channels(matcher, pad_multiple)
     graph = DenseMatcherGraph(matcher).eval()  # the exporter restores the wrapper's mode afterwards
-    query = torch.rand(1, 3, height, width)
-    refs = torch.rand(example_refs, 3, height, width)
-    with torch.no_grad():
-        eager = graph(query, refs)  # fills the constant caches (grids, position embedding) outside the trace
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", category=torch.jit.TracerWarning)
-            torch.onnx.export(
-                graph,
-                (query, refs),
-                str(path),
-                input_names=["query", "refs"],
-                output_names=OUTPUT_NAMES,
-                dynamic_axes={"refs": {0: "B"}, **{k: {0: "B"} for k in OUTPUT_NAMES}},
-                opset_version=OPSET,
-                dynamo=False,
-                do_constant_folding=True,
-            )
-    out_h, out_w = eager[1].shape[-2:]
-    return {
-        "inputs": [
-            {"name": "query", "shape": [1, 3, height, width], "dtype": "float32", "meaning": "query RGB in [0, 1]"},
-            {"name": "refs", "shape": ["B", 3, height, width], "dtype": "float32", "meaning": "map images, RGB [0, 1]"},
-        ],
-        "outputs": [
-            {"name": "warp", "shape": ["B", out_h, out_w, 4], "dtype": "float32",
-             "meaning": "query xy, ref xy in [-1, 1] (RoMa convention), on the query's grid"},
-            {"name": "certainty", "shape": ["B", out_h, out_w], "dtype": "float32", "meaning": "match probability"},
-            {"name": "warp_rev", "shape": ["B", out_h, out_w, 4], "dtype": "float32",
-             "meaning": "query xy, ref xy in [-1, 1], on the ref's grid"},
-            {"name": "certainty_rev", "shape": ["B", out_h, out_w], "dtype": "float32",
-             "meaning": "match probability, ref->query"},
-        ],
-    }
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            graph, example_inputs({}, (height, width)), str(path),
+            input_names=["query", "refs"], output_names=OUTPUT_NAMES, dynamic_axes=DYNAMIC_AXES,
+            opset_version=OPSET, dynamo=False, do_constant_folding=True,
+        )
+    matcher.eval()
+    if not pad:
+        return 0
+    model, changed = pad_conv_channels(bypass_identity_weights(onnx.load(str(path))))
+    onnx.save(model, str(path))
+    return changed
+
+
+def bypass_identity_weights(model: onnx.ModelProto) -> onnx.ModelProto:
+    """Point consumers of `Identity(initializer)` at the initializer itself. The TorchScript exporter emits
+    such Identity nodes for weights used twice (RoMa's VGG, projections and refiners run in the coarse and
+    the upsampling pass), and the padding pass only pads convs whose weights are constants."""
+    inits = {t.name for t in model.graph.initializer}
+    alias = {n.output[0]: n.input[0] for n in model.graph.node if n.op_type == "Identity" and n.input[0] in inits}
+    if not alias:
+        return model
+    outputs = {o.name for o in model.graph.output}
+    keep = [n for n in model.graph.node if not (n.op_type == "Identity" and n.output[0] in alias
+                                                 and n.output[0] not in outputs)]
+    for node in keep:
+        for i, name in enumerate(node.input):
+            if name in alias and name not in outputs:
+                node.input[i] = alias[name]
+    del model.graph.node[:]
+    model.graph.node.extend(keep)
+    return model
 
 
 def ort_session(path: str | Path, threads: int = 0):
@@ -97,43 +100,13 @@ def run_ort(session, query: np.ndarray, refs: np.ndarray) -> dict[str, np.ndarra
     return dict(zip(OUTPUT_NAMES, outs))
 
 
-def _conv_weights(model) -> dict[str, list[int]]:
-    dims = {t.name: list(t.dims) for t in model.graph.initializer}
-    for node in model.graph.node:  # constant folding may leave weights as Constant nodes
-        if node.op_type == "Constant":
-            for a in node.attribute:
-                if a.name == "value":
-                    dims[node.output[0]] = list(a.t.dims)
-    return dims
-
-
-def conv_channel_report(path: str | Path, multiple: int = 8, allow_image_input: bool = False) -> list[str]:
-    """Conv nodes whose input or output channel count is not a multiple of `multiple` (empty list = all padded).
-    allow_image_input: accept input channel counts of 1 and 3 (convs reading the image itself)."""
-    import onnx
-
-    model = onnx.load(str(path), load_external_data=False)
-    weights = _conv_weights(model)
-    bad = []
-    for node in model.graph.node:
-        if node.op_type != "Conv":
-            continue
-        if node.input[1] not in weights:
-            bad.append(f"{node.name}: weight {node.input[1]} is not a constant")
-            continue
-        dims = weights[node.input[1]]  # [out, in/groups, kh, kw]
-        group = next((a.i for a in node.attribute if a.name == "group"), 1)
-        c_out, c_in = dims[0], dims[1] * group
-        in_ok = c_in % multiple == 0 or (allow_image_input and c_in in (1, 3))
-        if c_out % multiple or not in_ok:
-            bad.append(f"{node.name}: in {c_in}, out {c_out}, group {group}")
-    return bad
+def conv_channel_report(path: str | Path, multiple: int = 8) -> list[str]:
+    """Conv nodes whose channel counts are not multiples of `multiple` ([] = every conv aligned)."""
+    return [f"{n}: out {o}, in {i}" for n, o, i in misaligned_convs(onnx.load(str(path)), multiple)]
 
 
 def float64_report(path: str | Path) -> list[str]:
     """Initializers, constants and casts of type float64 (ONNX Runtime lacks float64 kernels for most ops)."""
-    import onnx
-
     double = onnx.TensorProto.DOUBLE
     model = onnx.load(str(path), load_external_data=False)
     bad = [f"initializer {t.name}" for t in model.graph.initializer if t.data_type == double]
@@ -145,25 +118,113 @@ def float64_report(path: str | Path) -> list[str]:
 
 
 def time_torch_vs_ort(
-    matcher: nn.Module, onnx_path: str | Path, height: int, width: int, num_refs: int = 1, repeats: int = 3
+    matcher: nn.Module, onnx_path: str | Path, height: int, width: int, num_refs: int = 1, repeats: int = 3,
+    threads: int = 0,
 ) -> dict:
-    """Median wall time of torch (eager, no grad) and ONNX Runtime (CPU) on the same random input."""
-    query = torch.rand(1, 3, height, width)
-    refs = torch.rand(num_refs, 3, height, width)
-    session = ort_session(onnx_path)
+    """Median wall time of torch (eager, no grad) and ONNX Runtime (CPU) on the same random input, plus
+    their max abs differences. For `imloc bench export`."""
+    query, refs = example_inputs({}, (height, width), num_refs)
+    session = ort_session(onnx_path, threads)
     times: dict[str, list[float]] = {"torch": [], "ort": []}
     with torch.no_grad():
-        for _ in range(repeats + 1):  # first run of each is warm-up
+        for _ in range(repeats + 1):  # the first run of each is warm-up
             t0 = time.perf_counter()
-            ref = matcher({"query": query, "refs": refs})
+            want = matcher({"query": query, "refs": refs})
             times["torch"].append(time.perf_counter() - t0)
             t0 = time.perf_counter()
             got = run_ort(session, query.numpy(), refs.numpy())
             times["ort"].append(time.perf_counter() - t0)
     t_torch, t_ort = float(np.median(times["torch"][1:])), float(np.median(times["ort"][1:]))
     return {
-        "height": height, "width": width, "num_refs": num_refs, "repeats": repeats,
+        "resolution": [height, width], "num_refs": num_refs, "repeats": repeats,
         "torch_s": t_torch, "ort_s": t_ort, "ort_over_torch": t_ort / t_torch,
-        "max_abs_diff_warp": float(np.abs(got["warp"] - ref["warp"].numpy()).max()),
-        "max_abs_diff_certainty": float(np.abs(got["certainty"] - ref["certainty"].numpy()).max()),
+        **{f"max_abs_diff_{k}": float(np.abs(got[k] - want[k].numpy()).max()) for k in OUTPUT_NAMES},
     }
+
+
+def bench_tiny_roma(
+    weights: str | Path | None = None, resolution: tuple[int, int] = (560, 560), num_refs: int = 1, repeats: int = 3,
+    work_dir: str | Path | None = None,
+) -> dict:
+    """tiny RoMa torch vs ORT at `resolution` (random weights of the real architecture when `weights` is None:
+    timing does not depend on the values). Exports into `work_dir` (a temp folder by default)."""
+    import tempfile
+
+    from imloc.export.models.tiny_roma import build_tiny_roma, load_tiny_roma
+
+    model = load_tiny_roma(weights) if weights else build_tiny_roma()
+    with tempfile.TemporaryDirectory(dir=work_dir) as tmp:
+        path = Path(tmp) / "tiny_roma.onnx"
+        t0 = time.perf_counter()
+        padded = export_dense_matcher(model, path, *resolution)
+        export_s = time.perf_counter() - t0
+        result = time_torch_vs_ort(model, path, *resolution, num_refs=num_refs, repeats=repeats)
+    return {"model": "tiny_roma", "weights": str(weights) if weights else "random", "export_s": export_s,
+            "padded_convs": padded, **result}
+
+
+# --- registry entries -------------------------------------------------------------------------------------
+
+_IO_IN = [
+    IO("query", [1, 3, "H", "W"], "float32", "query RGB in [0, 1] (normalisation is inside the graph)"),
+    IO("refs", ["B", 3, "H", "W"], "float32", "B map images, RGB in [0, 1]"),
+]
+_IO_OUT = [
+    IO("warp", ["B", "H", "W", 4], "float32", "query xy, ref xy in [-1, 1] (RoMa's convention), on the query grid"),
+    IO("certainty", ["B", "H", "W"], "float32", "match probability (after sigmoid), query->ref"),
+    IO("warp_rev", ["B", "H", "W", 4], "float32", "query xy, ref xy in [-1, 1], on the ref grid (ref->query)"),
+    IO("certainty_rev", ["B", "H", "W"], "float32", "match probability, ref->query"),
+]
+
+
+def _build_tiny(conf: dict, weights: str | None) -> nn.Module:
+    from imloc.export.models.tiny_roma import build_tiny_roma, load_tiny_roma
+
+    model = load_tiny_roma(weights, conf) if weights else build_tiny_roma(conf)
+    return DenseMatcherGraph(model).eval()
+
+
+def _build_roma(conf: dict, weights: str | None) -> nn.Module:
+    from imloc.export.models.roma import load_roma
+
+    conf = dict(conf)
+    dinov2 = conf.pop("dinov2_weights")
+    if not weights or not dinov2:
+        raise ModelError("RoMa needs --weights roma_outdoor.pth (or roma_indoor.pth) and the config key "
+                         "dinov2_weights=dinov2_vitl14_pretrain.pth")
+    return DenseMatcherGraph(load_roma(weights, dinov2, conf)).eval()
+
+
+def _roma_default_conf() -> dict:
+    from imloc.export.models.roma import RoMa
+
+    return {**RoMa.default_conf, "dinov2_weights": None}
+
+
+TINY_ROMA_SPEC = ExportSpec(
+    name="tiny_roma",
+    kind="dense_matcher",
+    build=_build_tiny,
+    default_conf={"exact_softmax": False},
+    example_inputs=example_inputs,
+    inputs=_IO_IN,
+    outputs=_IO_OUT,
+    dynamic_axes=DYNAMIC_AXES,
+    default_resolution=(560, 560),
+    description="tiny RoMa v1 dense matcher, bidirectional, query features once (tiny_roma_v1_outdoor.pth)",
+    extra={"bidirectional": True, "output_resolution": "input", "internal_multiple": 32},
+)
+
+ROMA_SPEC = ExportSpec(
+    name="roma",
+    kind="dense_matcher",
+    build=_build_roma,
+    default_conf=_roma_default_conf(),
+    example_inputs=example_inputs,
+    inputs=_IO_IN,
+    outputs=_IO_OUT,
+    dynamic_axes=DYNAMIC_AXES,
+    default_resolution=(864, 864),  # = upsample_res: the graph input; the coarse pass resizes to coarse_res
+    description="RoMa dense matcher (coarse GP + refiners + upsampling), bidirectional (roma_outdoor/indoor.pth)",
+    extra={"bidirectional": True, "output_resolution": "input"},
+)

@@ -7,7 +7,7 @@ from functools import lru_cache
 
 import torch
 import torch.nn.functional as F
-from imloc.export.models.roma_common import coords_grid
+from imloc.export.models.roma_common import coords_grid, untraced
 from torch import nn
 
 
@@ -15,11 +15,12 @@ from torch import nn
 def _window(radius: int, h: int, w: int) -> torch.Tensor:
     """[k, k, 2] offsets (x, y) in normalised units, rows by dy (a cached constant for tracing)."""
     k = 2 * radius + 1
-    gy, gx = torch.meshgrid(
-        torch.linspace(-2 * radius / h, 2 * radius / h, k), torch.linspace(-2 * radius / w, 2 * radius / w, k),
-        indexing="ij",
-    )
-    return torch.stack((gx, gy), dim=-1)
+    with untraced():
+        gy, gx = torch.meshgrid(
+            torch.linspace(-2 * radius / h, 2 * radius / h, k), torch.linspace(-2 * radius / w, 2 * radius / w, k),
+            indexing="ij",
+        )
+        return torch.stack((gx, gy), dim=-1)
 
 
 def local_correlation(feat0: torch.Tensor, feat1: torch.Tensor, warp: torch.Tensor, radius: int) -> torch.Tensor:
@@ -30,7 +31,7 @@ def local_correlation(feat0: torch.Tensor, feat1: torch.Tensor, warp: torch.Tens
     (a whole window at the coarsest scale is C * h * w * 225 floats per pair)."""
     b, c, h, w = feat0.shape
     k = 2 * radius + 1
-    windows = _window(radius, h, w).to(warp.dtype)
+    windows = _window(radius, int(h), int(w)).to(warp.dtype)
     base = warp.permute(0, 2, 3, 1)  # [B, h, w, 2]
     feat0 = feat0 / c**0.5
     rows = []
