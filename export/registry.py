@@ -15,6 +15,12 @@ MODELS: dict[str, str] = {
     "lightglue": "imloc.export.models.lightglue:SPEC",
     "xfeat_dense": "imloc.export.models.xfeat_dense:SPEC",
     "xfeat_dense_match": "imloc.export.models.xfeat_dense:MATCH_SPEC",
+    "xfeat_gem_pyr": "imloc.export.models.default_retrieval:SPEC",
+    "xfeat_gem": "imloc.export.models.default_retrieval:GEM_SPEC",
+    "xfeat_mean_pyr": "imloc.export.models.default_retrieval:MEAN_PYR_SPEC",
+    "netvlad": "imloc.export.models.netvlad:SPEC",
+    "eigenplaces": "imloc.export.models.eigenplaces:SPEC",
+    "megaloc": "imloc.export.models.megaloc:SPEC",
 }
 
 

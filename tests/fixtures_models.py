@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 # Models the fixture exports: the sparse matchers (always), plus whatever other helpers register here.
-FIXTURE_MODELS = ["xfeat", "lighterglue", "disk", "lightglue"]
+FIXTURE_MODELS = ["xfeat", "lighterglue", "disk", "lightglue", "xfeat_gem_pyr"]  # + the default retrieval model
 
 
 def _export_missing(folder: Path, names: list[str]) -> Path:

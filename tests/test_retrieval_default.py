@@ -1,4 +1,5 @@
-"""The default retrieval model (pooled XFeat features, shipped weights): ONNX parity and real recall."""
+"""The default retrieval model (pooled XFeat features, shipped weights): ONNX parity and real recall.
+`models_dir` (tests/fixtures_models.py) exports it with `export_model`, as `imloc export xfeat_gem_pyr` does."""
 
 import numpy as np
 import pytest
@@ -6,17 +7,9 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from imloc.export.models.default_retrieval import DEFAULT_NAME, VARIANTS, build  # noqa: E402
-from imloc.export.retrieval_export import export_default_retrieval  # noqa: E402
 from imloc.runtime.images import resize_image, to_tensor  # noqa: E402
 from imloc.runtime.retrieval import Retriever, retrieve  # noqa: E402
 from imloc.tools.bench_retrieval import pose_distances, recall_at_k  # noqa: E402
-
-
-@pytest.fixture(scope="module")
-def models_dir(tmp_path_factory):
-    out = tmp_path_factory.mktemp("retrieval_models")
-    export_default_retrieval(out, [DEFAULT_NAME])
-    return out
 
 
 def _read(seven_scenes, stem):
@@ -27,7 +20,7 @@ def _read(seven_scenes, stem):
 
 def test_default_variant_dims():
     assert build(DEFAULT_NAME).descriptor_dim == 640
-    assert {"xfeat-gem", "xfeat-mean-pyr"} <= set(VARIANTS)
+    assert {"xfeat_gem", "xfeat_mean_pyr"} <= set(VARIANTS)
 
 
 def test_ort_matches_torch_on_real_images(models_dir, seven_scenes):

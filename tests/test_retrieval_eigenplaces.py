@@ -7,7 +7,7 @@ torch = pytest.importorskip("torch")
 
 from imloc.export.models.eigenplaces import EigenPlaces, load_eigenplaces  # noqa: E402
 from imloc.export.models.resnet import build_resnet_trunk, torchvision_to_trunk_keys  # noqa: E402
-from imloc.export.retrieval_export import export_retrieval  # noqa: E402
+from imloc.export.onnx_export import export_model  # noqa: E402
 from imloc.maps.errors import ModelError  # noqa: E402
 
 # Keys and shapes of the official `ResNet50_2048_eigenplaces.pth` (GeoLocalizationNet_: Sequential backbone of
@@ -76,7 +76,6 @@ def test_bad_checkpoints_name_the_keys(tmp_path):
 
 
 def test_onnx_parity_on_real_frame(tmp_path, seven_scenes):
-    from imloc.export.manifest import update_manifest
     from imloc.maps.readers.base import read_rgb
     from imloc.runtime.images import resize_image, to_tensor
     from imloc.runtime.retrieval import Retriever
@@ -88,8 +87,8 @@ def test_onnx_parity_on_real_frame(tmp_path, seven_scenes):
     torch.save(state, ckpt)
     model = load_eigenplaces(ckpt)  # the path a user's file takes
     assert model.descriptor_dim == 512
-    entry = export_retrieval(model, tmp_path / "eigenplaces.onnx", model.conf["resize"], 512, weights=ckpt)
-    update_manifest(tmp_path, {"eigenplaces": entry})
+    entry = export_model("eigenplaces", tmp_path, weights=ckpt, log=lambda m: None)  # `imloc export eigenplaces`
+    assert entry["config"]["descriptor_dim"] == 512 and entry["outputs"][0]["shape"] == [1, 512]
     retriever = Retriever(tmp_path, "eigenplaces")
     image = read_rgb(seven_scenes / "frames" / "frame-000300.color.jpg")
     size = retriever.input_size(640, 480)

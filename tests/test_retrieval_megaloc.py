@@ -9,6 +9,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from imloc.export.models.megaloc import MegaLoc, load_megaloc, log_optimal_transport  # noqa: E402
+from imloc.export.onnx_export import export_model  # noqa: E402
 from imloc.maps.errors import ModelError  # noqa: E402
 
 SMALL = {"resize": {"mode": "fixed", "size": [224, 168], "multiple": 14}}  # 16 x 12 patches: a short test
@@ -82,8 +83,6 @@ def test_bad_checkpoints_name_the_keys(tmp_path):
 
 @pytest.mark.slow  # ViT-B/14 export: ~50 s on 2 cores
 def test_onnx_parity_on_real_frame(tmp_path, seven_scenes):
-    from imloc.export.manifest import update_manifest
-    from imloc.export.retrieval_export import export_retrieval
     from imloc.maps.readers.base import read_rgb
     from imloc.runtime.images import resize_image, to_tensor
     from imloc.runtime.retrieval import Retriever
@@ -92,8 +91,7 @@ def test_onnx_parity_on_real_frame(tmp_path, seven_scenes):
     _random_checkpoint(ckpt)
     model = load_megaloc(ckpt, SMALL)
     assert model.descriptor_dim == 512
-    entry = export_retrieval(model, tmp_path / "megaloc.onnx", model.conf["resize"], 512, weights=ckpt)
-    update_manifest(tmp_path, {"megaloc": entry})
+    export_model("megaloc", tmp_path, conf=SMALL, weights=ckpt, log=lambda m: None)
     retriever = Retriever(tmp_path, "megaloc")
     assert retriever.input_size(640, 480) == (224, 168)
     image = read_rgb(seven_scenes / "frames" / "frame-000900.color.jpg")

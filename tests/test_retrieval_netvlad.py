@@ -9,6 +9,7 @@ torch = pytest.importorskip("torch")
 scipy_io = pytest.importorskip("scipy.io")
 
 from imloc.export.models.netvlad import NetVLAD, NetVLADLayer, convert_mat, load_netvlad  # noqa: E402
+from imloc.export.onnx_export import export_model  # noqa: E402
 from imloc.maps.errors import ModelError  # noqa: E402
 
 WHITEN = 64
@@ -125,8 +126,6 @@ def test_without_whitening(official, tmp_path):
 
 @pytest.mark.slow  # VGG16 export: ~25 s on 2 cores
 def test_onnx_parity_on_real_frame(official, seven_scenes):
-    from imloc.export.manifest import update_manifest
-    from imloc.export.retrieval_export import export_retrieval
     from imloc.maps.readers.base import read_rgb
     from imloc.runtime.images import resize_image, to_tensor
     from imloc.runtime.retrieval import Retriever
@@ -134,8 +133,7 @@ def test_onnx_parity_on_real_frame(official, seven_scenes):
     folder, _ = official
     ckpt = folder / "Pitts30K_struct.mat"
     model = load_netvlad(ckpt)
-    entry = export_retrieval(model, folder / "netvlad.onnx", model.conf["resize"], WHITEN, weights=ckpt)
-    update_manifest(folder, {"netvlad": entry})
+    export_model("netvlad", folder, weights=ckpt, log=lambda m: None)
     retriever = Retriever(folder, "netvlad")
     image = resize_image(read_rgb(seven_scenes / "frames" / "frame-000700.color.jpg"), 320, 240)
     x = to_tensor(image)  # the graph at a smaller size than the policy's, to keep the test short

@@ -15,8 +15,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import torch
-from imloc.export.models.retrieval_common import l2n, resize_policy
-from imloc.export.models.xfeat import load_backbone
+from imloc.export.models.retrieval_common import l2n, resize_policy, retrieval_spec
+from imloc.export.models.xfeat import load_backbone, shipped_weights
 from torch import nn
 
 default_conf = {
@@ -27,11 +27,11 @@ default_conf = {
 }
 
 VARIANTS = {
-    "xfeat-gem-pyr": {"pooling": "gem", "grid_levels": (1, 2)},  # the default
-    "xfeat-gem": {"pooling": "gem", "grid_levels": (1,)},
-    "xfeat-mean-pyr": {"pooling": "mean", "grid_levels": (1, 2)},
+    "xfeat_gem_pyr": {"pooling": "gem", "grid_levels": (1, 2)},  # the default
+    "xfeat_gem": {"pooling": "gem", "grid_levels": (1,)},
+    "xfeat_mean_pyr": {"pooling": "mean", "grid_levels": (1, 2)},
 }
-DEFAULT_NAME = "xfeat-gem-pyr"
+DEFAULT_NAME = "xfeat_gem_pyr"
 
 
 class XFeatRetrieval(nn.Module):
@@ -75,3 +75,20 @@ def build(name: str = DEFAULT_NAME, weights: str | Path | None = None) -> XFeatR
     if name not in VARIANTS:
         raise ValueError(f"unknown XFeat retrieval variant {name!r}; expected one of {sorted(VARIANTS)}")
     return XFeatRetrieval(VARIANTS[name], weights).eval()
+
+
+def _spec(name: str):
+    return retrieval_spec(
+        name,
+        lambda conf, weights: XFeatRetrieval(conf, weights),
+        {**default_conf, **VARIANTS[name]},
+        f"global descriptor: XFeat dense features, {VARIANTS[name]['pooling']} pooling over grids "
+        f"{VARIANTS[name]['grid_levels']} (shipped weights, no training)",
+        shipped_weights=shipped_weights,
+        extra={"default": name == DEFAULT_NAME},
+    )
+
+
+SPEC = _spec("xfeat_gem_pyr")
+GEM_SPEC = _spec("xfeat_gem")
+MEAN_PYR_SPEC = _spec("xfeat_mean_pyr")

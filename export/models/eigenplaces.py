@@ -12,7 +12,7 @@ from pathlib import Path
 import torch
 from imloc.export.models.dinov2 import load_checked, read_checkpoint
 from imloc.export.models.resnet import build_resnet_trunk
-from imloc.export.models.retrieval_common import GeM, ImageNetNorm, l2n, resize_policy
+from imloc.export.models.retrieval_common import GeM, ImageNetNorm, l2n, resize_policy, retrieval_spec
 from imloc.maps.errors import ModelError
 from torch import nn
 
@@ -60,3 +60,11 @@ def load_eigenplaces(checkpoint: str | Path | dict[str, torch.Tensor], backbone:
                          f"its first keys: {', '.join(list(state)[:5])}")
     model = EigenPlaces({"backbone": backbone, "descriptor_dim": int(fc.shape[0])})
     return load_checked(model, state, "EigenPlaces").eval()
+
+
+SPEC = retrieval_spec(
+    "eigenplaces",
+    lambda conf, weights: load_eigenplaces(weights, conf["backbone"]),
+    default_conf,
+    "EigenPlaces ResNet-50 + GeM + FC (official torch-hub checkpoint, e.g. ResNet50_2048_eigenplaces.pth)",
+)

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import torch
 from imloc.export.models.dinov2 import DinoVisionTransformer, load_checked, read_checkpoint
-from imloc.export.models.retrieval_common import ImageNetNorm, l2n, resize_policy
+from imloc.export.models.retrieval_common import ImageNetNorm, l2n, resize_policy, retrieval_spec
 from imloc.maps.errors import ModelError
 from torch import nn
 
@@ -135,3 +135,11 @@ def load_megaloc(checkpoint: str | Path | dict[str, torch.Tensor], conf: dict | 
         raise ModelError(f"MegaLoc checkpoint lacks aggregator.linear.weight; its first keys: {first}")
     conf = {**(conf or {}), "descriptor_dim": int(linear.shape[0])}
     return load_checked(MegaLoc(conf), state, "MegaLoc").eval()
+
+
+SPEC = retrieval_spec(
+    "megaloc",
+    lambda conf, weights: load_megaloc(weights, {"resize": conf["resize"]}),
+    default_conf,
+    "MegaLoc DINOv2 ViT-B/14 + SALAD (official megaloc.torch checkpoint)",
+)

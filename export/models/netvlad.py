@@ -19,7 +19,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from imloc.export.models.dinov2 import load_checked, read_checkpoint
-from imloc.export.models.retrieval_common import resize_policy
+from imloc.export.models.retrieval_common import resize_policy, retrieval_spec
 from imloc.export.models.vgg import build_vgg
 from imloc.maps.errors import ModelError
 from torch import nn
@@ -146,3 +146,11 @@ def load_netvlad(checkpoint: str | Path | dict[str, torch.Tensor]) -> NetVLAD:
 def convert_mat(mat_path: str | Path, pth_path: str | Path) -> None:
     """Write the `.pth` layout of an official `.mat` (so later loads need no scipy)."""
     torch.save(state_from_mat(mat_path), str(pth_path))
+
+
+SPEC = retrieval_spec(
+    "netvlad",
+    lambda conf, weights: load_netvlad(weights),
+    default_conf,
+    "NetVLAD VGG16 + 64 clusters + PCA whitening (official Pitts30K_struct.mat, or its converted .pth)",
+)
