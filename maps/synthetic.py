@@ -35,6 +35,7 @@ default_conf = {
     "supersample": 2,
     "map_every": 4,  # frames 0, 4, 8, ... are mapping images
     "query_offset": 2,  # frames 2, 6, 10, ... are queries
+    "frames_per_loop": None,  # trajectory speed: one loop of the room per this many frames (None: all frames)
 }
 
 # Lighting baked into the textures (view-independent, so views stay photometrically consistent).
@@ -308,15 +309,17 @@ def look_rotation(forward: np.ndarray, roll: float = 0.0) -> np.ndarray:
     return np.stack([right, down, f])
 
 
-def trajectory(num_frames: int, seed: int = 0, room_size=default_conf["room_size"]) -> list[tuple]:
+def trajectory(
+    num_frames: int, seed: int = 0, room_size=default_conf["room_size"], frames_per_loop: int | None = None
+) -> list[tuple]:
     """A smooth closed walk through the middle of the room looking out at the walls, with handheld wobble:
-    one loop over `num_frames` frames. Returns world-to-camera (R, t) per frame."""
+    one loop per `frames_per_loop` frames (default `num_frames`: one loop). Returns world-to-camera (R, t) per frame."""
     rng = np.random.default_rng(seed + 7919)
     sx, sy, _ = room_size
     phase = rng.uniform(0, 2 * np.pi, 8)
     poses = []
     for k in range(num_frames):
-        a = 2 * np.pi * k / num_frames
+        a = 2 * np.pi * k / (frames_per_loop or num_frames)
         pos = np.array([
             0.16 * sx * np.cos(a) + 0.04 * sx * np.sin(3 * a + phase[0]),
             0.16 * sy * np.sin(a) + 0.04 * sy * np.sin(2 * a + phase[1]),
@@ -362,7 +365,7 @@ def make_synthetic_scene(
     if offset == 0:
         raise InputError("query_offset must not be a multiple of map_every (queries would be mapping images)")
     scene = build_scene(seed, conf)
-    poses = trajectory(num_frames, seed, scene.room_size)
+    poses = trajectory(num_frames, seed, scene.room_size, conf["frames_per_loop"])
     for sub in ("images", "depth"):
         (out_dir / sub).mkdir(parents=True, exist_ok=True)
     list_path.unlink(missing_ok=True)  # a half-written folder must not look complete

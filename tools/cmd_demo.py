@@ -27,9 +27,13 @@ default_conf = {
     "seed": 0,
     "presets": ("micro", "nano"),
     "matcher": "xfeat+lighterglue",
-    "topk": 5,
+    "topk": 3,  # map images matched per query
+    "export_keypoints": 1024,  # keypoints of an extractor the demo exports itself (enough for 280 px map images)
     "recall": (0.05, 5.0),  # metres, degrees
 }
+
+
+DEMO_RETRIEVAL = "xfeat_gem_pyr"  # the retrieval model with shipped weights (pooled XFeat features)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -121,11 +125,55 @@ def run(args: argparse.Namespace) -> int:
 def make_scene(work: Path, conf: dict) -> Path:
     from imloc.maps.synthetic import make_synthetic_scene
 
-    return make_synthetic_scene(work / "scene", seed=conf["seed"], num_frames=conf["frames"], size=conf["size"])
+    # A fixed walking speed (one loop per 160 frames): fewer frames cover less of the room, at the same baselines.
+    return make_synthetic_scene(work / "scene", seed=conf["seed"], num_frames=conf["frames"], size=conf["size"],
+                                conf={"frames_per_loop": 160})
+
+
+def missing_models(models_dir: Path, matcher: str) -> list[str]:
+    """Models the demo needs that `models_dir` lacks: the matcher pipeline's graphs and a retrieval model."""
+    matching = _need("imloc.runtime.matching", "runtime matching")
+    if matcher in matching.DENSE_PIPELINES:
+        needed = [matching.DENSE_PIPELINES[matcher]]
+    elif matcher in matching.PIPELINES:
+        needed = [m for m in matching.PIPELINES[matcher] if m]
+    else:
+        known = ", ".join([*matching.PIPELINES, *matching.DENSE_PIPELINES])
+        raise InputError(f"unknown matcher {matcher!r}; known: {known}")
+    if not (models_dir / "manifest.json").is_file():
+        return [*needed, "retrieval"]
+    from imloc.runtime.models import read_manifest
+
+    models = read_manifest(models_dir)["models"]
+    missing = [m for m in needed if m not in models]
+    if not any(e.get("kind") == "retrieval" for e in models.values()):
+        missing.append("retrieval")
+    return missing
 
 
 def ensure_models(models_dir: Path, matcher: str, explicit: bool) -> None:
-    raise ImlocError("the demo needs the export stage (imloc.export), which this build does not have yet")
+    """Export what the demo needs into `models_dir` unless it is there already (a given --models must be
+    complete). Extractors are exported with `export_keypoints` keypoints: the matcher's cost grows with K^2."""
+    missing = missing_models(models_dir, matcher)
+    if not missing:
+        return
+    if explicit:
+        raise InputError(f"models folder {models_dir} lacks {', '.join(missing)} for matcher {matcher} "
+                         "(run `imloc export` into it, or leave --models out to export into the work folder)")
+    try:
+        import torch  # noqa: F401  (the export stage needs it; the rest of the demo does not)
+    except ImportError:
+        raise ImlocError("exporting the models needs torch: pip install -e \".[export]\" (or pass --models DIR "
+                         "with exported models)") from None
+    onnx_export = _need("imloc.export.onnx_export", "export")
+    registry = _need("imloc.export.registry", "export registry")
+    if "retrieval" in missing:
+        missing[missing.index("retrieval")] = DEMO_RETRIEVAL
+    for i, name in enumerate(missing):
+        spec = registry.get_spec(name)
+        conf = {"num_keypoints": default_conf["export_keypoints"]} if "num_keypoints" in spec.default_conf else {}
+        print(f"  exporting {name} ({i + 1}/{len(missing)}) into {models_dir}", flush=True)
+        onnx_export.export_model(name, models_dir, conf=conf, log=lambda m: None)
 
 
 def pack_map(scene_list: Path, out: Path, preset: str) -> Path:
