@@ -35,20 +35,21 @@ def test_extractor_matches_torch(models_dir, seven_scenes, name):
         assert out[2].shape == (1, conf["num_keypoints"], conf["descriptor_dim"])
         result = compare_extractor(out, reference(image))
         assert result["same_keypoints"], result
-        assert result["max_abs_diff"] <= TOL, result
+        assert result["max_abs_diff"] <= TOL, result  # keypoints and descriptors
+        assert result["scores_max_rel_diff"] <= TOL, result
         norms = np.linalg.norm(out[2][0][out[1][0] > 0], axis=-1)
         np.testing.assert_allclose(norms, 1.0, atol=1e-5)
 
 
-@pytest.mark.parametrize("name", ["lighterglue", "lightglue"])
-def test_matcher_matches_torch(models_dir, seven_scenes, name):
+def check_matcher(models_dir, seven_scenes, name, top):
     manifest = load_manifest(models_dir)
     extractor = manifest["models"][name]["config"]["pairs_with"]
     ex = open_session(models_dir, extractor, manifest)
     feats = []
     for image in frames(seven_scenes):
         k, s, d = ex.run(None, {"image": image})
-        keep = s[0] > 0
+        keep = np.argsort(-s[0])[:top]
+        keep = keep[s[0][keep] > 0]
         feats.append((k[:, keep], d[:, keep]))
     (k0, d0), (k1, d1) = feats
     size = np.array([[640.0, 480.0]], np.float32)
@@ -56,11 +57,25 @@ def test_matcher_matches_torch(models_dir, seven_scenes, name):
     out = open_session(models_dir, name, manifest).run(None, feeds)
     assert out[0].dtype == np.int64 and out[0].shape == (1, k0.shape[1])
     ref = ReferenceMatcher(name, None)(k0, k1, d0, d1, size, size)
-    exact = ReferenceMatcher(name, None, dtype=torch.float64)(k0, k1, d0, d1, size, size)
-    result = compare_matcher(out, ref, exact)
-    assert result["num_matches"] > 200, result  # consecutive-ish frames of one scene: plenty of matches
+    result = compare_matcher(out, ref)
+    assert result["num_matches"] > 200, result  # nearby frames of one scene: plenty of matches
     assert result["num_different_matches"] == 0, result
-    # Scores: at 2-4K keypoints float32 rounding alone moves them by ~2e-4 (torch fp32 vs fp64), so the graph
-    # must be as close to the float64 answer as torch fp32 is (and within 1e-3 of torch fp32)
-    assert result["onnx_vs_float64"] <= max(TOL, 2 * result["torch_vs_float64"]), result
+    if result["max_abs_diff"] > TOL:
+        # At thousands of keypoints float32 rounding alone moves LightGlue's scores by ~2e-4 (torch fp32 vs
+        # fp64): then the graph must be as close to the float64 answer as torch fp32 is.
+        exact = ReferenceMatcher(name, None, dtype=torch.float64)(k0, k1, d0, d1, size, size)
+        result = compare_matcher(out, ref, exact)
+        assert result["onnx_vs_float64"] <= max(TOL, 2 * result["torch_vs_float64"]), result
     assert result["max_abs_diff"] <= 1e-3, result
+
+
+@pytest.mark.parametrize("name", ["lighterglue", "lightglue"])
+def test_matcher_matches_torch(models_dir, seven_scenes, name):
+    """The strongest 1024 keypoints of each frame (keeps the float64 reference fast)."""
+    check_matcher(models_dir, seven_scenes, name, top=1024)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["lighterglue", "lightglue"])
+def test_matcher_matches_torch_all_keypoints(models_dir, seven_scenes, name):
+    check_matcher(models_dir, seven_scenes, name, top=None)
