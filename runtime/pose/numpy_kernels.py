@@ -33,22 +33,26 @@ def score_hypotheses(
         Rk, tk = (R, t) if data.single_camera else data.camera_poses(R, t, k)
         D = _design(data, sl)
         thr2, w = data.thr2[sl], data.w[sl]
-        Q = _fused_rows(Rk, tk)  # [M, 3, 12]
-        chunk = max(1, _BLOCK_ELEMENTS // (3 * n))
+        Q = _fused_rows(Rk, tk).transpose(1, 0, 2)  # [3, M, 12]: all a-rows, then b-rows, then z-rows
+        thr2_b = np.broadcast_to(thr2, (min(M, max(1, _BLOCK_ELEMENTS // (3 * n))), n))
+        chunk = thr2_b.shape[0]
         for s in range(0, M, chunk):
+            m = min(chunk, M - s)
             # One product gives a = X - u Z, b = Y - v Z and Z per (hypothesis, point); r^2 = (a^2 + b^2) / Z^2.
-            Y = (Q[s : s + chunk].reshape(-1, 12) @ D).reshape(-1, 3, n)
-            a, b, z = Y[:, 0], Y[:, 1], Y[:, 2]
-            a *= a
-            b *= b
+            Y = (np.ascontiguousarray(Q[:, s : s + m]).reshape(-1, 12) @ D).reshape(3, m, n)
+            a, b, z = Y[0], Y[1], Y[2]
+            front = z > 0
+            np.multiply(a, a, out=a)
+            np.multiply(b, b, out=b)
             a += b
-            z2 = z * z
+            np.multiply(z, z, out=b)
             with np.errstate(divide="ignore", invalid="ignore"):
-                a /= z2
-            inl = (a < thr2) & (z > 0)
-            r2 = np.where(inl, a, thr2)
-            score[s : s + chunk] += r2 @ w
-            count[s : s + chunk] += np.count_nonzero(inl, axis=1)
+                a /= b
+            inl = a < thr2
+            inl &= front
+            np.copyto(a, thr2_b[:m], where=~inl)
+            score[s : s + m] += a @ w
+            count[s : s + m] += np.count_nonzero(inl, axis=1)
     return score, count
 
 

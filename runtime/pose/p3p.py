@@ -37,23 +37,18 @@ def p3p(x: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarra
         b13 = np.einsum("bi,bi->b", x[:, 0], x[:, 2])
         b23 = np.einsum("bi,bi->b", x[:, 1], x[:, 2])
 
-        zero = np.zeros(B)
-        D1 = np.stack(
-            [
-                np.stack([a23, -a23 * b12, zero], -1),
-                np.stack([-a23 * b12, a23 - a12, a12 * b23], -1),
-                np.stack([zero, a12 * b23, -a12], -1),
-            ],
-            -2,
-        )
-        D2 = np.stack(
-            [
-                np.stack([a23, zero, -a23 * b13], -1),
-                np.stack([zero, -a13, a13 * b23], -1),
-                np.stack([-a23 * b13, a13 * b23, a23 - a13], -1),
-            ],
-            -2,
-        )
+        D1 = np.zeros((B, 3, 3))
+        D1[:, 0, 0] = a23
+        D1[:, 0, 1] = D1[:, 1, 0] = -a23 * b12
+        D1[:, 1, 1] = a23 - a12
+        D1[:, 1, 2] = D1[:, 2, 1] = a12 * b23
+        D1[:, 2, 2] = -a12
+        D2 = np.zeros((B, 3, 3))
+        D2[:, 0, 0] = a23
+        D2[:, 0, 2] = D2[:, 2, 0] = -a23 * b13
+        D2[:, 1, 1] = -a13
+        D2[:, 1, 2] = D2[:, 2, 1] = a13 * b23
+        D2[:, 2, 2] = a23 - a13
         DX1, DX2 = _adjugate_columns(D1), _adjugate_columns(D2)
 
         # det(D1 + gamma * D2) = c3 gamma^3 + c2 gamma^2 + c1 gamma + c0; one real root is enough.
@@ -70,11 +65,11 @@ def p3p(x: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarra
         # Inverse of [dX12, dX13, dX12 x dX13] (columns) from cross products; collinear or coincident
         # world points make it singular and those samples get no solution.
         A0, A1 = dX12, dX13
-        A2 = np.cross(A0, A1)
+        A2 = _cross(A0, A1)
         det = np.einsum("bi,bi->b", A2, A2)
         scale = np.maximum(a12, a13)
         solvable = np.isfinite(det) & (det > 1e-12 * scale * scale)
-        XX = np.stack([np.cross(A1, A2), np.cross(A2, A0), A2], axis=1) / np.where(solvable, det, np.nan)[:, None, None]
+        XX = np.stack([_cross(A1, A2), _cross(A2, A0), A2], axis=1) / np.where(solvable, det, np.nan)[:, None, None]
 
         lams, oks = [], []
         for sign in (1.0, -1.0):
@@ -89,7 +84,7 @@ def p3p(x: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarra
         xb, Xb = x[b_idx], X[b_idx]
         v1 = lam[:, 0:1] * xb[:, 0] - lam[:, 1:2] * xb[:, 1]
         v2 = lam[:, 0:1] * xb[:, 0] - lam[:, 2:3] * xb[:, 2]
-        R = _stack_columns(v1, v2, np.cross(v1, v2)) @ XX[b_idx]
+        R = _stack_columns(v1, v2, _cross(v1, v2)) @ XX[b_idx]
         t = lam[:, 0:1] * xb[:, 0] - np.einsum("bij,bj->bi", R, Xb[:, 0])
         good = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(axis=1)
         valid[b_idx[~good], slot[~good]] = False
@@ -104,23 +99,18 @@ def p3p(x: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarra
         b13 = np.einsum("bi,bi->b", x[:, 0], x[:, 2])
         b23 = np.einsum("bi,bi->b", x[:, 1], x[:, 2])
 
-        zero = np.zeros(B)
-        D1 = np.stack(
-            [
-                np.stack([a23, -a23 * b12, zero], -1),
-                np.stack([-a23 * b12, a23 - a12, a12 * b23], -1),
-                np.stack([zero, a12 * b23, -a12], -1),
-            ],
-            -2,
-        )
-        D2 = np.stack(
-            [
-                np.stack([a23, zero, -a23 * b13], -1),
-                np.stack([zero, -a13, a13 * b23], -1),
-                np.stack([-a23 * b13, a13 * b23, a23 - a13], -1),
-            ],
-            -2,
-        )
+        D1 = np.zeros((B, 3, 3))
+        D1[:, 0, 0] = a23
+        D1[:, 0, 1] = D1[:, 1, 0] = -a23 * b12
+        D1[:, 1, 1] = a23 - a12
+        D1[:, 1, 2] = D1[:, 2, 1] = a12 * b23
+        D1[:, 2, 2] = -a12
+        D2 = np.zeros((B, 3, 3))
+        D2[:, 0, 0] = a23
+        D2[:, 0, 2] = D2[:, 2, 0] = -a23 * b13
+        D2[:, 1, 1] = -a13
+        D2[:, 1, 2] = D2[:, 2, 1] = a13 * b23
+        D2[:, 2, 2] = a23 - a13
         DX1, DX2 = _adjugate_columns(D1), _adjugate_columns(D2)
 
         # det(D1 + gamma * D2) = c3 gamma^3 + c2 gamma^2 + c1 gamma + c0; one real root is enough.
@@ -135,7 +125,7 @@ def p3p(x: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarra
         s = np.sqrt(-sig2 / sig1)
 
         # Collinear or coincident world points make this singular: those samples get no solution.
-        A = _stack_columns(dX12, dX13, np.cross(dX12, dX13))
+        A = _stack_columns(dX12, dX13, _cross(dX12, dX13))
         det = np.linalg.det(A)
         solvable = np.abs(det) > 1e-12 * np.maximum(a12, a13) ** 1.5 * np.sqrt(np.maximum(a12, a13)) + 1e-300
         solvable &= np.isfinite(det)
@@ -149,7 +139,7 @@ def p3p(x: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarra
                 lam = _refine_depths(lam, a12, a13, a23, b12, b13, b23)
                 v1 = lam[:, 0:1] * x[:, 0] - lam[:, 1:2] * x[:, 1]
                 v2 = lam[:, 0:1] * x[:, 0] - lam[:, 2:3] * x[:, 2]
-                R = _stack_columns(v1, v2, np.cross(v1, v2)) @ XX
+                R = _stack_columns(v1, v2, _cross(v1, v2)) @ XX
                 t = lam[:, 0:1] * x[:, 0] - np.einsum("bij,bj->bi", R, X[:, 0])
                 ok = ok & np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(axis=1)
                 R_out[:, slot][ok] = R[ok]
@@ -159,6 +149,15 @@ def p3p(x: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return R_out, t_out, valid
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product over the last axis (np.cross costs more in axis handling than in arithmetic here)."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
+
+
 def _stack_columns(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
     return np.stack([a, b, c], axis=-1)
 
@@ -166,7 +165,7 @@ def _stack_columns(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
 def _adjugate_columns(D: np.ndarray) -> np.ndarray:
     """Columns c1 x c2, c2 x c0, c0 x c1 of a batch of 3x3 matrices (as columns)."""
     c0, c1, c2 = D[:, :, 0], D[:, :, 1], D[:, :, 2]
-    return _stack_columns(np.cross(c1, c2), np.cross(c2, c0), np.cross(c0, c1))
+    return _stack_columns(_cross(c1, c2), _cross(c2, c0), _cross(c0, c1))
 
 
 def _one_cubic_root(c2: np.ndarray, c1: np.ndarray, c0: np.ndarray) -> np.ndarray:
