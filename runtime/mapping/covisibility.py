@@ -1,0 +1,90 @@
+"""Which map images to match each map image with: by pose (shared view volume, viewing angle, parallax)
+and, where global descriptors exist, by retrieval similarity.
+
+Shared view volume: a grid of the image's pixel rays is sampled at log-spaced depths over `depth_range`;
+the overlap with another view is the fraction of those points it sees (in front, inside its image). A view
+must see at least `min_overlap` of them, look within `max_view_angle_deg` of the same direction, and see the
+shared points under a median parallax of at least `min_parallax_deg` (a too short baseline fixes no depth).
+Candidates rank by overlap (times the descriptor cosine similarity when descriptors are given).
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+from imloc.maps.errors import InputError
+from imloc.maps.geometry import Camera, camera_center
+
+default_conf = {
+    "max_covisible": 20,  # matched views per image (the method uses up to 50; each costs one match)
+    "depth_range": (0.5, 8.0),  # metres: where scene points may be (indoor default; scale it for outdoor maps)
+    "samples": (8, 6, 6),  # pixel grid columns, rows, depths
+    "min_overlap": 0.1,
+    "max_view_angle_deg": 70.0,
+    "min_parallax_deg": 1.0,
+}
+
+
+def view_points(camera: Camera, R: np.ndarray, t: np.ndarray, conf: dict) -> np.ndarray:
+    """World points [S, 3] sampling the view volume of one camera."""
+    nx, ny, nz = conf["samples"]
+    xs = (np.arange(nx) + 0.5) / nx * camera.width - 0.5
+    ys = (np.arange(ny) + 0.5) / ny * camera.height - 0.5
+    zs = np.geomspace(*conf["depth_range"], nz)
+    K = camera.K
+    gx, gy = np.meshgrid(xs, ys)
+    rays = np.stack([(gx.ravel() - K[0, 2]) / K[0, 0], (gy.ravel() - K[1, 2]) / K[1, 1], np.ones(gx.size)], 1)
+    cam = (rays[None] * zs[:, None, None]).reshape(-1, 3)
+    return (cam - t) @ R
+
+
+def covisible_images(cameras: list[Camera], poses: list[tuple[np.ndarray, np.ndarray]], conf: dict | None = None,
+                     descriptors: np.ndarray | None = None, targets: list[int] | None = None) -> dict[int, list[int]]:
+    """{target index: covisible indices, best first} for the images in `targets` (default all).
+
+    cameras [N], poses [N] world-to-camera (R, t); descriptors [N, D] L2-normalised or None.
+    """
+    conf = {**default_conf, **(conf or {})}
+    unknown = set(conf) - set(default_conf)
+    if unknown:
+        raise InputError(f"unknown covisibility option(s): {', '.join(sorted(unknown))}")
+    n = len(cameras)
+    if len(poses) != n or (descriptors is not None and len(descriptors) != n):
+        raise InputError(f"covisibility: {n} cameras, {len(poses)} poses, "
+                         f"{'no' if descriptors is None else len(descriptors)} descriptors")
+    Rs = np.array([np.asarray(R, np.float64) for R, _ in poses]).reshape(n, 3, 3)
+    ts = np.array([np.asarray(t, np.float64) for _, t in poses]).reshape(n, 3)
+    centers = np.array([camera_center(R, t) for R, t in zip(Rs, ts)]).reshape(n, 3)
+    axes = Rs[:, 2, :]  # optical axes in the world
+    cos_view = np.cos(np.radians(conf["max_view_angle_deg"]))
+    min_par = np.radians(conf["min_parallax_deg"])
+    Ks = np.array([c.K for c in cameras])
+    sizes = np.array([(c.width, c.height) for c in cameras], np.float64)
+    out: dict[int, list[int]] = {}
+    for i in range(n) if targets is None else targets:
+        pts = view_points(cameras[i], Rs[i], ts[i], conf)
+        ri = pts - centers[i]
+        ri /= np.linalg.norm(ri, axis=1, keepdims=True)
+        cand = np.nonzero((axes @ axes[i] >= cos_view) & (np.arange(n) != i))[0]
+        x = np.einsum("cij,sj->csi", Rs[cand], pts) + ts[cand][:, None]  # [C, S, 3] in each candidate
+        z = np.maximum(x[..., 2], 1e-9)
+        px = Ks[cand, 0, 0][:, None] * x[..., 0] / z + Ks[cand, 0, 2][:, None]
+        py = Ks[cand, 1, 1][:, None] * x[..., 1] / z + Ks[cand, 1, 2][:, None]
+        vis = (x[..., 2] > 0) & (px >= -0.5) & (py >= -0.5)
+        vis &= (px <= sizes[cand, :1] - 0.5) & (py <= sizes[cand, 1:] - 0.5)
+        overlap = vis.mean(axis=1)
+        rj = pts[None] - centers[cand][:, None]
+        rj /= np.linalg.norm(rj, axis=2, keepdims=True)
+        angle = np.arccos(np.clip(np.einsum("si,csi->cs", ri, rj), -1, 1))
+        with warnings.catch_warnings():  # candidates seeing none of the points have no parallax (NaN)
+            warnings.simplefilter("ignore", RuntimeWarning)
+            parallax = np.nanmedian(np.where(vis, angle, np.nan), axis=1) if len(cand) else np.zeros(0)
+        good = (overlap >= conf["min_overlap"]) & (np.nan_to_num(parallax) >= min_par)
+        scores = np.zeros(n)
+        scores[cand[good]] = overlap[good]
+        if descriptors is not None:
+            scores *= np.clip(descriptors @ descriptors[i], 0, None)
+        order = np.argsort(-scores, kind="stable")
+        out[i] = [int(j) for j in order[: conf["max_covisible"]] if scores[j] > 0]
+    return out

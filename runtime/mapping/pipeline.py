@@ -1,0 +1,351 @@
+"""Map depth from RGB alone: covisible views -> matching -> 1-DoF triangulation -> the preset's depth grid.
+
+`estimate_depths(frames, models_dir, ...)` runs per map image in a fork process pool (each worker opens
+its own ONNX sessions, one thread each), with a tqdm bar; each image's result is written to
+`work_dir/<settings key>/<image>.npz` as soon as it is done, so an interrupted run resumes without redoing
+finished images. `triangulated_frames(...)` wraps frames so that `load_depth()` returns the estimate
+(the `imloc pack --depth triangulate` hook).
+
+Per image: the image is the "query" of the runtime matcher (sparse: extractor + matcher or mutual nearest
+neighbours; dense: warp + certainty), matched to each covisible image; matches with confidence
+>= `min_confidence` become observations of the image's keypoints (a keypoint's matches to several views are
+linked by its exact position, which is the same array entry for every pair); `triangulation` gives each
+keypoint's depth, `densify` writes them into the depth grid. Dense matchers run forward-only and unsampled,
+so their query pixels are the same warp grid for every pair and link the same way.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing
+import os
+import re
+import time
+import warnings
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+from imloc.maps import codecs
+from imloc.maps.errors import InputError, ModelError
+from imloc.maps.geometry import Camera
+
+from . import covisibility as covis_mod
+from . import densify as densify_mod
+from . import triangulation as tri_mod
+
+CACHE_VERSION = 1
+
+default_conf = {
+    "matcher": "xfeat+mnn",  # runtime matching pipeline (see imloc.runtime.matching.PIPELINES)
+    "matching": {},  # options of the matcher class; the confidence floor below is applied on top
+    "min_confidence": 0.05,  # the method's certainty threshold
+    "covisibility": dict(covis_mod.default_conf),
+    "triangulation": dict(tri_mod.default_conf),
+    "densify": dict(densify_mod.default_conf),
+    "device": "cpu",
+    "threads": 1,  # ONNX Runtime threads per worker process (the pool already uses the cores)
+}
+
+SPARSE_DEFAULTS = {"min_score": 0.05}  # let the matcher's own filter pass what min_confidence keeps
+DENSE_DEFAULTS = {"min_certainty": 0.05, "max_matches": 10**9, "bidirectional": False}
+
+
+def merge(conf: dict | None) -> dict:
+    conf = dict(conf or {})
+    unknown = set(conf) - set(default_conf)
+    if unknown:
+        raise InputError(f"unknown mapping option(s): {', '.join(sorted(unknown))}; known: {', '.join(default_conf)}")
+    out = {**default_conf, **conf}
+    for key in ("covisibility", "triangulation", "densify"):
+        sub = dict(conf.get(key) or {})
+        bad = set(sub) - set(default_conf[key])
+        if bad:
+            raise InputError(f"unknown mapping option(s) {key}.{', '.join(sorted(bad))}")
+        out[key] = {**default_conf[key], **sub}
+    return out
+
+
+class FrameImageSource:
+    """The `MapImageSource` interface over dataset frames (images at their original size)."""
+
+    def __init__(self, frames):
+        self.frames = frames
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def size(self, index: int) -> tuple[int, int]:
+        cam = self.frames[index].camera
+        return cam.width, cam.height
+
+    original_size = size
+
+    def rgb(self, index: int) -> np.ndarray:
+        return self.frames[index].load_image()
+
+
+def depth_grid_size(camera: Camera, depth_size: int) -> tuple[int, int]:
+    """(w, h) of the stored depth for a camera at a preset's depth size (the builder's rule)."""
+    return codecs.stored_size(camera.width, camera.height, depth_size)
+
+
+def expand_to_camera(grid: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Depth grid -> the camera's full grid, each cell replicated over the source pixels that the builder's
+    validity-aware downsizing (`codecs.resize_depth`) folds into it, so packing gives back `grid` exactly."""
+    gh, gw = grid.shape
+    rows = np.searchsorted(np.floor(np.arange(gh + 1) * height / gh), np.arange(height), side="right") - 1
+    cols = np.searchsorted(np.floor(np.arange(gw + 1) * width / gw), np.arange(width), side="right") - 1
+    return np.ascontiguousarray(grid[rows[:, None], cols[None, :]], dtype=np.float32)
+
+
+def _bearings(xy: np.ndarray, camera: Camera) -> np.ndarray:
+    K = camera.K
+    v = np.stack([(xy[:, 0] - K[0, 2]) / K[0, 0], (xy[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(xy))], 1)
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+class DepthEstimator:
+    """Estimates one map image's depth from its matches to covisible images (frames with known poses)."""
+
+    def __init__(self, frames, models_dir, conf: dict, depth_size: int):
+        from imloc.runtime.matching import DENSE_PIPELINES, DenseMatcher, SparseMatcher, build_matcher
+        from imloc.runtime.models import load_model
+
+        self.frames, self.conf, self.depth_size = frames, conf, int(depth_size)
+        user = dict(conf["matching"])
+        name = conf["matcher"]
+        defaults = DENSE_DEFAULTS if name in DENSE_PIPELINES else SPARSE_DEFAULTS
+        cls = DenseMatcher if name in DENSE_PIPELINES else SparseMatcher
+        unknown = set(user) - set(cls.default_conf)
+        if unknown:
+            raise InputError(f"unknown matching option(s) {', '.join(sorted(unknown))} for matcher {name}")
+
+        def load(model):
+            return load_model(models_dir, model, device=conf["device"], threads=conf["threads"])
+
+        self.matcher = build_matcher(name, load, FrameImageSource(frames), {**defaults, **user})
+        self.dense = isinstance(self.matcher, DenseMatcher)
+
+    def estimate(self, index: int, covisible: list[int]) -> dict:
+        """{"depth" [h, w] float32 (0 = invalid), "stats": {...}} for frame `index`."""
+        frame = self.frames[index]
+        cam = frame.camera
+        gw, gh = depth_grid_size(cam, self.depth_size)
+        stats = {"covisible": len(covisible), "matches": 0, "keypoints": 0, "triangulated": 0,
+                 "times": dict.fromkeys(("extract", "match", "triangulate", "densify"), 0.0), "warning": ""}
+        empty = np.zeros((gh, gw), np.float32)
+        if not covisible:
+            stats["warning"] = f"{frame.name}: no covisible map image; its depth is all invalid"
+            return {"depth": empty, "stats": stats}
+        t0 = time.perf_counter()
+        image = frame.load_image()
+        query = self.matcher.extract_query(image)
+        stats["times"]["extract"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        if self.dense:
+            matches = self.matcher.match_many(query, list(covisible))
+        else:
+            matches = [self.matcher.match(query, j) for j in covisible]
+        stats["times"]["match"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        ref_xy, view, bearing, weight = [], [], [], []
+        for v, (j, m) in enumerate(zip(covisible, matches)):
+            keep = m.confidence >= self.conf["min_confidence"]
+            if not keep.any():
+                continue
+            ref_xy.append(m.query_xy[keep])
+            view.append(np.full(int(keep.sum()), v))
+            bearing.append(_bearings(m.map_xy[keep].astype(np.float64), self.frames[j].camera))
+            weight.append(m.confidence[keep])
+        stats["matches"] = int(sum(len(x) for x in ref_xy))
+        if not ref_xy:
+            stats["warning"] = f"{frame.name}: no match with confidence >= {self.conf['min_confidence']}; " \
+                               "its depth is all invalid"
+            return {"depth": empty, "stats": stats}
+        ref_xy = np.concatenate(ref_xy).astype(np.float32)
+        keypoints, pixel = np.unique(ref_xy, axis=0, return_inverse=True)  # same keypoint -> same position
+        keypoints = keypoints.astype(np.float64)
+        K = cam.K
+        rays = np.stack([(keypoints[:, 0] - K[0, 2]) / K[0, 0], (keypoints[:, 1] - K[1, 2]) / K[1, 1],
+                         np.ones(len(keypoints))], 1)
+        Rs = np.array([self.frames[j].R for j in covisible], np.float64)
+        ts = np.array([self.frames[j].t for j in covisible], np.float64)
+        R_rel, t_rel = tri_mod.relative_poses(np.asarray(frame.R, np.float64), np.asarray(frame.t, np.float64), Rs, ts)
+        tri = tri_mod.triangulate_pixels({"rays": rays, "pixel": pixel.ravel(), "view": np.concatenate(view),
+                                          "R_rel": R_rel, "t_rel": t_rel, "bearing": np.concatenate(bearing),
+                                          "confidence": np.concatenate(weight)}, self.conf["triangulation"])
+        stats["times"]["triangulate"] = time.perf_counter() - t0
+        stats["keypoints"] = len(keypoints)
+        stats["triangulated"] = int((tri["depth"] > 0).sum())
+
+        t0 = time.perf_counter()
+        grid_xy = (keypoints + 0.5) * np.array([gw / cam.width, gh / cam.height]) - 0.5
+        depth = densify_mod.keypoints_to_grid(grid_xy, tri["depth"], gw, gh, self.conf["densify"],
+                                              scale=cam.width / gw)
+        stats["times"]["densify"] = time.perf_counter() - t0
+        return {"depth": depth, "stats": stats, "keypoints": keypoints.astype(np.float32),
+                "keypoint_depth": tri["depth"].astype(np.float32)}
+
+
+# ---------------------------------------------------------------- cache
+
+
+def settings_key(conf: dict, depth_size: int, models_dir) -> str:
+    """Short hash of everything that changes a result: options, depth size, the models' manifest."""
+    manifest = Path(models_dir) / "manifest.json"
+    models = hashlib.sha1(manifest.read_bytes()).hexdigest() if manifest.is_file() else "none"
+    blob = json.dumps({"v": CACHE_VERSION, "conf": conf, "depth_size": depth_size, "models": models},
+                      sort_keys=True, default=str)
+    return hashlib.sha1(blob.encode()).hexdigest()[:16]
+
+
+def cache_file(folder: Path, name: str, covisible_names: list[str], pose) -> Path:
+    """Per image: its name (made file-safe) plus a hash of its covisible set and pose."""
+    safe = re.sub(r"[^A-Za-z0-9._-]+", "_", name)[-80:]
+    h = hashlib.sha1(json.dumps([name, covisible_names, np.asarray(pose[0]).round(9).tolist(),
+                                 np.asarray(pose[1]).round(9).tolist()]).encode()).hexdigest()[:12]
+    return folder / f"{safe}.{h}.npz"
+
+
+def _save(path: Path, result: dict) -> None:
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}.npz")
+    np.savez_compressed(tmp, depth=result["depth"], stats=json.dumps(result["stats"]),
+                        keypoints=result.get("keypoints", np.zeros((0, 2), np.float32)),
+                        keypoint_depth=result.get("keypoint_depth", np.zeros(0, np.float32)))
+    os.replace(tmp, path)  # atomic: an interrupted write never looks finished
+
+
+def load_result(path: Path) -> dict:
+    with np.load(path) as z:
+        return {"depth": z["depth"], "stats": json.loads(str(z["stats"])), "keypoints": z["keypoints"],
+                "keypoint_depth": z["keypoint_depth"]}
+
+
+# ---------------------------------------------------------------- pool
+
+_JOB: dict = {}  # set before the fork; workers read frames/conf from it and keep their estimator here
+
+
+def _worker_init() -> None:
+    import cv2
+
+    cv2.setNumThreads(1)
+    _JOB["estimator"] = None
+
+
+def _run_one(index: int) -> tuple[int, dict]:
+    job = _JOB
+    if job.get("estimator") is None:
+        job["estimator"] = DepthEstimator(job["frames"], job["models_dir"], job["conf"], job["depth_size"])
+    result = job["estimator"].estimate(index, job["covisible"][index])
+    _save(job["files"][index], result)
+    return index, result["stats"]
+
+
+def estimate_depths(frames, models_dir, depth_size: int = 560, conf: dict | None = None, work_dir=None,
+                    targets: list[int] | None = None, descriptors: np.ndarray | None = None,
+                    workers: int | None = None, progress: bool = True) -> dict[int, Path]:
+    """Estimate the depth of `frames[i]` for i in `targets` (default all); returns {index: result file}.
+
+    frames: posed frames (readers' `Frame` interface, pinhole cameras); covisible images are chosen among
+    all `frames`. descriptors [N, D] (optional) add retrieval to the covisibility. Results already in
+    `work_dir` (same settings, same covisible set and pose) are reused.
+    """
+    conf = merge(conf)
+    if models_dir is None:
+        raise InputError("depth by triangulation needs a models folder (--models DIR) with the matcher's models")
+    models_dir = Path(models_dir)
+    if not (models_dir / "manifest.json").is_file():
+        raise ModelError(f"models folder {models_dir} has no manifest.json (run `imloc export --out {models_dir}`)")
+    frames = list(frames)
+    for f in frames:
+        if f.R is None or f.t is None:
+            raise InputError(f"map frame {f.name} has no pose: depth by triangulation needs posed images")
+        if f.camera.has_distortion:
+            raise InputError(f"map frame {f.name}: camera {f.camera.model} has distortion; undistort the dataset "
+                             "first (imloc.maps.readers.undistort)")
+    targets = list(range(len(frames))) if targets is None else list(targets)
+    covisible = covis_mod.covisible_images([f.camera for f in frames], [(f.R, f.t) for f in frames],
+                                           conf["covisibility"], descriptors, targets)
+    key = settings_key(conf, depth_size, models_dir)
+    folder = Path(work_dir) if work_dir is not None else models_dir.parent / "depth-cache"
+    folder = folder / key
+    folder.mkdir(parents=True, exist_ok=True)
+    files = {i: cache_file(folder, frames[i].name, [frames[j].name for j in covisible[i]], (frames[i].R, frames[i].t))
+             for i in targets}
+    todo = [i for i in targets if not files[i].is_file()]
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(targets), initial=len(targets) - len(todo), desc="depth by triangulation", unit="image",
+               disable=not progress)
+    _JOB.update(frames=frames, models_dir=models_dir, conf=conf, depth_size=depth_size, covisible=covisible,
+                files=files, estimator=None)
+    workers = max(1, min(workers or (os.cpu_count() or 1), len(todo) or 1))
+    try:
+        if workers == 1 or len(todo) < 2:
+            results = map(_run_one, todo)
+        else:
+            ctx = multiprocessing.get_context("fork")
+            pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init)
+            # Contiguous chunks: neighbouring images share covisible views, whose features a worker caches.
+            results = pool.map(_run_one, todo, chunksize=max(1, len(todo) // (4 * workers)))
+        for _, stats in results:
+            if stats["warning"]:
+                warnings.warn(stats["warning"], stacklevel=2)
+            bar.update(1)
+    finally:
+        bar.close()
+        if workers > 1 and len(todo) >= 2:
+            pool.shutdown(cancel_futures=True)
+        _JOB.clear()
+    return files
+
+
+class _CachedDepth:
+    """Picklable depth loader: the cached grid expanded to the camera's pixels."""
+
+    def __init__(self, path: Path, width: int, height: int):
+        self.path, self.width, self.height = path, width, height
+
+    def __call__(self) -> np.ndarray:
+        return expand_to_camera(load_result(self.path)["depth"], self.width, self.height)
+
+
+def triangulated_frames(frames, models_dir=None, progress: bool = True, depth_size: int | None = None,
+                        work_dir=None, conf: dict | None = None, workers: int | None = None,
+                        stride: int = 1) -> list:
+    """Frames whose `load_depth()` gives depth estimated by matching and triangulation (see module doc).
+
+    depth_size: the preset's depth size (None: 560, the largest the budget ladder stores); the estimate is
+    returned in the camera's grid such that the builder's downsizing to that size gives it back exactly.
+    stride: the preset's frame stride: the frames it keeps (sorted by name, every stride-th) are estimated up
+    front, all serve as covisible views; all frames are returned (the builder applies the stride).
+    """
+    frames = sorted(frames, key=lambda f: f.name)
+    depth_size = int(depth_size or 560)
+    targets = list(range(0, len(frames), max(1, int(stride))))
+    files = estimate_depths(frames, models_dir, depth_size, conf, work_dir, targets, workers=workers,
+                            progress=progress)
+    out = []
+    for i, f in enumerate(frames):
+        if i in files:
+            loader = _CachedDepth(files[i], f.camera.width, f.camera.height)
+        else:  # the builder's stride drops these; estimated on demand should anything still ask
+            loader = _LazyDepth(frames, i, dict(models_dir=models_dir, depth_size=depth_size, conf=conf,
+                                                work_dir=work_dir))
+        out.append(replace(f, depth_loader=loader))
+    return out
+
+
+class _LazyDepth:
+    def __init__(self, frames, index: int, kwargs: dict):
+        self.frames, self.index, self.kwargs = frames, index, kwargs
+
+    def __call__(self) -> np.ndarray:
+        files = estimate_depths(self.frames, targets=[self.index], workers=1, progress=False, **self.kwargs)
+        f = self.frames[self.index]
+        return _CachedDepth(files[self.index], f.camera.width, f.camera.height)()
