@@ -222,3 +222,14 @@ def test_refinement_converges_from_a_perturbed_pose(loss):
     R1, t1, cost = refine_pose(R0, t0, data, numpy_kernels.normal_equations, loss, scale2, 50)
     dt, dr = pose_errors(R1, t1, R, t)
     assert dr < 1e-6 and dt < 1e-6 and cost < 1e-12
+
+
+def test_far_from_origin_world_coordinates():
+    """Map coordinates in a projected CRS (a million metres from the origin) lose no accuracy."""
+    scene = make_scene(2000, 0.5, seed=13)
+    offset = np.array([6.5e5, 5.3e6, 120.0])
+    res = estimate_absolute_pose(scene.points2d, scene.points3d + offset, CAMERA)
+    assert res.status == "ok"
+    dt, dr = pose_errors(res.R, res.t, scene.R, scene.t - scene.R @ offset)
+    ref = _errors(estimate_absolute_pose(scene.points2d, scene.points3d, CAMERA), scene)
+    assert dr < ref[0] + 1e-3 and dt < ref[1] + 1e-4

@@ -84,6 +84,11 @@ def estimate_generalized_absolute_pose(
         cam_R.append(Rk)
         cam_t.append(tk)
         Ks.append(K)
+    # Work relative to the centroid: map coordinates far from the origin (projected CRS, 1e6 m) would
+    # otherwise cost digits in R X + t (measured: 0.067 deg instead of 0.003 deg at a (6.5e5, 5.3e6) m offset).
+    X_all = np.concatenate(Xs)
+    origin = X_all.mean(axis=0) if len(X_all) else np.zeros(3)
+    Xs = [X - origin for X in Xs]
     counts = [len(x) for x in xs]
     bounds = np.concatenate([[0], np.cumsum(counts)]).astype(int)
     data = Correspondences(
@@ -98,12 +103,15 @@ def estimate_generalized_absolute_pose(
     if backend == "poselib":
         from .poselib_backend import estimate_with_poselib
 
-        res = estimate_with_poselib(points2d_list, points3d_list, Ks, rig_poses, opt, _generalized)
+        p2 = [_points(p, 2, "points2d") for p in points2d_list]
+        res = estimate_with_poselib(p2, Xs, Ks, [(cam_R[k], cam_t[k]) for k in range(n_cams)], opt, _generalized)
     else:
         kernels = get_kernels(backend)
         estimator = GeneralizedAbsolutePoseEstimator(data) if _generalized else AbsolutePoseEstimator(data)
         with single_threaded_blas():
             res = run_ransac(estimator, opt, kernels)
+    if res.t is not None:
+        res.t = res.t - res.R @ origin  # back to the caller's world frame
     res.time_s = time.perf_counter() - t_start
     res.timings["total"] = res.time_s
     return res

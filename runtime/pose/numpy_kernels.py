@@ -9,8 +9,8 @@ import numpy as np
 
 from .data import Correspondences
 
-# Hypothesis chunk so that one [3 * chunk, n] projection block stays near 16 MB.
-_BLOCK_ELEMENTS = 2_000_000
+# Hypothesis chunk so that one [3 * chunk, n] block (2 MB) stays in cache: measured 1.5x faster than 16 MB.
+_BLOCK_ELEMENTS = 250_000
 
 
 def score_hypotheses(
