@@ -9,7 +9,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 pytest.importorskip("onnxruntime")
-cv2 = pytest.importorskip("cv2")
+pytest.importorskip("cv2")
 
 from imloc.export.models.roma_export import (  # noqa: E402
     conv_channel_report,
@@ -20,23 +20,7 @@ from imloc.export.models.roma_export import (  # noqa: E402
 )
 from imloc.export.models.tiny_roma import build_tiny_roma, load_tiny_roma  # noqa: E402
 from imloc.maps.errors import ModelError  # noqa: E402
-
-
-def random_state(model: torch.nn.Module, seed: int = 0) -> dict[str, torch.Tensor]:
-    """A state dict of the real architecture with random weights and plausible BatchNorm statistics."""
-    gen = torch.Generator().manual_seed(seed)
-    state = {}
-    for key, value in model.state_dict().items():
-        if key.endswith("running_var"):
-            state[key] = 0.5 + torch.rand(value.shape, generator=gen)
-        elif key.endswith("running_mean"):
-            state[key] = 0.1 * torch.randn(value.shape, generator=gen)
-        elif value.is_floating_point():
-            fan_in = value[0].numel() if value.dim() > 1 else 1
-            state[key] = torch.randn(value.shape, generator=gen) / max(fan_in, 1) ** 0.5
-        else:
-            state[key] = value.clone()
-    return state
+from roma_helpers import load_frames, random_state  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -46,16 +30,6 @@ def tiny_checkpoint(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("tiny_roma") / "tiny_roma_v1_outdoor.pth"
     torch.save(state, path)
     return path
-
-
-def load_frames(root: Path, stems: list[str], size: tuple[int, int]) -> np.ndarray:
-    h, w = size
-    images = []
-    for stem in stems:
-        bgr = cv2.imread(str(root / "frames" / f"{stem}.color.jpg"))
-        rgb = cv2.resize(bgr, (w, h), interpolation=cv2.INTER_AREA)[:, :, ::-1]
-        images.append(rgb.transpose(2, 0, 1).astype(np.float32) / 255.0)
-    return np.stack(images)
 
 
 def test_checkpoint_roundtrip(tiny_checkpoint):

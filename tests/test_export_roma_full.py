@@ -1,0 +1,141 @@
+"""RoMa (full matcher): checkpoint loading in the official layouts, ONNX export and ORT parity.
+
+CI uses a reduced configuration (ViT with 2 blocks of width 96, narrow projections, 2 hidden refiner
+blocks, 16 x 16 anchor classes, 112 px coarse / 168 px upsampled): every code path of the full model runs
+(VGG19-BN at full size, DINOv2 with position-embedding interpolation, GP solve, transformer decoder,
+anchor classification, all five refiners with local correlation of radius 7/3/2, upsampling pass,
+certainty attenuation), only narrower. The full-size layout is checked on a meta-device build; full-size
+numbers are the slow tests in test_export_roma_reference.py.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("onnxruntime")
+
+from imloc.export.models.roma import RoMa, build_roma, load_roma, roma_state_dict  # noqa: E402
+from imloc.export.models.roma_export import (  # noqa: E402
+    conv_channel_report,
+    export_dense_matcher,
+    float64_report,
+    ort_session,
+    run_ort,
+)
+from imloc.maps.errors import ModelError  # noqa: E402
+from roma_helpers import load_frames, random_state  # noqa: E402
+
+REDUCED = {
+    "coarse_res": [112, 112],
+    "upsample_res": [168, 168],
+    "dinov2": {"arch": "vits14", "embed_dim": 96, "depth": 2, "num_heads": 2},
+    "feat_dims": {"16": 32, "8": 32, "4": 16, "2": 8, "1": 9},
+    "disp_dims": {"16": 16, "8": 8, "4": 8, "2": 8, "1": 6},
+    "refiner_hidden_blocks": 2,
+    "decoder": {"blocks": 1, "heads": 2, "cls_res": 16},
+}
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory) -> tuple[Path, Path]:
+    """roma_outdoor.pth (matcher without DINOv2) and dinov2 .pth files with random weights (reduced config)."""
+    model = build_roma(REDUCED)
+    model.load_state_dict(random_state(model, seed=2))
+    folder = tmp_path_factory.mktemp("roma")
+    torch.save(roma_state_dict(model), folder / "roma_outdoor.pth")
+    torch.save(model.encoder.dinov2.state_dict(), folder / "dinov2_pretrain.pth")
+    return folder / "roma_outdoor.pth", folder / "dinov2_pretrain.pth"
+
+
+def test_full_size_key_layout():
+    """The default (released) architecture has romatch's 603 matcher keys with the released shapes."""
+    with torch.device("meta"):
+        model = RoMa()
+    state = roma_state_dict(model)
+    assert len(state) == 603
+    expected = {
+        "encoder.cnn.layers.0.weight": (64, 3, 3, 3),
+        "encoder.cnn.layers.37.running_var": (512,),
+        "decoder.embedding_decoder.blocks.4.attn.qkv.weight": (3072, 1024),
+        "decoder.embedding_decoder.to_out.weight": (4097, 1024),
+        "decoder.gps.16.pos_conv.weight": (512, 2, 1, 1),
+        "decoder.proj.16.0.weight": (512, 1024, 1, 1),
+        "decoder.proj.1.1.running_mean": (9,),
+        "decoder.conv_refiner.16.block1.0.weight": (1377, 1, 5, 5),
+        "decoder.conv_refiner.8.hidden_blocks.7.3.weight": (1137, 1137, 1, 1),
+        "decoder.conv_refiner.4.disp_emb.weight": (32, 2, 1, 1),
+        "decoder.conv_refiner.1.out_conv.weight": (3, 24, 1, 1),
+    }
+    for key, shape in expected.items():
+        assert tuple(state[key].shape) == shape, key
+    assert "decoder.embedding_decoder.blocks.0.attn.qkv.bias" not in state  # romatch's blocks have no qkv bias
+    dino = model.encoder.dinov2.state_dict()
+    assert tuple(dino["pos_embed"].shape) == (1, 1370, 1024) and len(dino) == 5 + 24 * 14 + 2
+
+
+def test_checkpoint_roundtrip_and_errors(checkpoints, tmp_path):
+    roma_path, dino_path = checkpoints
+    model = load_roma(roma_path, dino_path, REDUCED)
+    saved = torch.load(roma_path, weights_only=True)
+    assert all(torch.equal(roma_state_dict(model)[k], v) for k, v in saved.items())
+
+    broken = dict(saved)
+    del broken["decoder.gps.16.pos_conv.weight"]
+    broken["decoder.conv_refiner.16.block1.0.weight"] = torch.zeros(5, 1, 5, 5)
+    torch.save(broken, tmp_path / "broken.pth")
+    with pytest.raises(ModelError, match=r"RoMa checkpoint.*decoder\.gps\.16\.pos_conv\.weight.*block1\.0\.weight"):
+        load_roma(tmp_path / "broken.pth", dino_path, REDUCED)
+
+    dino = torch.load(dino_path, weights_only=True)
+    with_dino = {**saved, **{f"encoder.dinov2.{k}": v for k, v in dino.items()}}
+    torch.save(with_dino, tmp_path / "with_dino.pth")
+    with pytest.raises(ModelError, match="holds DINOv2 weights"):
+        load_roma(tmp_path / "with_dino.pth", dino_path, REDUCED)
+
+    del dino["norm.weight"]
+    torch.save(dino, tmp_path / "dino_broken.pth")
+    with pytest.raises(ModelError, match=r"DINOv2 checkpoint.*norm\.weight"):
+        load_roma(roma_path, tmp_path / "dino_broken.pth", REDUCED)
+    with pytest.raises(ModelError, match="not found"):
+        load_roma(roma_path, tmp_path / "nope.pth", REDUCED)
+    with pytest.raises(ModelError, match="multiples of 14"):
+        build_roma({**REDUCED, "coarse_res": [100, 112]})
+
+
+def test_onnx_parity_on_7scenes(checkpoints, seven_scenes, tmp_path):
+    """Whole matcher (coarse + upsampling, both directions, B=2 refs, query features once) ORT vs torch."""
+    model = load_roma(*checkpoints, REDUCED)
+    h, w = model.input_size
+    images = load_frames(seven_scenes, ["frame-000100", "frame-000110", "frame-000125"], (h, w))
+    path = tmp_path / "roma.onnx"
+    padded = export_dense_matcher(model, path, h, w)
+    assert padded > 0
+    assert conv_channel_report(path) == []
+    assert float64_report(path) == []
+    got = run_ort(ort_session(path), images[:1], images[1:])
+    with torch.no_grad():
+        want = model({"query": torch.from_numpy(images[:1]), "refs": torch.from_numpy(images[1:])})
+    for key in ("warp", "certainty", "warp_rev", "certainty_rev"):
+        assert got[key].shape == tuple(want[key].shape)
+        diff = float(np.abs(got[key] - want[key].numpy()).max())
+        assert diff <= 1e-4, f"{key}: {diff}"
+    assert got["warp"].shape == (2, h, w, 4)
+    assert np.abs(got["warp"]).max() <= 1.0  # clamped, as romatch returns it
+    with pytest.raises(ModelError, match="expects"):
+        model({"query": torch.zeros(1, 3, 112, 112), "refs": torch.zeros(1, 3, 112, 112)})
+
+
+def test_cg_solve_matches_cholesky_in_reduced_model(checkpoints, seven_scenes):
+    """The exported GP solve (CG) against RoMa's Cholesky solve on the same weights (8 x 8 coarse grid)."""
+    images = torch.from_numpy(load_frames(seven_scenes, ["frame-000100", "frame-000125"], (168, 168)))
+    outs = {}
+    for solver in ("cholesky", "cg"):
+        model = load_roma(*checkpoints, {**REDUCED, "gp": {"solver": solver}})
+        with torch.no_grad():
+            outs[solver] = model({"query": images[:1], "refs": images[1:]})
+    for key in ("warp", "certainty", "warp_rev", "certainty_rev"):
+        assert float((outs["cg"][key] - outs["cholesky"][key]).abs().max()) <= 1e-4, key
