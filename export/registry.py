@@ -21,6 +21,8 @@ MODELS: dict[str, str] = {
     "netvlad": "imloc.export.models.netvlad:SPEC",
     "eigenplaces": "imloc.export.models.eigenplaces:SPEC",
     "megaloc": "imloc.export.models.megaloc:SPEC",
+    "tiny_roma": "imloc.export.models.roma_export:TINY_ROMA_SPEC",
+    "roma": "imloc.export.models.roma_export:ROMA_SPEC",
 }
 
 
