@@ -46,6 +46,26 @@ def trace_to_onnx(module: torch.nn.Module, inputs: tuple, spec: ExportSpec, path
         )
 
 
+def topological_sort(graph: onnx.GraphProto) -> None:
+    """Reorder nodes so each one follows the producers of its inputs (the fp16 converter appends its casts)."""
+    available = {i.name for i in graph.input} | {t.name for t in graph.initializer} | {""}
+    pending = list(graph.node)
+    ordered = []
+    while pending:
+        remaining = []
+        for node in pending:
+            if all(i in available for i in node.input):
+                ordered.append(node)
+                available.update(node.output)
+            else:
+                remaining.append(node)
+        if len(remaining) == len(pending):
+            raise ModelError(f"graph has a cycle or a dangling input near node {remaining[0].name!r}")
+        pending = remaining
+    del graph.node[:]
+    graph.node.extend(ordered)
+
+
 def to_float16(model: onnx.ModelProto) -> onnx.ModelProto:
     """Weights and compute in float16, graph inputs and outputs kept float32 (so the runtime's contract
     does not change). Uses onnxruntime's converter (the onnxconverter-common code)."""
@@ -54,9 +74,11 @@ def to_float16(model: onnx.ModelProto) -> onnx.ModelProto:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         # TopK/GridSample/ArgMax-heavy post-processing stays float32: fp16 there changes which keypoints win.
-        return convert_float_to_float16(
+        model = convert_float_to_float16(
             model, keep_io_types=True, op_block_list=["TopK", "GridSample", "ArgMax", "ReduceMax", "Range"]
         )
+    topological_sort(model.graph)
+    return model
 
 
 def export_model(
