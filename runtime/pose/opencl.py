@@ -41,13 +41,13 @@ class _Device:
         # Prefer a GPU or accelerator when there is one; PoCL's CPU device otherwise.
         devices.sort(key=lambda d: 0 if d.type & (cl.device_type.GPU | cl.device_type.ACCELERATOR) else 1)
         self.device = devices[0]
-        self.ctx = cl.Context([self.device])
-        self.queue = cl.CommandQueue(self.ctx)
         source = resources.files("imloc.runtime.pose").joinpath("pose_kernels.cl").read_text()
         try:
+            self.ctx = cl.Context([self.device])
+            self.queue = cl.CommandQueue(self.ctx)
             self.program = cl.Program(self.ctx, source).build()
         except cl.Error as e:
-            raise OpenCLUnavailable(f"kernel build failed on {self.device.name}: {e}") from None
+            raise OpenCLUnavailable(f"OpenCL setup or kernel build failed on {self.device.name}: {e}") from None
         self.k_score = self.program.score_hypotheses
         self.k_resid = self.program.squared_residuals
         self.k_normal = self.program.normal_equations
