@@ -106,3 +106,22 @@ def test_no_device_warns_once_and_uses_numpy(monkeypatch):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         estimate_absolute_pose(scene.points2d, scene.points3d, CAMERA, backend="opencl")
+
+
+def test_p3p_kernel_matches_numpy_solver(cl_kernels):
+    from imloc.runtime.pose.data import Correspondences
+    from imloc.runtime.pose.estimators import AbsolutePoseEstimator, draw_samples
+
+    scene = make_scene(5000, 0.5, seed=6)
+    K = CAMERA.K
+    x = (scene.points2d - K[:2, 2]) / K[0, 0]
+    n = len(x)
+    data = Correspondences(x, scene.points3d, np.ones(n), np.full(n, 5e-4), np.eye(3)[None], np.zeros((1, 3)),
+                           [slice(0, n)])
+    samples = draw_samples(np.random.default_rng(0), n, 2000)
+    samples[:5, 2] = samples[:5, 1]  # a few degenerate samples (a repeated point): no solution either way
+    R_np, t_np = AbsolutePoseEstimator(data).generate(samples)
+    R_cl, t_cl = AbsolutePoseEstimator(data, cl_kernels.p3p).generate(samples)
+    assert R_np.shape == R_cl.shape and len(R_np) > 2000
+    np.testing.assert_allclose(R_cl, R_np, atol=1e-9)
+    np.testing.assert_allclose(t_cl, t_np, atol=1e-9)

@@ -107,7 +107,10 @@ def estimate_generalized_absolute_pose(
         res = estimate_with_poselib(p2, Xs, Ks, [(cam_R[k], cam_t[k]) for k in range(n_cams)], opt, _generalized)
     else:
         kernels = get_kernels(backend)
-        estimator = GeneralizedAbsolutePoseEstimator(data) if _generalized else AbsolutePoseEstimator(data)
+        if _generalized:
+            estimator = GeneralizedAbsolutePoseEstimator(data)
+        else:
+            estimator = AbsolutePoseEstimator(data, kernels.p3p)
         with single_threaded_blas():
             res = run_ransac(estimator, opt, kernels)
     if res.t is not None:

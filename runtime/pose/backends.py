@@ -24,6 +24,9 @@ class Kernels:
     score_hypotheses: Callable
     squared_residuals: Callable
     normal_equations: Callable
+    # Optional P3P on the device: p3p(samples [B, 3], data) -> (R [M, 3, 3], t [M, 3]) of the valid solutions,
+    # in the order of p3p.py (sample-major, 4 slots each). None: numpy's solver.
+    p3p: Callable | None = None
 
 
 NUMPY = Kernels("numpy", numpy_kernels.score_hypotheses, numpy_kernels.squared_residuals,

@@ -26,12 +26,15 @@ def draw_samples(rng: np.random.Generator, n: int, count: int) -> np.ndarray:
 class AbsolutePoseEstimator:
     """One pinhole camera: P3P (Lambda Twist) on focal-normalised points."""
 
-    def __init__(self, data: Correspondences):
+    def __init__(self, data: Correspondences, device_p3p=None):
         self.data = data
         self.bearings = np.concatenate([data.x, np.ones((len(data), 1))], axis=1)
+        self.device_p3p = device_p3p  # a backend's P3P on its own copy of the points (same solutions)
 
     def generate(self, samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """samples [B, 3] -> every valid hypothesis R [M, 3, 3], t [M, 3]."""
+        if self.device_p3p is not None:
+            return self.device_p3p(samples, self.data)
         R, t, valid = p3p(self.bearings[samples], self.data.X[samples])
         return R[valid], t[valid]
 

@@ -51,6 +51,7 @@ class _Device:
         self.k_score = self.program.score_hypotheses
         self.k_resid = self.program.squared_residuals
         self.k_normal = self.program.normal_equations
+        self.k_p3p = self.program.p3p
 
     def to_device(self, a: np.ndarray):
         mf = self.cl.mem_flags
@@ -139,4 +140,18 @@ def make_opencl_kernels() -> Kernels:
         H = H + np.triu(H, 1).T
         return float(total[27]), H, total[21:27].copy()
 
-    return Kernels(f"opencl:{dev.device.name.strip()}", score_hypotheses, squared_residuals, normal_equations)
+    def p3p(samples, data):
+        B = len(samples)
+        b = dev.buffers(data)
+        s_buf = dev.to_device(np.asarray(samples, dtype=np.int32).reshape(-1))
+        poses = np.empty(B * 4 * 12)
+        valid = np.empty(B * 4, dtype=np.int32)
+        p_buf = cl.Buffer(dev.ctx, cl.mem_flags.WRITE_ONLY, poses.nbytes)
+        v_buf = cl.Buffer(dev.ctx, cl.mem_flags.WRITE_ONLY, valid.nbytes)
+        dev.k_p3p(dev.queue, _padded(B), (_LOCAL,), b["x"], b["X"], s_buf, np.int32(B), p_buf, v_buf)
+        cl.enqueue_copy(dev.queue, poses, p_buf)
+        cl.enqueue_copy(dev.queue, valid, v_buf).wait()
+        poses = poses.reshape(-1, 12)[valid.astype(bool)]
+        return poses[:, :9].reshape(-1, 3, 3), poses[:, 9:].copy()
+
+    return Kernels(f"opencl:{dev.device.name.strip()}", score_hypotheses, squared_residuals, normal_equations, p3p)
