@@ -233,3 +233,17 @@ def test_far_from_origin_world_coordinates():
     dt, dr = pose_errors(res.R, res.t, scene.R, scene.t - scene.R @ offset)
     ref = _errors(estimate_absolute_pose(scene.points2d, scene.points3d, CAMERA), scene)
     assert dr < ref[0] + 1e-3 and dt < ref[1] + 1e-4
+
+
+def test_weighted_sampling_needs_fewer_samples():
+    scene = make_scene(5000, 0.85, seed=14, weighted=True)
+    plain = estimate_absolute_pose(scene.points2d, scene.points3d, CAMERA, scene.weights)
+    ws = estimate_absolute_pose(scene.points2d, scene.points3d, CAMERA, scene.weights,
+                                RansacOptions(weighted_sampling=True))
+    assert ws.num_iterations < plain.num_iterations / 2
+    dr, dt = _errors(ws, scene)
+    dr0, dt0 = _errors(plain, scene)
+    assert dr < dr0 + 0.01 and dt < dt0 + 1e-3
+    again = estimate_absolute_pose(scene.points2d, scene.points3d, CAMERA, scene.weights,
+                                   RansacOptions(weighted_sampling=True))
+    np.testing.assert_array_equal(again.R, ws.R)

@@ -13,14 +13,19 @@ from .p3p import p3p
 SAMPLE_SIZE = 3
 
 
-def draw_samples(rng: np.random.Generator, n: int, count: int) -> np.ndarray:
-    """`count` minimal samples of 3 distinct indices in [0, n): [count, 3]."""
-    s = rng.integers(0, n, size=(count, SAMPLE_SIZE))
-    while True:
+def draw_samples(rng: np.random.Generator, n: int, count: int, p: np.ndarray | None = None) -> np.ndarray:
+    """`count` minimal samples of 3 distinct indices in [0, n): [count, 3]; drawn with probabilities p if given."""
+
+    def draw(size):
+        return rng.integers(0, n, size=size) if p is None else rng.choice(n, size=size, p=p)
+
+    s = draw((count, SAMPLE_SIZE))
+    for _ in range(1000):
         dup = (s[:, 0] == s[:, 1]) | (s[:, 0] == s[:, 2]) | (s[:, 1] == s[:, 2])
         if not dup.any():
             return s
-        s[dup] = rng.integers(0, n, size=(int(dup.sum()), SAMPLE_SIZE))
+        s[dup] = draw((int(dup.sum()), SAMPLE_SIZE))
+    return s[~dup]  # only with (almost) all probability mass on fewer than 3 points
 
 
 class AbsolutePoseEstimator:

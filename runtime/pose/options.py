@@ -28,6 +28,9 @@ class RansacOptions:
     prefilter_points: int = 128
     prefilter_keep: float = 0.02
     prefilter_min_keep: int = 16
+    # Draw minimal samples with probability proportional to the match confidence (not in PoseLib): far fewer
+    # samples when confident matches are mostly right; the stopping rule uses the inliers' confidence mass.
+    weighted_sampling: bool = False
     lo_iterations: int = 25  # LM iterations of the local optimisation (truncated loss, subsample)
     final_refinement: bool = True
     final_iterations: int = 100  # LM iterations of the final Cauchy refinement on all inliers

@@ -37,6 +37,8 @@ def run_ransac(estimator, opt: RansacOptions, kernels: Kernels) -> PoseResult:
     n_sub = len(sub)
     prefilter_order = rng.permutation(n_sub)
     use_prefilter = 0 < opt.prefilter_points < n_sub
+    # Confidence-proportional sampling: the stopping rule then uses the confidence mass of the inliers.
+    sample_p = data.w / data.w.sum() if opt.weighted_sampling else None
 
     best_R, best_t, best_score, best_count = None, None, math.inf, 0
     iterations, needed, batch_index = 0, math.inf, 0
@@ -44,7 +46,7 @@ def run_ransac(estimator, opt: RansacOptions, kernels: Kernels) -> PoseResult:
         count = min(opt.batch_size, opt.max_iterations - iterations)
         if iterations >= opt.min_iterations:
             count = min(count, max(1, math.ceil(needed - iterations)))
-        samples = draw_samples(rng, n, count)
+        samples = draw_samples(rng, n, count, sample_p)
         iterations += count
         t0 = time.perf_counter()
         R, t = estimator.generate(samples)
@@ -75,7 +77,11 @@ def run_ransac(estimator, opt: RansacOptions, kernels: Kernels) -> PoseResult:
                 if s_lo[0] < best_score:
                     best_R, best_t, best_score, best_count = R_lo, t_lo, float(s_lo[0]), int(c_lo[0])
                 timings["lo"] += time.perf_counter() - t0
-            needed = required_iterations(best_count / n_sub, opt)
+            if opt.weighted_sampling:
+                inl = kernels.squared_residuals(best_R, best_t, sub) < sub.thr2
+                needed = required_iterations(float(sub.w[inl].sum() / sub.w.sum()), opt)
+            else:
+                needed = required_iterations(best_count / n_sub, opt)
         if iterations >= max(opt.min_iterations, needed):
             break
 
