@@ -10,13 +10,13 @@ def test_bench_ransac_tiny(tmp_path, capsys):
     pytest.importorskip("poselib")
     out = tmp_path / "ransac.json"
     rc = main(["bench", "ransac", "--n", "500", "--outliers", "0.5", "--seeds", "1",
-               "--methods", "numpy,poselib,opencv", "--json", str(out)])
+               "--methods", "numpy,poselib,opencv,numpy_ws", "--json", str(out)])
     assert rc == 0
     report = json.loads(out.read_text())
     cases = report["cases"]
     assert {(c["method"], c["weighted"]) for c in cases} == {
         (m, w) for m in ("numpy", "poselib", "opencv") for w in (False, True)
-    }
+    } | {("numpy_ws", True)}
     for c in cases:
         assert c["n"] == 500 and c["outlier_ratio"] == 0.5 and c["runs"] == 1
         assert c["time_s"] > 0 and c["success_rate"] == 1.0 and c["rot_err_deg"] < 1.0

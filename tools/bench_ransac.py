@@ -5,11 +5,13 @@ rotation / translation error, success rate and median wall time, plus ratios aga
 Success: rotation error < 5 deg and camera-centre error < 0.1 m (points lie 1-6 m away, so 0.1 m is
 about 3 % of the mean depth); a failed estimate (no pose) counts as a failure with infinite error.
 PoseLib and OpenCV take no confidences: on weighted cases they see the same points without weights.
+`numpy_ws` (weighted cases only) is the numpy backend with confidence-proportional sampling.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import platform
 import time
@@ -22,7 +24,8 @@ from imloc.runtime.pose.synthetic import make_scene
 from imloc.tools.jsonout import emit_json
 from tqdm import tqdm
 
-METHODS = ("numpy", "opencl", "poselib", "opencv")
+# numpy_ws: the numpy backend with confidence-proportional sampling; run on the weighted cases only.
+METHODS = ("numpy", "opencl", "poselib", "opencv", "numpy_ws")
 SUCCESS_ROT_DEG = 5.0
 SUCCESS_TRANS_M = 0.1
 FULL = {"n": (1_000, 10_000, 100_000), "outliers": (0.2, 0.5, 0.8, 0.9), "seeds": 5, "weighted_n": (10_000,)}
@@ -33,7 +36,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("ransac", help="LO-RANSAC: numpy / OpenCL vs PoseLib and OpenCV", description=__doc__)
     p.add_argument("--json", metavar="FILE", help="also write the JSON here")
     p.add_argument("--quick", action="store_true", help="fewer sizes, outlier ratios and seeds")
-    p.add_argument("--methods", default="numpy,opencl,poselib,opencv", help="comma-separated subset")
+    p.add_argument("--methods", default=",".join(METHODS), help="comma-separated subset of " + ", ".join(METHODS))
     p.add_argument("--n", help="override the sizes, e.g. 1000,10000")
     p.add_argument("--outliers", help="override the outlier ratios, e.g. 0.5,0.9")
     p.add_argument("--seeds", type=int, help="override the number of seeds")
@@ -59,6 +62,10 @@ def _run_method(method: str, scene, opt: RansacOptions) -> tuple[float, float, f
     t0 = time.perf_counter()
     if method == "opencv":
         R, t = _opencv_estimate(scene, opt)
+    elif method == "numpy_ws":
+        opt = dataclasses.replace(opt, weighted_sampling=True)
+        res = estimate_absolute_pose(scene.points2d, scene.points3d, scene.camera, scene.weights, opt, "numpy")
+        R, t = res.R, res.t
     else:
         res = estimate_absolute_pose(scene.points2d, scene.points3d, scene.camera, scene.weights, opt, method)
         R, t = res.R, res.t
@@ -125,19 +132,21 @@ def run(args: argparse.Namespace) -> int:
     # Warm-up: OpenCL kernel build and first-call costs stay out of the timings.
     warm = make_scene(1000, 0.5, seed=999)
     for m in methods:
-        _run_method(m, warm, RansacOptions(seed=0))
+        _run_method(m, warm, RansacOptions(seed=0))  # (numpy_ws on an unweighted scene = uniform sampling)
 
     rows = []
-    bar = tqdm(total=len(cases) * grid["seeds"] * len(methods), desc="bench ransac", unit="run")
+    runs_per_seed = sum(len(_case_methods(methods, w)) for _, _, w in cases)
+    bar = tqdm(total=runs_per_seed * grid["seeds"], desc="bench ransac", unit="run")
     for n, outlier_ratio, weighted in cases:
-        measured = {m: [] for m in methods}
+        case_methods = _case_methods(methods, weighted)
+        measured = {m: [] for m in case_methods}
         for seed in range(grid["seeds"]):
             scene = make_scene(n, outlier_ratio, seed=seed, noise_px=1.0, weighted=weighted)
             opt = RansacOptions(seed=seed)
-            for m in methods:
+            for m in case_methods:
                 measured[m].append(_run_method(m, scene, opt))
                 bar.update(1)
-        for m in methods:
+        for m in case_methods:
             a = np.array(measured[m])
             success = (a[:, 1] < SUCCESS_ROT_DEG) & (a[:, 2] < SUCCESS_TRANS_M)
             rows.append({
@@ -156,6 +165,10 @@ def run(args: argparse.Namespace) -> int:
     _print_table(rows)
     emit_json(report, args.json)
     return 0
+
+
+def _case_methods(methods: list[str], weighted: bool) -> list[str]:
+    return [m for m in methods if weighted or m != "numpy_ws"]
 
 
 def _positive_ints(text: str, flag: str) -> list[int]:
