@@ -34,13 +34,13 @@ def estimate_absolute_pose(
     weights [N] match confidences in [0, 1] or None (all 1). backend: numpy | opencl | poselib
     (PoseLib has no per-match weights: they are ignored there).
     """
-    return estimate_generalized_absolute_pose(
+    return _estimate(
         [points2d], [points3d], [camera], [(np.eye(3), np.zeros(3))],
-        None if weights is None else [weights], options, backend, _generalized=False,
+        None if weights is None else [weights], options, backend, generalized=False,
     )
 
 
-def estimate_generalized_absolute_pose(
+def estimategeneralized_absolute_pose(
     points2d_list: Sequence[np.ndarray],
     points3d_list: Sequence[np.ndarray],
     cameras: Sequence[Camera | np.ndarray],
@@ -48,7 +48,6 @@ def estimate_generalized_absolute_pose(
     weights: Sequence[np.ndarray | None] | None = None,
     options: RansacOptions | dict | None = None,
     backend: str = "numpy",
-    _generalized: bool = True,
 ) -> PoseResult:
     """Robust world-to-rig pose of a calibrated camera rig.
 
@@ -56,6 +55,12 @@ def estimate_generalized_absolute_pose(
     maps rig to camera k (x_k = R_k x_rig + t_k). Returns the rig pose (R, t): x_rig = R X + t; inliers are
     over the concatenation of all cameras' points, in order.
     """
+    return _estimate(points2d_list, points3d_list, cameras, rig_poses, weights, options, backend, generalized=True)
+
+
+def _estimate(points2d_list, points3d_list, cameras, rig_poses, weights, options, backend: str,
+              generalized: bool) -> PoseResult:
+    """Validation, conversion to focal-normalised correspondences and dispatch; P3P unless `generalized`."""
     t_start = time.perf_counter()
     opt = _options(options)
     if backend not in BACKENDS:
@@ -104,10 +109,10 @@ def estimate_generalized_absolute_pose(
         from .poselib_backend import estimate_with_poselib
 
         p2 = [_points(p, 2, "points2d") for p in points2d_list]
-        res = estimate_with_poselib(p2, Xs, Ks, [(cam_R[k], cam_t[k]) for k in range(n_cams)], opt, _generalized)
+        res = estimate_with_poselib(p2, Xs, Ks, [(cam_R[k], cam_t[k]) for k in range(n_cams)], opt, generalized)
     else:
         kernels = get_kernels(backend)
-        if _generalized:
+        if generalized:
             estimator = GeneralizedAbsolutePoseEstimator(data)
         else:
             estimator = AbsolutePoseEstimator(data, kernels.p3p)
