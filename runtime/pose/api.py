@@ -40,7 +40,7 @@ def estimate_absolute_pose(
     )
 
 
-def estimategeneralized_absolute_pose(
+def estimate_generalized_absolute_pose(
     points2d_list: Sequence[np.ndarray],
     points3d_list: Sequence[np.ndarray],
     cameras: Sequence[Camera | np.ndarray],
