@@ -1,0 +1,148 @@
+"""`imloc bench export`: per exported model, the upstream torch implementation vs ONNX Runtime on CPU on
+real 7-Scenes frames: seconds per call (median), speedup = torch_s / ort_s, and the parity figure.
+
+Extractors run on 640x480 frames; matchers on the keypoints their paired extractor finds in two frames
+(the real counts). `torch_s` is the upstream code as people run it (for LightGlue/LighterGlue: with its
+adaptive depth and point pruning); `torch_fixed_s` is the same network with all layers on all points, the
+computation the graph does. `max_abs_diff` compares against that fixed-depth reference (extractors:
+keypoints and descriptors; matchers: match scores, indices must agree, `num_different_matches`).
+`ort_unpadded_s` (extractors) times the same graph without the channel-padding pass.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+from imloc.maps.errors import InputError
+from imloc.tools.jsonout import emit_json
+from tqdm import tqdm
+
+DEFAULT_MODELS = ("xfeat", "lighterglue", "disk", "lightglue")
+FRAMES = ("frame-000000", "frame-000012")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("export", help="ONNX Runtime vs torch per exported model", description=__doc__)
+    p.add_argument("--json", metavar="FILE", help="also write the JSON here")
+    p.add_argument("--models", default=",".join(DEFAULT_MODELS), help="comma-separated registry names")
+    p.add_argument("--models-dir", help="use graphs already exported here (default: export into a temp dir)")
+    p.add_argument("--data", help="7-Scenes redkitchen folder (default: ../shared/data/7scenes-redkitchen)")
+    p.add_argument("--repeats", type=int, default=5, help="timed calls per implementation (median reported)")
+    p.add_argument("--threads", type=int, default=None, help="threads for torch and ORT (default: all cores)")
+    p.add_argument("--no-unpadded", action="store_true", help="skip timing the unpadded extractor graphs")
+    p.set_defaults(func=run)
+
+
+def median_time(fn, repeats: int) -> float:
+    fn()  # warm-up (allocations, ORT arena, torch kernels)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def default_data() -> Path:
+    env = os.environ.get("IMLOC_7SCENES")
+    if env:
+        return Path(env)
+    return Path(__file__).resolve().parents[2] / "shared" / "data" / "7scenes-redkitchen"
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+    import torch
+    from imloc.export import parity
+    from imloc.export.onnx_export import export_model
+    from imloc.export.registry import get_spec
+    from imloc.runtime.manifest import load_manifest, open_session
+
+    names = [n for n in args.models.split(",") if n]
+    for n in names:
+        get_spec(n)
+    data = Path(args.data) if args.data else default_data()
+    if not (data / "frames").is_dir():
+        raise InputError(f"7-Scenes frames not found under {data} (pass --data)")
+    if args.repeats < 1:
+        raise InputError("--repeats must be >= 1")
+    threads = args.threads or os.cpu_count() or 1
+    torch.set_num_threads(threads)
+    images = [parity.to_input(parity.load_rgb(data / "frames" / f"{f}.color.jpg", (480, 640))) for f in FRAMES]
+
+    tmp = tempfile.TemporaryDirectory(prefix="imloc-bench-export-")
+    models_dir = Path(args.models_dir) if args.models_dir else Path(tmp.name)
+    have = set(load_manifest(models_dir)["models"]) if (models_dir / "manifest.json").exists() else set()
+    needed = set(names) | {get_spec(n).pairs_with for n in names if get_spec(n).kind == "matcher"}
+    for n in tqdm(sorted(needed - have), desc="exporting", disable=not needed - have):
+        export_model(n, models_dir, log=lambda m: None)
+    manifest = load_manifest(models_dir)
+
+    results = []
+    features: dict[str, list] = {}
+    for name in tqdm(names, desc="benchmarking"):
+        spec = get_spec(name)
+        entry = manifest["models"][name]
+        session = open_session(models_dir, name, manifest, threads=threads)
+        row = {"name": name, "kind": spec.kind}
+        if spec.kind == "extractor":
+            k = entry["config"]["num_keypoints"]
+            ref = parity.ReferenceXFeat(None, k) if name.startswith("xfeat") else parity.ReferenceDISK(None, k)
+            feed = {"image": images[0]}
+            with torch.inference_mode():
+                row["torch_s"] = median_time(lambda f=ref: f(images[0]), args.repeats)
+            row["ort_s"] = median_time(lambda s=session, f=feed: s.run(None, f), args.repeats)
+            row.update(parity.compare_extractor(session.run(None, feed), ref(images[0])))
+            row["resolution"] = [480, 640]
+            if not args.no_unpadded:
+                with tempfile.TemporaryDirectory() as plain_dir:
+                    export_model(name, plain_dir, pad=False, log=lambda m: None)
+                    plain = open_session(plain_dir, name, threads=threads)
+                    row["ort_unpadded_s"] = median_time(lambda s=plain, f=feed: s.run(None, f), args.repeats)
+        elif spec.kind == "matcher":
+            pair = spec.pairs_with
+            if pair not in features:
+                ex = open_session(models_dir, pair, manifest, threads=threads)
+                feats = []
+                for image in images:
+                    kp, sc, de = ex.run(None, {"image": image})
+                    keep = sc[0] > 0
+                    feats.append((kp[:, keep], de[:, keep]))
+                features[pair] = feats
+            (k0, d0), (k1, d1) = features[pair]
+            size = np.array([[640.0, 480.0]], np.float32)
+            args6 = (k0, k1, d0, d1, size, size.copy())
+            feed = dict(zip(["kpts0", "kpts1", "desc0", "desc1", "size0", "size1"], args6))
+            fixed = parity.ReferenceMatcher(name, None)
+            adaptive = parity.ReferenceMatcher(name, None, adaptive=True)
+            row["num_keypoints"] = [int(k0.shape[1]), int(k1.shape[1])]
+            row["torch_s"] = median_time(lambda f=adaptive, a=args6: f(*a), args.repeats)
+            row["torch_fixed_s"] = median_time(lambda f=fixed, a=args6: f(*a), args.repeats)
+            row["ort_s"] = median_time(lambda s=session, f=feed: s.run(None, f), args.repeats)
+            row.update(parity.compare_matcher(session.run(None, feed), fixed(*args6)))
+            adaptive_m0 = adaptive(*args6)[0]
+            row["adaptive_torch_num_matches"] = int((adaptive_m0 > -1).sum())
+        else:
+            raise InputError(f"bench export does not handle kind {spec.kind!r} ({name}) yet")
+        row["speedup"] = row["torch_s"] / row["ort_s"]
+        row["precision"] = entry["precision"]
+        results.append(row)
+
+    report = {
+        "benchmark": "export",
+        "threads": threads,
+        "repeats": args.repeats,
+        "cpu": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "load_average": os.getloadavg(),
+        "models": results,
+    }
+    emit_json(report, args.json)
+    tmp.cleanup()
+    return 0
