@@ -90,3 +90,24 @@ def test_compute_map_descriptors_adds_a_set_in_place(models_dir, seven_scenes, t
         frame = next(f for f in frames if f.name == names[i])
         idx, scores = retrieve(retriever.describe(frame.load_image()), descs, 2)
         assert idx[0] == i and scores[0] > 0.9
+
+
+def test_bench_cli(models_dir, seven_scenes, tmp_path, capsys):
+    import json
+
+    from imloc.tools.cli import main
+
+    out = tmp_path / "bench.json"
+    rc = main(["bench", "retrieval", "--models", str(models_dir), "--data", str(seven_scenes), "--split", "s50",
+               "--limit", "6", "--quiet", "--json", str(out)])
+    assert rc == 0
+    result = json.loads(out.read_text())
+    assert result["default"] == DEFAULT_NAME
+    s50 = result["results"][DEFAULT_NAME]["s50"]
+    assert s50["num_map"] == 20 and s50["num_queries"] == 6 and s50["descriptor_dim"] == 640
+    assert 0 <= s50["strict_recall@1"] <= s50["recall@1"] <= s50["recall@5"] <= 1
+    assert s50["recall@5"] >= 0.8
+    # a models folder without retrieval models: one clear line, exit 2
+    capsys.readouterr()
+    assert main(["bench", "retrieval", "--models", str(tmp_path / "none"), "--data", str(seven_scenes)]) == 2
+    assert "manifest" in capsys.readouterr().err

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -71,6 +72,14 @@ def _stored_like_map(image: np.ndarray, size: int | None) -> np.ndarray:
     if not size:
         return image
     return cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA)
+
+
+def limit_queries(dataset, limit: int | None):
+    """The dataset with only `limit` queries, evenly spread over the sorted list (all map images kept)."""
+    if not limit or limit >= len(dataset.queries):
+        return dataset
+    keep = np.linspace(0, len(dataset.queries) - 1, limit).round().astype(int)
+    return replace(dataset, queries=[dataset.queries[i] for i in keep])
 
 
 def bench_model(retriever, dataset, map_rgb_size: int | None, progress: bool = True) -> dict:
@@ -145,9 +154,9 @@ def run(args: argparse.Namespace) -> int:
         raise ModelError(f"models folder {args.models} has no retrieval model (run `imloc export` first)")
     out = {"benchmark": "retrieval", "data": str(data), "models_dir": str(args.models),
            "ground_truth": {"rotation_weight_m_per_deg": ROTATION_WEIGHT, "correct_nearest": CORRECT_NEAREST},
-           "map_rgb_size": args.map_rgb_size, "threads": args.threads, "results": {}}
+           "map_rgb_size": args.map_rgb_size, "threads": args.threads, "limit": args.limit, "results": {}}
     splits = [s.strip() for s in args.split.split(",") if s.strip()]
-    datasets = {s: _read_split(data, s) for s in splits}
+    datasets = {s: limit_queries(_read_split(data, s), args.limit) for s in splits}
     for name in names:
         retriever = Retriever(args.models, name, providers=args.device, threads=args.threads)
         out["results"][name] = {s: bench_model(retriever, ds, args.map_rgb_size, not args.quiet)
@@ -184,6 +193,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--device", default="cpu", help="ONNX Runtime device (default: cpu)")
     p.add_argument("--threads", type=int, default=0, help="ONNX Runtime intra-op threads (0 = all cores)")
     p.add_argument("--torch-reference", action="store_true", help="also time the torch model (needs torch)")
+    p.add_argument("--limit", type=int, default=None, help="only N queries per split, evenly spread")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--json", help="also write the JSON here")
     p.set_defaults(func=run)
