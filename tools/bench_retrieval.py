@@ -31,7 +31,8 @@ ROTATION_WEIGHT = 0.025  # metres per degree
 CORRECT_NEAREST = 2
 KS = (1, 5, 10)
 # The shared 7-Scenes scene beside the checkout (as tests/fixtures_data.py finds it).
-DEFAULT_DATA = Path(os.environ.get("IMLOC_7SCENES", Path.cwd().parent / "shared" / "data" / "7scenes-redkitchen"))
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_DATA = Path(os.environ.get("IMLOC_7SCENES", REPO.parent / "shared" / "data" / "7scenes-redkitchen"))
 
 
 def pose_distances(query_poses: list, map_poses: list, rotation_weight: float = ROTATION_WEIGHT) -> np.ndarray:
