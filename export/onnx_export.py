@@ -46,6 +46,15 @@ def trace_to_onnx(module: torch.nn.Module, inputs: tuple, spec: ExportSpec, path
         )
 
 
+def graph_shapes(model: onnx.ModelProto) -> dict[str, list]:
+    """name -> shape of every graph input/output: ints where the graph fixes them, else the symbol."""
+    shapes = {}
+    for value in list(model.graph.input) + list(model.graph.output):
+        dims = value.type.tensor_type.shape.dim
+        shapes[value.name] = [d.dim_value if d.HasField("dim_value") else d.dim_param for d in dims]
+    return shapes
+
+
 def topological_sort(graph: onnx.GraphProto) -> None:
     """Reorder nodes so each one follows the producers of its inputs (the fp16 converter appends its casts)."""
     available = {i.name for i in graph.input} | {t.name for t in graph.initializer} | {""}
@@ -146,8 +155,8 @@ def export_model(
         "kind": spec.kind,
         "file": final.name,
         "opset": opset,
-        "inputs": spec.io_dicts("inputs", conf),
-        "outputs": spec.io_dicts("outputs", conf),
+        "inputs": spec.io_dicts("inputs", conf, graph_shapes(model)),
+        "outputs": spec.io_dicts("outputs", conf, graph_shapes(model)),
         "dynamic_axes": {k: {str(a): s for a, s in v.items()} for k, v in spec.dynamic_axes.items()},
         "resolution": list(resolution),
         "config": {**conf, **spec.extra, **({"pairs_with": spec.pairs_with} if spec.pairs_with else {})},

@@ -52,9 +52,13 @@ class _Graph:
         self.scalar_constants = {
             n.output[0] for n in graph.node if n.op_type == "Constant" and n.attribute and not n.attribute[0].t.dims
         }
+        # a module called twice (XFeat* runs the backbone per scale) shares weights through Identity nodes
+        self.identity = {n.output[0]: n.input[0] for n in graph.node if n.op_type == "Identity"}
         self.counter = 0
 
     def array(self, name: str) -> np.ndarray | None:
+        while name in self.identity and name not in self.inits:
+            name = self.identity[name]
         if name in self.inits:
             return numpy_helper.to_array(self.inits[name])
         if name in self.constants:

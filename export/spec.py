@@ -34,14 +34,15 @@ class ExportSpec:
     description: str = ""
     extra: dict = field(default_factory=dict)  # copied into the manifest config
 
-    def io_dicts(self, which: str, conf: dict) -> list[dict]:
+    def io_dicts(self, which: str, conf: dict, graph_shapes: dict[str, list] | None = None) -> list[dict]:
+        """Manifest IO entries. Sizes the exported graph fixes (`graph_shapes`: name -> ints or symbols)
+        win over the declared ones; "{key}" placeholders are filled from the config."""
         items = self.inputs if which == "inputs" else self.outputs
-        return [
-            {
-                "name": io.name,
-                "shape": [conf[s[1:-1]] if isinstance(s, str) and s.startswith("{") else s for s in io.shape],
-                "dtype": io.dtype,
-                "meaning": io.meaning,
-            }
-            for io in items
-        ]
+        out = []
+        for io in items:
+            shape = [conf.get(s[1:-1], s) if isinstance(s, str) and s.startswith("{") else s for s in io.shape]
+            actual = (graph_shapes or {}).get(io.name)
+            if actual is not None and len(actual) == len(shape):
+                shape = [a if isinstance(a, int) else d for a, d in zip(actual, shape)]
+            out.append({"name": io.name, "shape": shape, "dtype": io.dtype, "meaning": io.meaning})
+        return out
