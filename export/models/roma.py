@@ -106,7 +106,7 @@ class RoMa(nn.Module):
         "refiner_hidden_blocks": 8,
         "refiner_kernel": 5,
         "decoder": {"blocks": 5, "heads": 8, "cls_res": 64},
-        "gp": {"temperature": 0.2, "sigma_noise": 0.1, "solver": "cg", "cg_iterations": 64},
+        "gp": {"temperature": 0.2, "sigma_noise": 0.1, "solver": "cg", "cg_iterations": 128},
     }
 
     def __init__(self, conf: dict | None = None):

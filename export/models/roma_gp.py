@@ -51,7 +51,7 @@ class GP(nn.Module):
         "temperature": 0.2,
         "sigma_noise": 0.1,
         "solver": "cg",  # "cg" (exportable) | "cholesky" (RoMa's exact solve, torch only)
-        "cg_iterations": 64,
+        "cg_iterations": 128,
     }
 
     def __init__(self, conf: dict | None = None):
