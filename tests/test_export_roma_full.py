@@ -168,3 +168,26 @@ def test_gp_cg_error_at_full_size(seven_scenes):
     print("GP posterior mean, relative error vs float64 Cholesky:", errors)
     assert errors[128] < 1e-4
     assert errors[32] > errors[64] > errors[128]
+
+
+@pytest.mark.slow
+def test_full_size_onnx_parity(seven_scenes, tmp_path):
+    """The released architecture (ViT-L/14, 1377/1137/569-channel refiners, 64 x 64 anchors) through export,
+    padding and ORT. IMLOC_ROMA_ONNX_RES="coarse,upsample" (default 224,336 to fit a CPU machine's time;
+    560,864 is the deployment size, the graph code is the same)."""
+    import os
+
+    coarse, up = (int(v) for v in os.environ.get("IMLOC_ROMA_ONNX_RES", "224,336").split(","))
+    conf = {"coarse_res": [coarse, coarse], "upsample_res": [up, up]}
+    model = build_roma(conf)
+    model.load_state_dict(random_state(model, seed=7))
+    images = load_frames(seven_scenes, ["frame-000100", "frame-000125"], (up, up))
+    path = tmp_path / "roma.onnx"
+    padded = export_dense_matcher(model, path, up, up)
+    assert padded > 0 and conv_channel_report(path) == [] and float64_report(path) == []
+    got = run_ort(ort_session(path), images[:1], images[1:])
+    with torch.no_grad():
+        want = model({"query": torch.from_numpy(images[:1]), "refs": torch.from_numpy(images[1:])})
+    diffs = {k: float(np.abs(got[k] - want[k].numpy()).max()) for k in got}
+    print(f"full-size RoMa ORT vs torch at {coarse}/{up}:", diffs, "file MB", path.stat().st_size / 1e6)
+    assert max(diffs.values()) <= 1e-4, diffs
