@@ -13,7 +13,7 @@ from imloc.runtime.pose import (
     numpy_kernels,
 )
 from imloc.runtime.pose.synthetic import CAMERA, make_scene
-from test_pose_ransac import _rig_problem
+from pose_testdata import rig_problem
 
 pytestmark = pytest.mark.opencl
 
@@ -83,7 +83,7 @@ def test_estimate_equals_numpy(cl_kernels, weighted):
 
 
 def test_generalized_estimate_equals_numpy(cl_kernels):
-    p2, p3, cams, rig, *_ = _rig_problem(3)
+    p2, p3, cams, rig, *_ = rig_problem(3)
     a = estimate_generalized_absolute_pose(p2, p3, cams, rig, backend="numpy")
     b = estimate_generalized_absolute_pose(p2, p3, cams, rig, backend="opencl")
     np.testing.assert_allclose(b.R, a.R, atol=1e-9)

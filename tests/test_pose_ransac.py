@@ -4,7 +4,7 @@ determinism, statuses and input validation; PoseLib as a reference behind the sa
 import numpy as np
 import pytest
 from imloc.maps.errors import InputError
-from imloc.maps.geometry import Camera, pose_errors
+from imloc.maps.geometry import pose_errors
 from imloc.runtime.pose import (
     PoseResult,
     RansacOptions,
@@ -13,6 +13,7 @@ from imloc.runtime.pose import (
 )
 from imloc.runtime.pose.ransac import required_iterations
 from imloc.runtime.pose.synthetic import CAMERA, make_scene, random_rotation
+from pose_testdata import rig_problem
 
 
 def _errors(res: PoseResult, scene):
@@ -73,26 +74,11 @@ def test_final_refinement_improves_on_noisy_data():
     assert _errors(on, scene)[0] <= _errors(off, scene)[0] + 1e-9
 
 
-def _rig_problem(seed, n_per_cam=600, outlier_ratio=0.5):
-    rng = np.random.default_rng(seed)
-    R, t = random_rotation(rng), rng.uniform(-1, 1, 3)
-    cams = [CAMERA, Camera("SIMPLE_PINHOLE", 800, 600, (700.0, 399.5, 299.5)), CAMERA]
-    rig = [(np.eye(3), np.zeros(3))] + [(random_rotation(rng), rng.uniform(-0.5, 0.5, 3)) for _ in range(2)]
-    p2, p3, truth = [], [], []
-    for k, (cam, (Rk, tk)) in enumerate(zip(cams, rig)):
-        # The scene seen by camera k: its world-to-camera pose is (Rk R, Rk t + tk).
-        s = make_scene(n_per_cam, outlier_ratio, seed=seed * 10 + k, camera=cam, R=Rk @ R, t=Rk @ t + tk)
-        p2.append(s.points2d)
-        p3.append(s.points3d)
-        truth.append(s.is_inlier)
-    return p2, p3, cams, rig, R, t, np.concatenate(truth)
-
-
 @pytest.mark.parametrize("backend", ["numpy", "poselib"])
 def test_generalized_absolute_pose_rig(backend):
     if backend == "poselib":
         pytest.importorskip("poselib")
-    p2, p3, cams, rig, R, t, truth = _rig_problem(1)
+    p2, p3, cams, rig, R, t, truth = rig_problem(1)
     res = estimate_generalized_absolute_pose(p2, p3, cams, rig, backend=backend)
     assert res.status == "ok"
     dt, dr = pose_errors(res.R, res.t, R, t)
@@ -169,7 +155,7 @@ def test_bad_input_raises_input_error(mutate, message):
 
 
 def test_bad_rig_raises_input_error():
-    p2, p3, cams, rig, *_ = _rig_problem(2, n_per_cam=20)
+    p2, p3, cams, rig, *_ = rig_problem(2, n_per_cam=20)
     with pytest.raises(InputError, match="one points2d"):
         estimate_generalized_absolute_pose(p2, p3, cams[:2], rig)
     with pytest.raises(InputError, match="rotation"):
