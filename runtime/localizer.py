@@ -34,7 +34,7 @@ default_conf = {
         "model": None,  # descriptor set / model name; None = the only (or first) one map and models share
         "topk": 10,
     },
-    "matcher": "xfeat+lighterglue",
+    "matcher": "xfeat+mnn",  # most accurate and fastest on 7-Scenes s25 micro (docs/ARCHITECTURE.md, Runtime)
     "matching": {},  # options of the matcher class (SparseMatcher / DenseMatcher default_conf)
     "lifting": dict(lifting_mod.default_conf),
     "ransac": {

@@ -59,6 +59,9 @@ class OnnxModel:
         options.inter_op_num_threads = int(inter_threads)
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.log_severity_level = 3  # warnings about unused initializers etc. are noise for users
+        # Spin-waiting workers burn the cores other sessions and threads need (measured: LighterGlue 1024
+        # keypoints on a loaded 2-core machine 3.7 s spinning vs 2.3 s not); on an idle machine it makes no difference
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         providers = select_providers(device)
         try:
             self.session = ort.InferenceSession(str(self.path), options, providers=providers)
