@@ -5,7 +5,8 @@ Shared view volume: a grid of the image's pixel rays is sampled at log-spaced de
 the overlap with another view is the fraction of those points it sees (in front, inside its image). A view
 must see at least `min_overlap` of them, look within `max_view_angle_deg` of the same direction, and see the
 shared points under a median parallax of at least `min_parallax_deg` (a too short baseline fixes no depth).
-Candidates rank by overlap (times the descriptor cosine similarity when descriptors are given).
+Candidates rank by overlap x min(1, parallax / `good_parallax_deg`) (depth error shrinks as parallax grows),
+times the descriptor cosine similarity when descriptors are given.
 """
 
 from __future__ import annotations
@@ -17,12 +18,13 @@ from imloc.maps.errors import InputError
 from imloc.maps.geometry import Camera, camera_center
 
 default_conf = {
-    "max_covisible": 20,  # matched views per image (the method uses up to 50; each costs one match)
+    "max_covisible": 6,  # matched views per image (the method uses up to 50; each costs one match on CPU)
     "depth_range": (0.5, 8.0),  # metres: where scene points may be (indoor default; scale it for outdoor maps)
     "samples": (8, 6, 6),  # pixel grid columns, rows, depths
     "min_overlap": 0.1,
     "max_view_angle_deg": 70.0,
     "min_parallax_deg": 1.0,
+    "good_parallax_deg": 8.0,  # ranking: overlap x min(1, parallax / this); depth error falls with parallax
 }
 
 
@@ -82,7 +84,8 @@ def covisible_images(cameras: list[Camera], poses: list[tuple[np.ndarray, np.nda
             parallax = np.nanmedian(np.where(vis, angle, np.nan), axis=1) if len(cand) else np.zeros(0)
         good = (overlap >= conf["min_overlap"]) & (np.nan_to_num(parallax) >= min_par)
         scores = np.zeros(n)
-        scores[cand[good]] = overlap[good]
+        gain = np.minimum(1.0, np.nan_to_num(parallax) / np.radians(conf["good_parallax_deg"]))
+        scores[cand[good]] = (overlap * gain)[good]
         if descriptors is not None:
             scores *= np.clip(descriptors @ descriptors[i], 0, None)
         order = np.argsort(-scores, kind="stable")

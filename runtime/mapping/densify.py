@@ -81,10 +81,12 @@ def mesh_fill(xy: np.ndarray, depth: np.ndarray, width: int, height: int, max_ed
     det = (B[:, 0] - A[:, 0]) * (C[:, 1] - A[:, 1]) - (C[:, 0] - A[:, 0]) * (B[:, 1] - A[:, 1])
     l1 = ((cx - A[:, 0]) * (C[:, 1] - A[:, 1]) - (C[:, 0] - A[:, 0]) * (cy - A[:, 1])) / det
     l2 = ((B[:, 0] - A[:, 0]) * (cy - A[:, 1]) - (cx - A[:, 0]) * (B[:, 1] - A[:, 1])) / det
-    lam = np.clip(np.stack([1 - l1 - l2, l1, l2], 1), 0, 1)  # rasterised border cells sit just outside
-    lam /= lam.sum(1, keepdims=True)
+    # Rasterised border cells may sit just outside their triangle: its plane extrapolates them (exact for a
+    # plane, and the cell is within a pixel of the triangle).
+    lam = np.stack([1 - l1 - l2, l1, l2], 1)
     inv = (lam / zt[good][k]).sum(1)
-    grid[cy, cx] = (1.0 / inv).astype(np.float32)
+    with np.errstate(divide="ignore"):
+        grid[cy, cx] = np.where(inv > 0, 1.0 / inv, 0.0).astype(np.float32)
     return grid
 
 

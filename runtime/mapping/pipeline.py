@@ -129,55 +129,70 @@ class DepthEstimator:
         self.matcher = build_matcher(name, load, FrameImageSource(frames), {**defaults, **user})
         self.dense = isinstance(self.matcher, DenseMatcher)
 
-    def estimate(self, index: int, covisible: list[int]) -> dict:
-        """{"depth" [h, w] float32 (0 = invalid), "stats": {...}} for frame `index`."""
-        frame = self.frames[index]
-        cam = frame.camera
-        gw, gh = depth_grid_size(cam, self.depth_size)
-        stats = {"covisible": len(covisible), "matches": 0, "keypoints": 0, "triangulated": 0,
-                 "times": dict.fromkeys(("extract", "match", "triangulate", "densify"), 0.0), "warning": ""}
-        empty = np.zeros((gh, gw), np.float32)
-        if not covisible:
-            stats["warning"] = f"{frame.name}: no covisible map image; its depth is all invalid"
-            return {"depth": empty, "stats": stats}
+    def observe(self, index: int, covisible: list[int]) -> dict:
+        """Matches of frame `index` to its covisible frames as keypoint observations:
+        {"keypoints" [P, 2] (pixels of the frame), "pixel" [M], "view" [M] (index into covisible), "bearing" [M, 3]
+        (unit, in that view's camera), "confidence" [M], "times": {...}}."""
+        times = {"extract": 0.0, "match": 0.0}
         t0 = time.perf_counter()
-        image = frame.load_image()
-        query = self.matcher.extract_query(image)
-        stats["times"]["extract"] = time.perf_counter() - t0
+        query = self.matcher.extract_query(self.frames[index].load_image())
+        times["extract"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         if self.dense:
             matches = self.matcher.match_many(query, list(covisible))
         else:
             matches = [self.matcher.match(query, j) for j in covisible]
-        stats["times"]["match"] = time.perf_counter() - t0
-
-        t0 = time.perf_counter()
-        ref_xy, view, bearing, weight = [], [], [], []
+        times["match"] = time.perf_counter() - t0
+        ref_xy, view, bearing, weight = [np.zeros((0, 2), np.float32)], [np.zeros(0, np.int64)], [np.zeros((0, 3))], \
+            [np.zeros(0, np.float32)]
         for v, (j, m) in enumerate(zip(covisible, matches)):
             keep = m.confidence >= self.conf["min_confidence"]
-            if not keep.any():
-                continue
-            ref_xy.append(m.query_xy[keep])
-            view.append(np.full(int(keep.sum()), v))
+            ref_xy.append(m.query_xy[keep].astype(np.float32))
+            view.append(np.full(int(keep.sum()), v, np.int64))
             bearing.append(_bearings(m.map_xy[keep].astype(np.float64), self.frames[j].camera))
-            weight.append(m.confidence[keep])
-        stats["matches"] = int(sum(len(x) for x in ref_xy))
-        if not ref_xy:
-            stats["warning"] = f"{frame.name}: no match with confidence >= {self.conf['min_confidence']}; " \
-                               "its depth is all invalid"
-            return {"depth": empty, "stats": stats}
-        ref_xy = np.concatenate(ref_xy).astype(np.float32)
-        keypoints, pixel = np.unique(ref_xy, axis=0, return_inverse=True)  # same keypoint -> same position
-        keypoints = keypoints.astype(np.float64)
+            weight.append(m.confidence[keep].astype(np.float32))
+        keypoints, pixel = np.unique(np.concatenate(ref_xy), axis=0, return_inverse=True)  # same keypoint, same xy
+        return {"keypoints": keypoints, "pixel": pixel.ravel().astype(np.int64), "view": np.concatenate(view),
+                "bearing": np.concatenate(bearing), "confidence": np.concatenate(weight), "times": times}
+
+    def estimate(self, index: int, covisible: list[int], matches_file: Path | None = None) -> dict:
+        """{"depth" [h, w] float32 (0 = invalid), "stats": {...}, ...} for frame `index`; the observations are
+        read from / written to `matches_file` (matching is most of the cost; triangulation options are not)."""
+        frame = self.frames[index]
+        cam = frame.camera
+        gw, gh = depth_grid_size(cam, self.depth_size)
+        stats = {"covisible": len(covisible), "matches": 0, "keypoints": 0, "triangulated": 0, "matches_cached": False,
+                 "times": dict.fromkeys(("extract", "match", "triangulate", "densify"), 0.0), "warning": ""}
+        empty = {"depth": np.zeros((gh, gw), np.float32), "stats": stats}
+        if not covisible:
+            stats["warning"] = f"{frame.name}: no covisible map image; its depth is all invalid"
+            return empty
+        if matches_file is not None and matches_file.is_file():
+            with np.load(matches_file) as z:
+                obs = {k: z[k] for k in z.files}
+            stats["matches_cached"] = True
+        else:
+            obs = self.observe(index, covisible)
+            stats["times"].update(obs.pop("times"))
+            if matches_file is not None:
+                _save_npz(matches_file, obs)
+        stats["matches"] = len(obs["pixel"])
+        if stats["matches"] == 0:
+            stats["warning"] = (f"{frame.name}: no match with confidence >= {self.conf['min_confidence']}; "
+                                "its depth is all invalid")
+            return empty
+
+        t0 = time.perf_counter()
+        keypoints = obs["keypoints"].astype(np.float64)
         K = cam.K
         rays = np.stack([(keypoints[:, 0] - K[0, 2]) / K[0, 0], (keypoints[:, 1] - K[1, 2]) / K[1, 1],
                          np.ones(len(keypoints))], 1)
         Rs = np.array([self.frames[j].R for j in covisible], np.float64)
         ts = np.array([self.frames[j].t for j in covisible], np.float64)
         R_rel, t_rel = tri_mod.relative_poses(np.asarray(frame.R, np.float64), np.asarray(frame.t, np.float64), Rs, ts)
-        tri = tri_mod.triangulate_pixels({"rays": rays, "pixel": pixel.ravel(), "view": np.concatenate(view),
-                                          "R_rel": R_rel, "t_rel": t_rel, "bearing": np.concatenate(bearing),
-                                          "confidence": np.concatenate(weight)}, self.conf["triangulation"])
+        tri = tri_mod.triangulate_pixels({"rays": rays, "pixel": obs["pixel"], "view": obs["view"], "R_rel": R_rel,
+                                          "t_rel": t_rel, "bearing": obs["bearing"], "confidence": obs["confidence"]},
+                                         self.conf["triangulation"])
         stats["times"]["triangulate"] = time.perf_counter() - t0
         stats["keypoints"] = len(keypoints)
         stats["triangulated"] = int((tri["depth"] > 0).sum())
@@ -188,7 +203,7 @@ class DepthEstimator:
                                               scale=cam.width / gw)
         stats["times"]["densify"] = time.perf_counter() - t0
         return {"depth": depth, "stats": stats, "keypoints": keypoints.astype(np.float32),
-                "keypoint_depth": tri["depth"].astype(np.float32)}
+                "keypoint_depth": tri["depth"].astype(np.float32), "num_inliers": tri["num_inliers"]}
 
 
 # ---------------------------------------------------------------- cache
@@ -211,18 +226,26 @@ def cache_file(folder: Path, name: str, covisible_names: list[str], pose) -> Pat
     return folder / f"{safe}.{h}.npz"
 
 
-def _save(path: Path, result: dict) -> None:
+def _save_npz(path: Path, arrays: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + f".tmp{os.getpid()}.npz")
-    np.savez_compressed(tmp, depth=result["depth"], stats=json.dumps(result["stats"]),
-                        keypoints=result.get("keypoints", np.zeros((0, 2), np.float32)),
-                        keypoint_depth=result.get("keypoint_depth", np.zeros(0, np.float32)))
+    np.savez_compressed(tmp, **arrays)
     os.replace(tmp, path)  # atomic: an interrupted write never looks finished
 
 
+def _save(path: Path, result: dict) -> None:
+    _save_npz(path, {"depth": result["depth"], "stats": json.dumps(result["stats"]),
+                     "keypoints": result.get("keypoints", np.zeros((0, 2), np.float32)),
+                     "keypoint_depth": result.get("keypoint_depth", np.zeros(0, np.float32)),
+                     "num_inliers": result.get("num_inliers", np.zeros(0, np.int64))})
+
+
 def load_result(path: Path) -> dict:
+    """A cached per-image result: depth grid, keypoints [P, 2], keypoint_depth [P], num_inliers [P], stats."""
     with np.load(path) as z:
-        return {"depth": z["depth"], "stats": json.loads(str(z["stats"])), "keypoints": z["keypoints"],
-                "keypoint_depth": z["keypoint_depth"]}
+        out = {k: z[k] for k in z.files}
+    out["stats"] = json.loads(str(out["stats"]))
+    return out
 
 
 # ---------------------------------------------------------------- pool
@@ -241,7 +264,7 @@ def _run_one(index: int) -> tuple[int, dict]:
     job = _JOB
     if job.get("estimator") is None:
         job["estimator"] = DepthEstimator(job["frames"], job["models_dir"], job["conf"], job["depth_size"])
-    result = job["estimator"].estimate(index, job["covisible"][index])
+    result = job["estimator"].estimate(index, job["covisible"][index], job["match_files"][index])
     _save(job["files"][index], result)
     return index, result["stats"]
 
@@ -271,19 +294,25 @@ def estimate_depths(frames, models_dir, depth_size: int = 560, conf: dict | None
     targets = list(range(len(frames))) if targets is None else list(targets)
     covisible = covis_mod.covisible_images([f.camera for f in frames], [(f.R, f.t) for f in frames],
                                            conf["covisibility"], descriptors, targets)
-    key = settings_key(conf, depth_size, models_dir)
-    folder = Path(work_dir) if work_dir is not None else models_dir.parent / "depth-cache"
-    folder = folder / key
+    root = Path(work_dir) if work_dir is not None else models_dir.parent / "depth-cache"
+    folder = root / settings_key(conf, depth_size, models_dir)
     folder.mkdir(parents=True, exist_ok=True)
-    files = {i: cache_file(folder, frames[i].name, [frames[j].name for j in covisible[i]], (frames[i].R, frames[i].t))
-             for i in targets}
+    # Matches depend on fewer settings than the depth: cached apart, so triangulation options re-use them.
+    match_conf = {k: conf[k] for k in ("matcher", "matching", "min_confidence", "covisibility")}
+    match_folder = root / f"matches-{settings_key(match_conf, 0, models_dir)}"
+
+    def file_of(base: Path, i: int) -> Path:
+        return cache_file(base, frames[i].name, [frames[j].name for j in covisible[i]], (frames[i].R, frames[i].t))
+
+    files = {i: file_of(folder, i) for i in targets}
+    match_files = {i: file_of(match_folder, i) for i in targets}
     todo = [i for i in targets if not files[i].is_file()]
     from tqdm import tqdm
 
     bar = tqdm(total=len(targets), initial=len(targets) - len(todo), desc="depth by triangulation", unit="image",
                disable=not progress)
     _JOB.update(frames=frames, models_dir=models_dir, conf=conf, depth_size=depth_size, covisible=covisible,
-                files=files, estimator=None)
+                files=files, match_files=match_files, estimator=None)
     workers = max(1, min(workers or (os.cpu_count() or 1), len(todo) or 1))
     try:
         if workers == 1 or len(todo) < 2:

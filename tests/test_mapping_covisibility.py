@@ -1,0 +1,60 @@
+"""Covisible map images by pose: overlap, viewing angle, minimum parallax, count, retrieval weighting."""
+
+import numpy as np
+import pytest
+from imloc.maps.errors import InputError
+from imloc.maps.geometry import Camera
+from imloc.maps.synthetic import look_rotation
+from imloc.runtime.mapping.covisibility import covisible_images
+
+CAM = Camera("PINHOLE", 640, 480, (525.0, 525.0, 319.5, 239.5))
+
+
+def _pose(center, forward):
+    R = look_rotation(np.asarray(forward, float))
+    return R, -R @ np.asarray(center, float)
+
+
+def _line(n=8, step=0.2):
+    """Cameras side by side along x, all looking along +y at a wall ~3 m away."""
+    return [_pose([k * step, 0, 1.5], [0, 1, 0]) for k in range(n)]
+
+
+def test_neighbours_rank_by_overlap():
+    poses = _line()
+    cov = covisible_images([CAM] * len(poses), poses, {"depth_range": (2.0, 4.0), "good_parallax_deg": 1e-3})
+    assert cov[0][:3] == [1, 2, 3]
+    assert set(cov[3][:2]) == {2, 4}
+    assert all(i not in c for i, c in cov.items())
+
+
+def test_parallax_outranks_a_little_more_overlap():
+    poses = _line()  # 0.2 m steps at 2-4 m: ~4 deg parallax per step
+    cov = covisible_images([CAM] * len(poses), poses, {"depth_range": (2.0, 4.0), "good_parallax_deg": 8.0,
+                                                       "max_covisible": 7})
+    assert cov[0].index(2) < cov[0].index(1)
+
+
+def test_limits_angle_parallax_and_count():
+    poses = _line(4) + [_pose([0.3, 0, 1.5], [0, -1, 0]),  # looking the other way
+                        _pose([0.0, 0.001, 1.5], [0, 1, 0])]  # 1 mm from camera 0: no baseline
+    cov = covisible_images([CAM] * len(poses), poses, {"depth_range": (2.0, 4.0), "max_covisible": 2})
+    assert 4 not in cov[0] and 5 not in cov[0]
+    assert len(cov[0]) == 2
+    assert cov[4] == []  # nothing looks its way
+
+
+def test_descriptors_reweight_and_targets():
+    poses = _line(4)
+    desc = np.eye(4, 3)[[0, 0, 1, 0]].astype(np.float32)  # image 2 looks unlike the others
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+    cov = covisible_images([CAM] * 4, poses, {"depth_range": (2.0, 4.0), "good_parallax_deg": 1e-3},
+                           descriptors=desc, targets=[1])
+    assert list(cov) == [1] and 2 not in cov[1] and cov[1][:1] == [0]
+
+
+def test_bad_options_and_sizes():
+    with pytest.raises(InputError, match="unknown covisibility"):
+        covisible_images([CAM], _line(1), {"nope": 1})
+    with pytest.raises(InputError, match="2 poses"):
+        covisible_images([CAM], _line(2))
