@@ -84,33 +84,32 @@ def test_tiny_roma_matches_reference(seven_scenes, tmp_path):
     assert stats["certainty"] <= 1e-4 and stats["certainty_rev"] <= 1e-4
 
 
-@pytest.mark.parametrize("solver", ["cholesky", "cg"])
-def test_full_roma_matches_reference(seven_scenes, tmp_path, solver):
-    """Full-size architecture (ViT-L/14, 5 refiners) at RoMa's resolution; the exact-solve variant must match
-    to float precision, the exported CG variant within the documented GP-solve error."""
+def test_full_roma_matches_reference(seven_scenes, tmp_path):
+    """Full-size architecture (ViT-L/14, 5 refiners) at RoMa's resolution, one reference run, two variants of
+    ours: the exact solve (Cholesky, as romatch) must match to float precision; the exported CG solve within
+    the GP-solve error documented in docs/ARCHITECTURE.md."""
     python = reference_python()
     assert python
     coarse, up = (int(v) for v in os.environ.get("IMLOC_ROMA_REF_RES", "560,864").split(","))
-    conf = {"coarse_res": [coarse, coarse], "upsample_res": [up, up], "gp": {"solver": solver}}
+    conf = {"coarse_res": [coarse, coarse], "upsample_res": [up, up], "gp": {"solver": "cholesky"}}
     model = build_roma(conf)
-    state = random_state(model, seed=5)
-    model.load_state_dict(state)
+    model.load_state_dict(random_state(model, seed=5))
     weights, dino = tmp_path / "roma_outdoor.pth", tmp_path / "dinov2_vitl14_pretrain.pth"
     torch.save(roma_state_dict(model), weights)
     torch.save(model.encoder.dinov2.state_dict(), dino)
-    del model, state
-    model = load_roma(weights, dino, conf)
+    del model
     images = torch.from_numpy(load_frames(seven_scenes, STEMS, (up, up)))
-    fine = imagenet_normalize(images)
-    coarse_in = imagenet_normalize(resize_bicubic(images, (coarse, coarse)))
-    torch.save({"coarse": coarse_in, "fine": fine}, tmp_path / "inputs.pt")
-    ref = run_reference({"model": "roma", "conf": model.conf, "weights": str(weights), "dinov2_weights": str(dino),
-                         "inputs": str(tmp_path / "inputs.pt")}, tmp_path)
-    with torch.no_grad():
-        mine = model({"query": images[:1], "refs": images[1:]})
-    stats = compare(mine, ref)
-    print(f"RoMa ({solver}) vs romatch at {coarse}/{up}:", json.dumps(stats))
-    tol = 1e-4 if solver == "cholesky" else 1e-3
-    assert stats["warp"] <= tol and stats["warp_rev"] <= tol, stats
-    assert stats["certainty"] <= tol and stats["certainty_rev"] <= tol, stats
-    assert np.isfinite(list(stats.values())).all()
+    torch.save({"coarse": imagenet_normalize(resize_bicubic(images, (coarse, coarse))),
+                "fine": imagenet_normalize(images)}, tmp_path / "inputs.pt")
+    ref = run_reference({"model": "roma", "conf": build_roma(conf).conf, "weights": str(weights),
+                         "dinov2_weights": str(dino), "inputs": str(tmp_path / "inputs.pt")}, tmp_path)
+    for solver, tol in (("cholesky", 1e-4), ("cg", 1e-3)):
+        model = load_roma(weights, dino, {**conf, "gp": {"solver": solver}})
+        with torch.no_grad():
+            mine = model({"query": images[:1], "refs": images[1:]})
+        stats = compare(mine, ref)
+        print(f"RoMa ({solver}) vs romatch at {coarse}/{up}:", json.dumps(stats))
+        assert np.isfinite(list(stats.values())).all()
+        for key in ("warp", "warp_rev", "certainty", "certainty_rev"):
+            assert stats[key] <= tol, (solver, key, stats)
+        del model, mine
