@@ -6,7 +6,12 @@ Steps (each cached in the work folder, so a second run only localizes again):
   3. pack         micro and nano maps of the mapping frames (`imloc.maps.builder`)
   4. retrieval    global descriptors of every map image (`imloc.runtime.retrieval`)
   5. localize     held-out query frames against each map (`imloc.runtime.localizer.Localizer`)
-  6. evaluate     errors against the exact poses (`imloc.maps.metrics`), a table, error-CDF and matches PNGs
+  6. evaluate     results files (hloc format) scored against the exact poses like `imloc eval` does, a table,
+                  an error-CDF PNG (`imloc plot cdf`) and a PNG of one query's matches
+
+Outputs in the work folder: summary.json, results/{micro,nano}.txt, queries.txt (the localized queries as a
+`list` dataset: `imloc eval results/micro.txt queries.txt --format list` reproduces the table), error_cdf.png,
+matches.png.
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
 import time
 from pathlib import Path
 
@@ -100,16 +106,18 @@ def run(args: argparse.Namespace) -> int:
         ensure_descriptors(path, models_dir, args.device)
 
     _step("5/6 localize queries")
-    queries = select_queries(scene_list, conf["queries"])
+    queries_list = work / "queries.txt"
+    queries = select_queries(scene_list, conf["queries"], queries_list)
     runs, localizers = {}, {}
     for preset, path in maps.items():
-        localizers[preset], runs[preset] = localize_all(path, models_dir, queries, conf, args.device, preset)
+        localizers[preset], runs[preset] = localize_all(path, models_dir, queries.queries, conf, args.device, preset)
 
     _step("6/6 evaluate")
-    summary = evaluate(runs, maps, conf)
+    result_files = write_results(runs, work / "results")
+    summary = evaluate(runs, result_files, queries, maps, conf)
     print_table(summary)
     first = conf["presets"][0]
-    plots = write_plots(work, summary, localizers[first], runs[first])
+    plots = write_plots(work, result_files, queries_list, localizers[first], runs[first])
     summary["plots"] = {k: str(v) for k, v in plots.items()}
     summary["total_seconds"] = time.perf_counter() - t_start
     out = Path(args.json) if args.json else work / "summary.json"
@@ -186,7 +194,8 @@ def pack_map(scene_list: Path, out: Path, preset: str) -> Path:
     frames = readers.read_dataset(scene_list, "list").mapping
     out.parent.mkdir(parents=True, exist_ok=True)
     meta = {"preset": preset, "created": {"by": "imloc demo", "source": {"path": str(scene_list), "format": "list"}}}
-    builder.pack(frames, out, presets.preset(preset), meta=meta, progress=True)
+    # One process: the frames are few and small, and forking after the export loaded torch can hang.
+    builder.pack(frames, out, presets.preset(preset), meta=meta, workers=1, progress=True)
     return out
 
 
@@ -201,14 +210,24 @@ def ensure_descriptors(map_path: Path, models_dir: Path, device: str) -> None:
         retrieval.compute_map_descriptors(map_path, models_dir, name, progress=True, providers=device)
 
 
-def select_queries(scene_list: Path, num: int) -> list:
-    """`num` query frames spread evenly over the trajectory."""
+def select_queries(scene_list: Path, num: int, out: Path):
+    """`num` query frames spread evenly over the trajectory, also written as a `list` dataset of their own
+    (`out`), so that `imloc eval` and `imloc plot cdf` score exactly the queries the demo localized."""
     readers = _need("imloc.maps.readers", "dataset readers")
     frames = readers.read_dataset(scene_list, "list").queries
     if not frames:
         raise ImlocError(f"synthetic scene {scene_list} has no query frames")
     pick = np.unique(np.linspace(0, len(frames) - 1, min(num, len(frames))).round().astype(int))
-    return [frames[i] for i in pick]
+    names = {frames[i].name for i in pick}
+    prefix = os.path.relpath(scene_list.parent, out.parent)
+    lines = []
+    for line in scene_list.read_text().splitlines():
+        f = line.split()
+        if len(f) > 3 and f[0] == "query" and f[1] in names:  # image (3rd) and depth (last) paths move
+            f[2], f[-1] = os.path.join(prefix, f[2]), os.path.join(prefix, f[-1])
+            lines.append(" ".join(f))
+    out.write_text("# queries localized by imloc demo (list format)\n" + "\n".join(lines) + "\n")
+    return readers.read_dataset(out, "list")
 
 
 def localize_all(map_path: Path, models_dir: Path, queries: list, conf: dict, device: str, label: str):
@@ -225,14 +244,26 @@ def localize_all(map_path: Path, models_dir: Path, queries: list, conf: dict, de
     return loc, results
 
 
-def evaluate(runs: dict, maps: dict, conf: dict) -> dict:
-    """Per map: size, median errors, recall and median time per query (failures count as infinite errors)."""
+def write_results(runs: dict, folder: Path) -> dict[str, Path]:
+    """One hloc-style results file per map (localized queries only: failures are missing lines)."""
+    results_mod = _need("imloc.maps.results", "results files")
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = {}
+    for preset, results in runs.items():
+        paths[preset] = folder / f"{preset}.txt"
+        results_mod.write_results(paths[preset], {f.name: (r.R, r.t) for f, r in results if r.success})
+    return paths
+
+
+def evaluate(runs: dict, result_files: dict, queries, maps: dict, conf: dict) -> dict:
+    """Per map: size, median errors, recall and median time per query (failures count as infinite errors),
+    scored from the results files the way `imloc eval` scores them."""
     metrics = _need("imloc.maps.metrics", "metrics")
+    cmd_eval = _need("imloc.tools.cmd_eval", "evaluation")
     threshold = tuple(conf["recall"])
     rows = {}
     for preset, results in runs.items():
-        estimates = {f.name: (r.R, r.t) for f, r in results if r.success}
-        errors = metrics.compute_errors(estimates, [(f.name, f.R, f.t) for f, _ in results])
+        errors = cmd_eval.evaluate_file(result_files[preset], queries)
         summary = metrics.summarize(errors, [threshold])
         rows[preset] = {
             "map_kb": maps[preset].stat().st_size / 1000,
@@ -241,8 +272,10 @@ def evaluate(runs: dict, maps: dict, conf: dict) -> dict:
             "recall_at_threshold": summary["recall"][metrics.threshold_key(*threshold)],
             "median_time_s": float(np.median([r.times["total"] for _, r in results])),
             "statuses": {s: sum(r.status == s for _, r in results) for s in sorted({r.status for _, r in results})},
+            "names": errors.names,
             "trans_m": errors.trans_m.tolist(),
             "rot_deg": errors.rot_deg.tolist(),
+            "results": str(result_files[preset]),
         }
     return {"recall_threshold": list(threshold), "matcher": conf["matcher"], "maps": rows}
 
@@ -270,12 +303,16 @@ def print_table(summary: dict) -> None:
     print("(KB = 1000 bytes; '-': more than half of the queries failed; time: median over queries)")
 
 
-def write_plots(work: Path, summary: dict, loc, results: list) -> dict[str, Path]:
-    """Error CDF of every map, and the matches of one query to its top map image (micro map)."""
-    from imloc.tools import demo_plots
+def write_plots(work: Path, result_files: dict, queries_list: Path, loc, results: list) -> dict[str, Path]:
+    """Error CDF of every map (`imloc plot cdf`), and one query's matches to its top map image."""
+    _need("imloc.tools.cmd_plot", "plots")
+    from imloc.tools.cli import build_parser
 
-    errors = {p: (np.asarray(r["trans_m"]), np.asarray(r["rot_deg"])) for p, r in summary["maps"].items()}
-    cdf = demo_plots.plot_error_cdf(errors, work / "error_cdf.png", title=f"synthetic room, {summary['matcher']}")
+    cdf = work / "error_cdf.png"
+    argv = ["plot", "cdf", *map(str, result_files.values()), "--dataset", str(queries_list), "--format", "list",
+            "--labels", *result_files, "--out", str(cdf)]
+    args = build_parser().parse_args(argv)
+    args.func(args)  # errors propagate as ImlocError, like every other step
     frame, result = next(((f, r) for f, r in results if r.success), results[0])
     return {"error_cdf": cdf, "matches": draw_query_matches(loc, frame, result, work / "matches.png")}
 

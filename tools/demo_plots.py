@@ -1,4 +1,4 @@
-"""PNG figures of `imloc demo`: cumulative error curves per map, and one query's matches to a map image."""
+"""PNG of one query's matches to a map image (`imloc demo`); error curves come from `imloc plot cdf`."""
 
 from __future__ import annotations
 
@@ -6,42 +6,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-
-
-def plot_error_cdf(errors: dict[str, tuple[np.ndarray, np.ndarray]], path: str | Path, title: str = "") -> Path:
-    """`errors`: label -> (translation errors in metres, rotation errors in degrees), inf for failures.
-    Two panels: fraction of queries under each error; failures keep the curves below 1."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
-    for label, (dt, dr) in errors.items():
-        for ax, values, scale in ((axes[0], dt, 100.0), (axes[1], dr, 1.0)):
-            v = np.sort(np.asarray(values, dtype=np.float64) * scale)
-            n = len(v)
-            if n == 0:
-                continue
-            finite = v[np.isfinite(v)]
-            frac = np.arange(1, len(finite) + 1) / n
-            ax.step(np.r_[0.0, finite], np.r_[0.0, frac], where="post", label=f"{label} ({len(finite)}/{n})")
-    axes[0].set_xlabel("translation error [cm]")
-    axes[1].set_xlabel("rotation error [deg]")
-    for ax in axes:
-        ax.set_ylabel("fraction of queries")
-        ax.set_ylim(0, 1.02)
-        ax.set_xlim(left=0)
-        ax.grid(alpha=0.3)
-        ax.legend(loc="lower right", fontsize=8)
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
 
 
 def draw_matches(
@@ -52,7 +16,7 @@ def draw_matches(
     inliers: np.ndarray,
     path: str | Path,
     caption: str = "",
-    max_lines: int = 300,
+    max_lines: int = 120,
 ) -> Path:
     """Query (left) and map image (right, scaled to the query's height) side by side; inlier matches as
     green lines, outliers as red dots. Writes an RGB PNG."""
