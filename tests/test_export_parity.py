@@ -1,5 +1,7 @@
 """ONNX Runtime (CPU) vs the upstream torch implementations on real 7-Scenes frames (640x480)."""
 
+import functools
+
 import numpy as np
 import pytest
 import torch
@@ -23,14 +25,19 @@ def frames(seven_scenes):
     return [to_input(load_rgb(seven_scenes / "frames" / f"{f}.color.jpg")) for f in FRAMES]
 
 
+@functools.cache
+def extracted(models_dir, seven_scenes, name):
+    """ORT extractor outputs for both frames, computed once per session (the matcher tests reuse them)."""
+    session = open_session(models_dir, name)
+    return [session.run(None, {"image": image}) for image in frames(seven_scenes)]
+
+
 @pytest.mark.parametrize("name", ["xfeat", "disk"])
 def test_extractor_matches_torch(models_dir, seven_scenes, name):
     manifest = load_manifest(models_dir)
     conf = manifest["models"][name]["config"]
-    session = open_session(models_dir, name, manifest)
     reference = EXTRACTORS[name](None, conf["num_keypoints"])
-    for image in frames(seven_scenes)[:1]:
-        out = session.run(None, {"image": image})
+    for image, out in zip(frames(seven_scenes)[:1], extracted(models_dir, seven_scenes, name)):
         assert out[0].shape == (1, conf["num_keypoints"], 2)
         assert out[2].shape == (1, conf["num_keypoints"], conf["descriptor_dim"])
         result = compare_extractor(out, reference(image))
@@ -44,10 +51,8 @@ def test_extractor_matches_torch(models_dir, seven_scenes, name):
 def check_matcher(models_dir, seven_scenes, name, top):
     manifest = load_manifest(models_dir)
     extractor = manifest["models"][name]["config"]["pairs_with"]
-    ex = open_session(models_dir, extractor, manifest)
     feats = []
-    for image in frames(seven_scenes):
-        k, s, d = ex.run(None, {"image": image})
+    for k, s, d in extracted(models_dir, seven_scenes, extractor):
         keep = np.argsort(-s[0])[:top]
         keep = keep[s[0][keep] > 0]
         feats.append((k[:, keep], d[:, keep]))
