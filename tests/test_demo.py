@@ -12,12 +12,14 @@ from imloc.tools.cli import main
 
 pytest.importorskip("torch")  # the demo exports its models
 
+SMALL = ["--keypoints", "512"]  # 320x240 images need no more; LighterGlue's cost grows with K^2
+
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
-    """One reduced run: 48 frames (12 mapping, 12 query) at 320x240, 4 queries per map."""
+    """One reduced run: 48 frames (12 mapping, 12 query) at 320x240, 4 queries per map, 512 keypoints."""
     work = tmp_path_factory.mktemp("demo")
-    args = ["demo", "--workdir", str(work), "--frames", "48", "--queries", "4", "--size", "320x240"]
+    args = ["demo", "--workdir", str(work), "--frames", "48", "--queries", "4", "--size", "320x240", *SMALL]
     rc = main(args)
     assert rc == 0
     return work, json.loads((work / "summary.json").read_text())
@@ -58,7 +60,7 @@ def test_demo_second_run_reuses_the_cache(demo, capsys):
     work, first = demo
     stamp = (work / "scene" / "synthetic.json").stat().st_mtime_ns
     maps = {p: (work / "maps" / f"{p}.imloc").stat().st_mtime_ns for p in ("micro", "nano")}
-    rc = main(["demo", "--workdir", str(work), "--frames", "48", "--queries", "2", "--size", "320x240"])
+    rc = main(["demo", "--workdir", str(work), "--frames", "48", "--queries", "1", "--size", "320x240", *SMALL])
     assert rc == 0
     out = capsys.readouterr().out
     assert "exporting" not in out  # models were already there
@@ -76,6 +78,7 @@ def test_bad_options_exit_2(tmp_path, capsys):
     assert main(["demo", "--workdir", str(tmp_path), "--size", "640"]) == 2
     assert "--size" in capsys.readouterr().err
     assert main(["demo", "--workdir", str(tmp_path), "--frames", "3"]) == 2
+    assert main(["demo", "--workdir", str(tmp_path), "--keypoints", "8"]) == 2
     (tmp_path / "models").mkdir()
     with pytest.raises(InputError, match="lacks"):
         cmd_demo.ensure_models(tmp_path / "models", "xfeat+lighterglue", explicit=True)

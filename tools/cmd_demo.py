@@ -52,6 +52,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--frames", type=int, default=default_conf["frames"], help="rendered frames (default %(default)s)")
     p.add_argument("--queries", type=int, default=default_conf["queries"], help="queries per map (default %(default)s)")
     p.add_argument("--size", default="640x480", help="image size WxH (default %(default)s)")
+    p.add_argument("--keypoints", type=int, default=default_conf["export_keypoints"],
+                   help="keypoints of the extractor the demo exports (default %(default)s; ignored with --models)")
     p.add_argument("--seed", type=int, default=default_conf["seed"], help="scene seed (default %(default)s)")
     p.add_argument("--json", default=None, help="also write the summary to this JSON file")
     p.set_defaults(func=run)
@@ -83,7 +85,9 @@ def _step(title: str) -> None:
 
 def run(args: argparse.Namespace) -> int:
     conf = {**default_conf, "frames": args.frames, "queries": args.queries, "size": _parse_size(args.size),
-            "seed": args.seed, "matcher": args.matcher}
+            "seed": args.seed, "matcher": args.matcher, "export_keypoints": args.keypoints}
+    if conf["export_keypoints"] < 64:
+        raise InputError(f"--keypoints must be at least 64, got {conf['export_keypoints']}")
     if conf["frames"] < 8 or conf["queries"] < 1:
         raise InputError(f"--frames must be at least 8 and --queries at least 1, "
                          f"got {conf['frames']} and {conf['queries']}")
@@ -96,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
 
     _step("2/6 models")
     models_dir = Path(args.models) if args.models else work / "models"
-    ensure_models(models_dir, conf["matcher"], explicit=args.models is not None)
+    ensure_models(models_dir, conf["matcher"], explicit=args.models is not None, keypoints=conf["export_keypoints"])
 
     _step("3/6 pack maps")
     maps = {preset: pack_map(scene_list, work / "maps" / f"{preset}.imloc", preset) for preset in conf["presets"]}
@@ -159,9 +163,9 @@ def missing_models(models_dir: Path, matcher: str) -> list[str]:
     return missing
 
 
-def ensure_models(models_dir: Path, matcher: str, explicit: bool) -> None:
+def ensure_models(models_dir: Path, matcher: str, explicit: bool, keypoints: int = default_conf["export_keypoints"]):
     """Export what the demo needs into `models_dir` unless it is there already (a given --models must be
-    complete). Extractors are exported with `export_keypoints` keypoints: the matcher's cost grows with K^2."""
+    complete). Extractors get `keypoints` keypoints: the matcher's cost grows with K^2."""
     missing = missing_models(models_dir, matcher)
     if not missing:
         return
@@ -179,7 +183,7 @@ def ensure_models(models_dir: Path, matcher: str, explicit: bool) -> None:
         missing[missing.index("retrieval")] = DEMO_RETRIEVAL
     for i, name in enumerate(missing):
         spec = registry.get_spec(name)
-        conf = {"num_keypoints": default_conf["export_keypoints"]} if "num_keypoints" in spec.default_conf else {}
+        conf = {"num_keypoints": keypoints} if "num_keypoints" in spec.default_conf else {}
         print(f"  exporting {name} ({i + 1}/{len(missing)}) into {models_dir}", flush=True)
         onnx_export.export_model(name, models_dir, conf=conf, log=lambda m: None)
 
