@@ -104,7 +104,7 @@ class SparseMatcher:
 
     default_conf = {
         "max_size": None,  # working size (longest side) of both images; None: the query's own size
-        "size_multiple": 32,  # extractor graphs need sides divisible by their stride
+        "size_multiple": None,  # sides divisible by this; None: the extractor's manifest config (XFeat 32, DISK 16)
         "min_score": 0.1,  # matcher confidence threshold (LightGlue's filter_threshold)
         "min_cossim": 0.82,  # mutual-nearest-neighbour matcher only (XFeat's default)
         "max_keypoints": None,  # keep the best N keypoints per image (matcher cost grows with N0 * N1)
@@ -115,6 +115,7 @@ class SparseMatcher:
         self.conf = {**self.default_conf, **(conf or {})}
         self.extractor, self.matcher, self.maps = extractor, matcher, maps
         self._fixed_hw = _fixed_image_size(extractor)
+        self._multiple = int(self.conf["size_multiple"] or extractor.spec.get("config", {}).get("size_multiple", 32))
         self._cache: dict[int, dict] = {}
         self._cache_lock = threading.Lock()
 
@@ -122,7 +123,7 @@ class SparseMatcher:
     def _target_size(self, width: int, height: int, max_size: int | None) -> tuple[int, int]:
         if self._fixed_hw is not None:
             return self._fixed_hw[1], self._fixed_hw[0]
-        return working_size(width, height, max_size, self.conf["size_multiple"])
+        return working_size(width, height, max_size, self._multiple)
 
     def _extract(self, image: np.ndarray, wh: tuple[int, int]) -> dict:
         h, w = image.shape[:2]
@@ -186,6 +187,33 @@ class SparseMatcher:
             ok = query["valid"][i0] & ref["valid"][i1]
             i0, i1, conf = i0[ok], i1[ok], s0[i0[ok]]
         return Matches(query["keypoints"][i0], ref["keypoints"][i1], np.clip(conf, 0, 1).astype(np.float32))
+
+
+class XFeatStarMatcher(SparseMatcher):
+    """XFeat* (semi-dense): `xfeat_dense` features (coarse keypoints, raw descriptors, scales) and the
+    `xfeat_dense_match` graph (mutual NN + refinement MLP). The query is image 0, so its keypoints are the
+    refined ones; map keypoints stay on the coarse grid of the (upsampled) map image."""
+
+    def _extract(self, image: np.ndarray, wh: tuple[int, int]) -> dict:
+        h, w = image.shape[:2]
+        out = self.extractor(image=to_tensor(resize_image(image, *wh)))
+        return {
+            "keypoints_work": out["keypoints"][0].astype(np.float32),
+            "keypoints": rescale_xy(out["keypoints"][0], wh, (w, h)),
+            "descriptors": out["descriptors"][0].astype(np.float32),
+            "scales": out["scales"][0].astype(np.float32),
+            "wh": np.array(wh),
+            "orig_wh": np.array((w, h)),
+        }
+
+    def match(self, query: dict, index: int, image: np.ndarray | None = None) -> Matches:
+        ref = self.map_features(index, query["max_size"], image)
+        out = self.matcher(kpts0=query["keypoints_work"][None], desc0=query["descriptors"][None],
+                           desc1=ref["descriptors"][None], scales0=query["scales"][None])
+        m0, s0, refined = out["matches0"][0], out["mscores0"][0], out["kpts0_refined"][0]
+        i0 = np.nonzero((m0 >= 0) & (s0 > 0))[0]
+        q_xy = rescale_xy(refined[i0], tuple(query["wh"]), tuple(query["orig_wh"]))
+        return Matches(q_xy, ref["keypoints"][m0[i0].astype(np.intp)], np.clip(s0[i0], 0, 1).astype(np.float32))
 
 
 def _mutual_nn(q: dict, r: dict, min_cossim: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -308,7 +336,8 @@ def build_matcher(name: str, load, maps: MapImageSource, conf: dict | None = Non
     if name not in PIPELINES:
         raise ModelError(f"unknown matcher {name!r}; known: {', '.join([*PIPELINES, *DENSE_PIPELINES])}")
     ext, mat = PIPELINES[name]
-    return SparseMatcher(load(ext), load(mat) if mat else None, maps, conf)
+    cls = XFeatStarMatcher if name == "xfeat*" else SparseMatcher
+    return cls(load(ext), load(mat) if mat else None, maps, conf)
 
 
 def timed(fn, *args, **kwargs):

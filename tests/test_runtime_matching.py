@@ -179,3 +179,32 @@ def test_dense_max_matches_subsamples(tmp_path):
 def test_unknown_pipeline():
     with pytest.raises(ModelError, match="unknown matcher"):
         build_matcher("sift+nn", lambda n: None, FakeMaps())
+
+
+class FakeDense(FakeExtractor):
+    output_names = ["keypoints", "descriptors", "scales"]
+
+    def __call__(self, image):
+        out = super().__call__(image)
+        return {"keypoints": out["keypoints"][:, :4], "descriptors": out["descriptors"][:, :4],
+                "scales": np.ones((1, 4), np.float32)}
+
+
+class FakeStarMatch:
+    """i -> i, refined query keypoints shifted by +1 px in the working image; match 3 rejected."""
+
+    name, spec, output_names = "star", {}, ["matches0", "mscores0", "kpts0_refined"]
+    inputs = {k: Input([1, "N", 2]) for k in ("kpts0", "desc0", "desc1", "scales0")}
+
+    def __call__(self, kpts0, desc0, desc1, scales0):
+        return {"matches0": np.array([[0, 1, 2, -1]]), "mscores0": np.array([[0.9, 0.8, 0.7, 0.0]], np.float32),
+                "kpts0_refined": kpts0 + 1.0}
+
+
+def test_xfeat_star_uses_refined_query_keypoints():
+    from imloc.runtime.matching import XFeatStarMatcher
+
+    matcher = XFeatStarMatcher(FakeDense(), FakeStarMatch(), FakeMaps(), {"size_multiple": 1})
+    m = matcher.match(matcher.extract_query(np.zeros((420, 560, 3), np.uint8)), 0)
+    np.testing.assert_allclose(m.query_xy, FRACTIONS[:3] * [560, 420] - 0.5 + 1.0, atol=1e-4)
+    np.testing.assert_allclose(m.map_xy, FRACTIONS[:3] * [140, 105] - 0.5, atol=1e-4)
