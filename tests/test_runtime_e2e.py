@@ -58,7 +58,7 @@ def test_localizes_real_queries(first_pass):
 
 def test_threads_share_one_localizer(localizer, first_pass):
     queries, results = first_pass
-    jobs = [k % len(queries) for k in range(2 * len(queries))]
+    jobs = [0, 1, 2, 0, 1, 2]
     with ThreadPoolExecutor(3) as pool:
         again = list(pool.map(lambda k: localizer.localize(queries[k].load_image(), queries[k].camera), jobs))
     for k, r in zip(jobs, again):  # seeded and deterministic: the same answer as alone
@@ -81,8 +81,8 @@ def test_prior_restricts_retrieval(localizer, s25):
     assert names and all(np.linalg.norm(cams[n] - center) <= 0.3 for n in names)
 
 
-def test_bad_queries(localizer, s25, tmp_path):
-    q = s25.queries[QUERY_INDICES[0]]
+def test_bad_queries(localizer, first_pass, tmp_path):
+    q, plain = first_pass[0][0], first_pass[1][0]
     image = q.load_image()
     with pytest.raises(InputError, match="too small"):
         localizer.localize(np.zeros((1, 1, 3), np.uint8), q.camera)
@@ -95,7 +95,7 @@ def test_bad_queries(localizer, s25, tmp_path):
         localizer.localize(image, "525 320 240")
     gray = localizer.localize(image.mean(axis=2).astype(np.uint8), q.camera)  # handled, not an error
     deep = localizer.localize(image.astype(np.uint16) * 257, q.camera)
-    assert deep.status == localizer.localize(image, q.camera).status
+    assert deep.status == plain.status
     assert gray.status in ("ok", "low_inlier_support", "no_consensus", "too_few_matches")
 
 
