@@ -1,0 +1,318 @@
+"""`imloc bench accuracy DATASET --format F --split S`: the product's maps side by side with the baselines,
+on the same queries, the same retrieval model and the same matcher.
+
+Methods (`--methods`; matcher-dependent ones run once per `--matchers` entry, named METHOD/MATCHER):
+  top1        pose of the top retrieved map image (structureless)
+  interp      relative-pose interpolation from the top-K retrieved images (structureless)
+  hloc        hloc-style structure-based map: pycolmap triangulation + 2D-3D pose (pycolmap, 12 px)
+  full, micro, nano                the product's maps with the dataset's sensor depth
+  full_tri, micro_tri, nano_tri    the product's maps with depth triangulated from the map images
+
+One row per method: median translation / rotation error (failures count as infinite), recall at the
+dataset's thresholds, map bytes, median query time. Packed maps and exported models are cached in --work.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import re
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from imloc.maps.errors import ImlocError, InputError
+
+BASELINES = ("top1", "interp", "hloc")
+PRODUCT = ("full", "micro", "nano", "full_tri", "micro_tri", "nano_tri")
+DEFAULT_METHODS = ["top1", "interp", "hloc", "full", "micro", "nano"]
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("accuracy", help="accuracy / map size of the product's maps vs baselines",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("dataset", type=Path, help="dataset folder (or list file)")
+    p.add_argument("--format", default="auto", help="dataset format (7scenes, colmap, kapture, cambridge, list, auto)")
+    p.add_argument("--split", default=None)
+    p.add_argument("--methods", nargs="+", default=DEFAULT_METHODS, metavar="M",
+                   help=f"of {', '.join(BASELINES + PRODUCT)} (default: {' '.join(DEFAULT_METHODS)})")
+    p.add_argument("--matchers", nargs="+", default=["xfeat+mnn"], metavar="NAME",
+                   help="matcher pipelines (default xfeat+mnn)")
+    p.add_argument("--max-keypoints", type=int, default=None, help="keep the best N keypoints per image (all methods)")
+    p.add_argument("--topk", type=int, default=5, help="retrieved map images per query (default 5)")
+    p.add_argument("--max-queries", type=int, default=None, metavar="N", help="N queries spread over the split")
+    p.add_argument("--work", type=Path, default=Path("out/bench-accuracy"), help="cache folder: maps, models, results")
+    p.add_argument("--models", type=Path, default=None, help="models folder (default WORK/models, exported if missing)")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--json", default=None, metavar="FILE")
+    p.add_argument("--plot", type=Path, default=None, metavar="FILE.png", help="cumulative error curves of all methods")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=run)
+
+
+def select_queries(queries: list, limit: int | None) -> list:
+    if not limit or limit >= len(queries):
+        return list(queries)
+    return [queries[i] for i in np.unique(np.linspace(0, len(queries) - 1, limit).round().astype(int))]
+
+
+def parse_methods(methods: list[str], matchers: list[str]) -> list[tuple[str, str | None]]:
+    """[(method, matcher or None)] in the order given; unknown names are an InputError."""
+    unknown = [m for m in methods if m not in BASELINES + PRODUCT]
+    if unknown:
+        raise InputError(f"unknown method(s) {', '.join(unknown)}; known: {', '.join(BASELINES + PRODUCT)}")
+    out = []
+    for m in dict.fromkeys(methods):
+        out.extend([(m, None)] if m == "top1" else [(m, k) for k in matchers])
+    return out
+
+
+def needed_models(matchers: list[str]) -> list[str]:
+    from imloc.runtime.matching import DENSE_PIPELINES, PIPELINES
+
+    names = ["xfeat_gem_pyr"]
+    for m in matchers:
+        if m in DENSE_PIPELINES:
+            names.append(DENSE_PIPELINES[m])
+        elif m in PIPELINES:
+            names.extend(n for n in PIPELINES[m] if n)
+        else:
+            raise InputError(f"unknown matcher {m!r}; known: {', '.join([*PIPELINES, *DENSE_PIPELINES])}")
+    return list(dict.fromkeys(names))
+
+
+def ensure_models(models: Path, names: list[str], explicit: bool) -> None:
+    from imloc.runtime.models import read_manifest
+
+    have = set(read_manifest(models)["models"]) if (models / "manifest.json").is_file() else set()
+    have |= {n.replace("-", "_") for n in have}
+    missing = [n for n in names if n not in have and not (n == "xfeat_gem_pyr" and _has_retrieval(models))]
+    if not missing:
+        return
+    if explicit:
+        raise InputError(f"models folder {models} lacks {', '.join(missing)} (run `imloc export` into it)")
+    from imloc.tools.cli import main
+
+    print(f"exporting {', '.join(missing)} into {models} ...", file=sys.stderr)
+    if main(["export", *missing, "--out", str(models)]) != 0:
+        raise InputError(f"`imloc export {' '.join(missing)} --out {models}` failed")
+
+
+def _has_retrieval(models: Path) -> bool:
+    from imloc.runtime.models import read_manifest
+
+    return any(e.get("kind") == "retrieval" for e in read_manifest(models)["models"].values())
+
+
+def ensure_map(path: Path, args, preset: str, depth: str, models: Path) -> Path:
+    if path.is_file():
+        return path
+    from imloc.tools.cli import main
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    argv = ["pack", str(args.dataset), "--format", args.format, "--preset", preset, "--depth", depth,
+            "--out", str(path), "--models", str(models)] + (["--split", args.split] if args.split else [])
+    if main(argv + (["--quiet"] if args.quiet else [])) != 0:
+        raise InputError(f"`imloc {' '.join(argv)}` failed")
+    return path
+
+
+def run_product(method: str, matcher: str, args, dataset, queries: list, models: Path) -> dict:
+    from imloc.runtime.localizer import Localizer
+    from tqdm import tqdm
+
+    preset, _, tri = method.partition("_")
+    depth = "triangulate" if tri else "sensor"
+    tag = _safe(f"{dataset.name}-{args.split or 'all'}-{preset}-{depth}")
+    map_path = ensure_map(args.work / "maps" / f"{tag}.imloc", args, preset, depth, models)
+    conf = {"device": args.device, "matcher": matcher, "retrieval": {"topk": args.topk}}
+    if args.max_keypoints:
+        conf["matching"] = {"max_keypoints": args.max_keypoints}
+    loc = Localizer(map_path, models, conf)
+    t0 = time.perf_counter()
+    loc.warm_up()  # map-side features once: per-query time is that of a running device
+    warm_s = time.perf_counter() - t0
+    poses, times, statuses = {}, [], []
+    for q in tqdm(queries, desc=f"{method}/{matcher}", unit="query", disable=args.quiet):
+        res = loc.localize(q.load_image(), q.camera)
+        times.append(res.times["total"])
+        statuses.append(res.status)
+        if res.success:
+            poses[q.name] = (res.R, res.t)
+    return {"poses": poses, "times": times, "statuses": statuses, "map_bytes": map_path.stat().st_size,
+            "map_images": len(loc.names), "extra": {"map": str(map_path), "warm_up_s": warm_s}}
+
+
+def run_baselines(methods: list[str], matcher: str | None, args, dataset, queries: list, models: Path) -> dict:
+    from imloc.runtime.baselines.localizer import BaselineLocalizer
+    from tqdm import tqdm
+
+    conf = {"topk": args.topk, "matching": {"max_keypoints": args.max_keypoints} if args.max_keypoints else {}}
+    t0 = time.perf_counter()
+    loc = BaselineLocalizer(dataset.mapping, models, matcher or "xfeat+mnn", tuple(methods), conf,
+                            device=args.device, progress=not args.quiet)
+    build_s = time.perf_counter() - t0
+    runs = {m: {"poses": {}, "times": [], "statuses": []} for m in methods}
+    label = "+".join(methods) + (f"/{matcher}" if matcher else "")
+    for q in tqdm(queries, desc=label, unit="query", disable=args.quiet):
+        for m, res in loc.localize(q.load_image(), q.camera).items():
+            runs[m]["times"].append(res["time_s"])
+            runs[m]["statuses"].append(res["status"])
+            if res["status"] == "ok":
+                runs[m]["poses"][q.name] = (res["R"], res["t"])
+    for m in methods:
+        sizes = loc.map_bytes(m)
+        runs[m] |= {"map_bytes": sizes["total"], "map_images": len(dataset.mapping),
+                    "extra": {"map_bytes_parts": sizes, "build_s": build_s}}
+        if m == "hloc":
+            c = loc.cloud
+            runs[m]["extra"] |= {"points": c.num_points, "observations": c.num_observations,
+                                 "mean_track_length": c.mean_track_length, "mean_reproj_px": c.mean_reproj_px,
+                                 "map_pairs": len(c.pairs), "verified_matches": c.num_matches}
+    return runs
+
+
+def summarize_run(name: str, run: dict, dataset, queries: list) -> tuple[dict, object]:
+    from imloc.maps.metrics import compute_errors, summarize
+
+    errors = compute_errors(run["poses"], [(q.name, q.R, q.t) for q in queries])
+    s = summarize(errors, dataset.recall_thresholds or [(0.05, 5.0)])
+    row = {"name": name, "median_trans_m": s["median_trans_m"], "median_rot_deg": s["median_rot_deg"],
+           "recall": s["recall"], "map_bytes": int(run["map_bytes"]), "map_images": run["map_images"],
+           "query_s": float(np.median(run["times"])) if run["times"] else None,
+           "num_queries": s["num_queries"], "num_failed": s["num_missing"],
+           "statuses": {k: run["statuses"].count(k) for k in sorted(set(run["statuses"]))}, **run["extra"]}
+    return row, errors
+
+
+def run(args: argparse.Namespace) -> int:
+    from imloc.maps.readers import read_dataset
+    from imloc.maps.results import write_results
+    from imloc.tools.jsonout import emit_json
+
+    if args.topk < 1:
+        raise InputError(f"--topk must be at least 1, got {args.topk}")
+    if args.max_queries is not None and args.max_queries < 1:
+        raise InputError(f"--max-queries must be at least 1, got {args.max_queries}")
+    if args.plot is not None and args.plot.suffix.lower() != ".png":
+        raise InputError(f"--plot must name a .png file, got {args.plot}")
+    plan = parse_methods(args.methods, args.matchers)
+    dataset = read_dataset(args.dataset, args.format, args.split)
+    args.format = dataset.format
+    queries = select_queries(dataset.queries, args.max_queries)
+    if not queries or not all(q.has_pose for q in queries):
+        raise InputError(f"{args.dataset} split {args.split!r}: the benchmark needs queries with ground-truth poses")
+    if not dataset.mapping:
+        raise InputError(f"{args.dataset} split {args.split!r} has no mapping frames")
+    models = args.models or args.work / "models"
+    ensure_models(models, needed_models(args.matchers), explicit=args.models is not None)
+
+    runs: dict[str, dict] = {}
+    for matcher in [None, *args.matchers]:  # baselines of one matcher share retrieval, features and matches
+        group = [m for m, k in plan if m in BASELINES and k == matcher]
+        if group:
+            for m, r in run_baselines(group, matcher, args, dataset, queries, models).items():
+                runs[m if matcher is None else f"{m}/{matcher}"] = r
+    for method, matcher in plan:
+        if method in PRODUCT:
+            try:
+                runs[f"{method}/{matcher}"] = run_product(method, matcher, args, dataset, queries, models)
+            except ImlocError as e:  # e.g. a dataset without sensor depth: the row says why
+                runs[f"{method}/{matcher}"] = {"error": str(e)}
+
+    rows, curves = [], {}
+    results_dir = args.work / "results" / _safe(f"{dataset.name}-{args.split or 'all'}")
+    for method, matcher in plan:
+        name = method if matcher is None else f"{method}/{matcher}"
+        r = runs.get(name)
+        if r is None and method == "top1":
+            continue
+        if "error" in r:
+            rows.append({"name": name, "error": r["error"]})
+            continue
+        row, errors = summarize_run(name, r, dataset, queries)
+        path = results_dir / f"{_safe(name)}.txt"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_results(path, r["poses"])
+        row["results"] = str(path)
+        rows.append(row)
+        curves[name] = errors
+    out = {
+        "benchmark": "accuracy",
+        "dataset": dataset.name,
+        "format": dataset.format,
+        "split": args.split,
+        "num_queries": len(queries),
+        "num_map_images": len(dataset.mapping),
+        "thresholds": [list(t) for t in dataset.recall_thresholds],
+        "topk": args.topk,
+        "matchers": args.matchers,
+        "max_keypoints": args.max_keypoints,
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, device {args.device}",
+        "load_average": list(os.getloadavg()),
+        "methods": rows,
+    }
+    if args.plot is not None:
+        plot_cdf(curves, dataset, args.split, args.plot)
+        out["plot"] = str(args.plot)
+    print_table(rows, file=sys.stderr)
+    emit_json(out, args.json)
+    return 0
+
+
+def _safe(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", name)
+
+
+def print_table(rows: list[dict], file=sys.stdout) -> None:
+    keys = next((list(r["recall"]) for r in rows if "recall" in r), [])
+    head = f"{'method':<28} {'med dt':>9} {'med dR':>8} " + " ".join(f"{k:>12}" for k in keys) + \
+        f" {'map':>10} {'query':>8}"
+    print(head, file=file)
+    for r in rows:
+        if "error" in r:
+            print(f"{r['name']:<28} error: {r['error']}", file=file)
+            continue
+        dt = "-" if r["median_trans_m"] is None else f"{100 * r['median_trans_m']:.2f}cm"
+        dr = "-" if r["median_rot_deg"] is None else f"{r['median_rot_deg']:.2f}°"
+        rec = " ".join(f"{r['recall'][k]:>12.3f}" for k in keys)
+        print(f"{r['name']:<28} {dt:>9} {dr:>8} {rec} {r['map_bytes'] / 1e6:>8.3f}MB {r['query_s']:>7.2f}s", file=file)
+
+
+def plot_cdf(curves: dict, dataset, split: str | None, path: Path) -> None:
+    """Cumulative translation and rotation error curves of every method (failures never count)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    thresholds = dataset.recall_thresholds or [(0.05, 5.0)]
+    fig, (ax_t, ax_r) = plt.subplots(1, 2, figsize=(11, 4.5), constrained_layout=True)
+    finite_t = np.concatenate([e.trans_m[np.isfinite(e.trans_m)] for e in curves.values()] or [np.zeros(1)])
+    finite_r = np.concatenate([e.rot_deg[np.isfinite(e.rot_deg)] for e in curves.values()] or [np.zeros(1)])
+    max_t = max(2 * thresholds[0][0], float(np.percentile(finite_t, 90)) if len(finite_t) else 0)
+    max_r = max(2 * thresholds[0][1], float(np.percentile(finite_r, 90)) if len(finite_r) else 0)
+    for name, err in curves.items():
+        n = len(err.names)
+        for ax, values in ((ax_t, err.trans_m), (ax_r, err.rot_deg)):
+            v = np.sort(values[np.isfinite(values)])
+            y = np.arange(1, len(v) + 1) / n
+            ax.step(np.r_[0, v, 1e9], np.r_[0, y, y[-1] if len(y) else 0], where="post", label=name)
+    for ax, limit, idx, unit in ((ax_t, max_t, 0, "translation error (m)"), (ax_r, max_r, 1, "rotation error (deg)")):
+        for th in sorted({t[idx] for t in thresholds}):
+            if th <= limit:
+                ax.axvline(th, color="0.6", linestyle="--", linewidth=0.8)
+        ax.set_xlim(0, limit)
+        ax.set_ylim(0, 1.02)
+        ax.set_xlabel(unit)
+        ax.set_ylabel("fraction of queries")
+        ax.grid(alpha=0.3)
+    ax_t.legend(loc="lower right", fontsize=7)
+    n = len(next(iter(curves.values())).names) if curves else 0
+    fig.suptitle(f"{dataset.name} {split or ''}: {n} queries")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
