@@ -221,10 +221,12 @@ def _mutual_nn(q: dict, r: dict, min_cossim: float) -> tuple[np.ndarray, np.ndar
     if len(qi) == 0 or len(ri) == 0:
         return np.zeros(0, np.intp), np.zeros(0, np.intp), np.zeros(0, np.float32)
     sim = q["descriptors"][qi] @ r["descriptors"][ri].T
-    nn01, nn10 = sim.argmax(1), sim.argmax(0)
-    a = np.arange(len(qi))
-    ok = (nn10[nn01] == a) & (sim[a, nn01] >= min_cossim)
-    return qi[a[ok]], ri[nn01[ok]], sim[a[ok], nn01[ok]].astype(np.float32)
+    nn01 = sim.argmax(1)
+    best = sim[np.arange(len(qi)), nn01]
+    # mutual: the row's best is also its column's best. max(axis=0) accumulates contiguous rows, ~6x faster
+    # than argmax(axis=0), which walks the columns with a stride
+    ok = (best >= sim.max(0)[nn01]) & (best >= min_cossim)
+    return qi[ok], ri[nn01[ok]], best[ok].astype(np.float32)
 
 
 def _fixed_image_size(model: OnnxModel, input_name: str | None = None) -> tuple[int, int] | None:
