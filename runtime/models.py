@@ -114,12 +114,8 @@ def model_spec(models_dir: str | os.PathLike, name: str) -> dict:
 
 def read_manifest(models_dir: str | os.PathLike) -> dict:
     """The manifest as a plain dict `{"models": {name: entry}}`, validated by the export stage's loader."""
-    try:
-        from imloc.runtime.manifest import load_manifest
-    except ModuleNotFoundError as e:
-        if e.name != "imloc.runtime.manifest":
-            raise
-        load_manifest = _load_manifest_json  # the export stage's loader is not part of this build
+    from imloc.runtime.manifest import load_manifest
+
     manifest = load_manifest(models_dir)
     if not isinstance(manifest, dict):  # a manifest object: use its dict form
         manifest = manifest.to_dict() if hasattr(manifest, "to_dict") else vars(manifest)
@@ -127,17 +123,3 @@ def read_manifest(models_dir: str | os.PathLike) -> dict:
         raise ModelError(f"manifest of {models_dir} lists no models")
     return manifest
 
-
-def _load_manifest_json(models_dir: str | os.PathLike) -> dict:
-    import json
-
-    path = Path(models_dir) / "manifest.json"
-    if not path.is_file():
-        raise ModelError(f"no models manifest at {path} (run `imloc export` first)")
-    try:
-        manifest = json.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        raise ModelError(f"models manifest {path} is unreadable: {e}") from None
-    if not isinstance(manifest, dict) or not isinstance(manifest.get("models"), dict):
-        raise ModelError(f"models manifest {path} lists no models")
-    return manifest
