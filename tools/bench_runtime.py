@@ -126,10 +126,13 @@ def run(args: argparse.Namespace) -> int:
     rows = []
     for q in tqdm(queries, desc=f"bench runtime {args.split}/{args.preset}", unit="query", disable=args.quiet):
         image = q.load_image()
+        cpu0 = time.process_time()
         res = localizer.localize(image, q.camera)
+        cpu_s = time.process_time() - cpu0
         dt, dr = pose_errors(res.R, res.t, q.R, q.t) if res.success else (np.inf, np.inf)
         row = {"name": q.name, "status": res.status, "trans_m": dt, "rot_deg": dr, "inliers": res.num_inliers,
-               "inlier_ratio": res.inlier_ratio, "correspondences": res.num_correspondences, "times": res.times}
+               "inlier_ratio": res.inlier_ratio, "correspondences": res.num_correspondences, "times": res.times,
+               "cpu_s": cpu_s}
         if use_poselib and res.correspondences is not None:
             R, t, secs, n_in = poselib_ransac(res.correspondences, localizer.conf["ransac"]["max_reproj_error"])
             row["poselib"] = {"trans_m": pose_errors(R, t, q.R, q.t)[0], "rot_deg": pose_errors(R, t, q.R, q.t)[1],
@@ -156,6 +159,11 @@ def run(args: argparse.Namespace) -> int:
         "map_images": len(localizer.names),
         "stages_s": stages,
         "stages_mean_s": {s: float(np.mean([r["times"][s] for r in rows])) for s in STAGES},
+        # CPU seconds (all threads) per query: independent of other jobs' load, unlike the wall-clock stages;
+        # on an idle machine wall >= cpu / cores
+        "cpu_s_per_query": _median([r["cpu_s"] for r in rows]),
+        "cpu_cores": os.cpu_count(),
+        "load_average_1min": os.getloadavg()[0],
         "total_p90_s": float(np.percentile([r["times"]["total"] for r in rows], 90)) if rows else None,
         "load_s": load_s,
         "warm_up_s": warm_s,
