@@ -241,14 +241,35 @@ def build_scene(seed: int = 0, conf: dict | None = None) -> Scene:
 # ---------------------------------------------------------------- rendering
 
 
+def _face_window(f: Face, R: np.ndarray, t: np.ndarray, K: np.ndarray, width: int, height: int, near: float = 1e-3):
+    """Pixel window (x0, x1, y0, y1) that can see face `f`, or None: the face clipped to z >= near, projected."""
+    corners = [f.origin, f.origin + f.width * f.axis_u, f.origin + f.width * f.axis_u + f.height * f.axis_v,
+               f.origin + f.height * f.axis_v]
+    cam = [R @ c + t for c in corners]
+    kept = []
+    for a, b in zip(cam, cam[1:] + cam[:1]):  # Sutherland-Hodgman against the plane z = near
+        if a[2] >= near:
+            kept.append(a)
+        if (a[2] >= near) != (b[2] >= near):
+            kept.append(a + (near - a[2]) / (b[2] - a[2]) * (b - a))
+    if not kept:
+        return None
+    pts = np.array(kept)
+    x = K[0, 0] * pts[:, 0] / pts[:, 2] + K[0, 2]
+    y = K[1, 1] * pts[:, 1] / pts[:, 2] + K[1, 2]
+    x0, x1 = max(0, int(np.floor(x.min())) - 1), min(width, int(np.ceil(x.max())) + 2)
+    y0, y1 = max(0, int(np.floor(y.min())) - 1), min(height, int(np.ceil(y.max())) + 2)
+    return (x0, x1, y0, y1) if x0 < x1 and y0 < y1 else None
+
+
 def _cast(scene: Scene, R: np.ndarray, t: np.ndarray, K: np.ndarray, width: int, height: int):
     """Nearest face hit at every pixel centre: (depth [H, W] float32 (inf = no hit), atlas x, atlas y)."""
     centre = camera_center(R, t)
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     # Ray through pixel (x, y) in camera coordinates is d = ((x - cx) / fx, (y - cy) / fy, 1), so its z-depth
     # at the hit is the ray parameter itself; dot products of d with any direction are separable in x, y.
-    dx = ((np.arange(width, dtype=np.float64) - cx) / fx)[None, :]
-    dy = ((np.arange(height, dtype=np.float64) - cy) / fy)[:, None]
+    dx_all = (np.arange(width, dtype=np.float64) - cx) / fx
+    dy_all = (np.arange(height, dtype=np.float64) - cy) / fy
     depth = np.full((height, width), np.inf, np.float32)
     map_x = np.zeros((height, width), np.float32)
     map_y = np.zeros((height, width), np.float32)
@@ -257,23 +278,29 @@ def _cast(scene: Scene, R: np.ndarray, t: np.ndarray, K: np.ndarray, width: int,
         s = float(f.normal @ (f.origin - centre))
         if s >= 0:  # camera behind the face: back-face culled
             continue
+        window = _face_window(f, R, t, K, width, height)
+        if window is None:  # outside the view
+            continue
+        x0, x1, y0, y1 = window
+        dx, dy = dx_all[None, x0:x1], dy_all[y0:y1, None]
 
-        def dot(w, f=f):
+        def dot(w, dx=dx, dy=dy):
             wc = R @ w  # direction in camera coordinates
             return (wc[0] * dx).astype(np.float32) + (wc[1] * dy + wc[2]).astype(np.float32)
 
         nr = dot(f.normal)
         with np.errstate(divide="ignore", invalid="ignore"):
             z = np.float32(s) / nr
-        hit = (nr < 0) & (z < depth)
+        d_win, mx_win, my_win = depth[y0:y1, x0:x1], map_x[y0:y1, x0:x1], map_y[y0:y1, x0:x1]  # views
+        hit = (nr < 0) & (z < d_win)
         rel = centre - f.origin
         u = np.float32(f.axis_u @ rel) + z * dot(f.axis_u)
         v = np.float32(f.axis_v @ rel) + z * dot(f.axis_v)
         hit &= (u >= 0) & (u <= f.width) & (v >= 0) & (v <= f.height)
-        depth[hit] = z[hit]
+        d_win[hit] = z[hit]
         # Texel centres sit at (i + 0.5) / tpm, hence the half-texel shift.
-        map_x[hit] = u[hit] * tpm - 0.5 + f.atlas_offset[0]
-        map_y[hit] = v[hit] * tpm - 0.5 + f.atlas_offset[1]
+        mx_win[hit] = u[hit] * tpm - 0.5 + f.atlas_offset[0]
+        my_win[hit] = v[hit] * tpm - 0.5 + f.atlas_offset[1]
     return depth, map_x, map_y
 
 

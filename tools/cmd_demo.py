@@ -124,8 +124,9 @@ def run(args: argparse.Namespace) -> int:
     plots = write_plots(work, result_files, queries_list, localizers[first], runs[first])
     summary["plots"] = {k: str(v) for k, v in plots.items()}
     summary["total_seconds"] = time.perf_counter() - t_start
-    out = Path(args.json) if args.json else work / "summary.json"
-    out.write_text(json.dumps(summary, indent=2) + "\n")
+    out = work / "summary.json"
+    for path in {out, Path(args.json) if args.json else out}:
+        path.write_text(json.dumps(summary, indent=2) + "\n")
     print(f"plots: {', '.join(str(p) for p in plots.values())}; summary: {out} "
           f"({summary['total_seconds']:.0f} s in all)")
     return 0
