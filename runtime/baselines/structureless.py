@@ -1,8 +1,8 @@
 """Structureless baselines: no 3D map at all, only the map images' poses (and their features).
 
 - `top_retrieved_pose`: the pose of the best retrieved map image.
-- `interpolate_relative_poses`: per retrieved map image an essential matrix (OpenCV, RANSAC on
-  focal-normalised matches) gives the query's rotation and the direction from that map camera to the query
+- `interpolate_relative_poses`: per retrieved map image an essential matrix (pycolmap LO-RANSAC and
+  refinement) gives the query's rotation and the direction from that map camera to the query
   camera; rotations are averaged (chordal L2 mean, weighted by inliers) and the camera centre is the
   least-squares intersection of the map cameras' rays, chosen robustly over ray pairs (a ray is an
   inlier when the centre lies within `ray_inlier_deg` of it). This is the relative-pose interpolation of
@@ -13,16 +13,18 @@ from __future__ import annotations
 
 import itertools
 
-import cv2
 import numpy as np
+import pycolmap
 from imloc.maps.geometry import Camera, camera_center
 
+from .structure import pycolmap_camera
+
 default_conf = {
-    "max_epipolar_px": 2.0,  # essential-matrix RANSAC threshold, in query pixels
+    "max_epipolar_px": 2.0,  # essential-matrix RANSAC threshold (px)
     "min_inliers": 20,  # a map image with fewer essential-matrix inliers gives no ray
     "ray_inlier_deg": 10.0,
     "min_ray_angle_deg": 2.0,  # two rays closer than this cannot fix the centre
-    "confidence": 0.999,
+    "confidence": 0.9999,
 }
 
 
@@ -32,21 +34,23 @@ def top_retrieved_pose(map_frame) -> dict:
 
 def relative_pose(query_xy: np.ndarray, map_xy: np.ndarray, query_camera: Camera, map_camera: Camera,
                   conf: dict) -> tuple[np.ndarray, np.ndarray, int] | None:
-    """(R_rel, t_rel unit, inliers) with x_query = R_rel x_map + s t_rel, or None."""
-    if len(query_xy) < 5:
+    """(R_rel, t_rel unit, inliers) with x_query = R_rel x_map + s t_rel, or None: pycolmap's essential-matrix
+    LO-RANSAC (tangent Sampson error) then a non-linear refinement on its inliers."""
+    if len(query_xy) < max(5, conf["min_inliers"]):
         return None
-    q = cv2.undistortPoints(np.asarray(query_xy, np.float64).reshape(-1, 1, 2), query_camera.K, None)
-    m = cv2.undistortPoints(np.asarray(map_xy, np.float64).reshape(-1, 1, 2), map_camera.K, None)
-    threshold = conf["max_epipolar_px"] / query_camera.K[0, 0]
-    E, mask = cv2.findEssentialMat(m, q, np.eye(3), method=cv2.RANSAC, prob=conf["confidence"], threshold=threshold)
-    if E is None or E.shape != (3, 3):  # several solutions stacked, or none: take the first
-        if E is None or E.shape[0] < 3:
-            return None
-        E = E[:3]
-    n, R, t, mask = cv2.recoverPose(E, m, q, np.eye(3), mask=mask)
-    if n < conf["min_inliers"]:
+    options = pycolmap.RANSACOptions()
+    options.max_error = float(conf["max_epipolar_px"])
+    options.confidence = float(conf["confidence"])
+    options.random_seed = 0
+    m, q = np.asarray(map_xy, np.float64), np.asarray(query_xy, np.float64)
+    cam_m, cam_q = pycolmap_camera(map_camera), pycolmap_camera(query_camera)
+    ret = pycolmap.estimate_relative_pose(cam_m, m, cam_q, q, options)
+    if ret is None or ret["num_inliers"] < conf["min_inliers"]:
         return None
-    return R, t.reshape(3), int(n)
+    refined = pycolmap.refine_relative_pose(ret["cam2_from_cam1"], cam_m, m, cam_q, q, ret["inlier_mask"])
+    pose = (refined or ret)["cam2_from_cam1"]
+    t = np.asarray(pose.translation, np.float64)
+    return np.asarray(pose.rotation.matrix()), t / np.linalg.norm(t), int(ret["num_inliers"])
 
 
 def interpolate_relative_poses(relative: list[tuple[object, np.ndarray, np.ndarray, int]], conf: dict | None = None
