@@ -45,14 +45,35 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def ensure_models(models: Path) -> None:
+DEFAULT_RETRIEVAL = "xfeat_gem_pyr"
+
+
+def ensure_models(models: Path, matcher: str) -> None:
+    """Export what the matcher pipeline and the default retrieval need into `models` when missing."""
+    from imloc.runtime.matching import DENSE_PIPELINES, PIPELINES
+
+    if matcher in DENSE_PIPELINES:
+        needed = [DENSE_PIPELINES[matcher]]
+    elif matcher in PIPELINES:
+        needed = [m for m in PIPELINES[matcher] if m]
+    else:
+        raise InputError(f"unknown matcher {matcher!r}; known: {', '.join([*PIPELINES, *DENSE_PIPELINES])}")
+    have = set()
     if (models / "manifest.json").is_file():
+        from imloc.runtime.manifest import load_manifest
+
+        manifest = load_manifest(models, verify=False)
+        have = set(manifest["models"])
+        if any(e.get("kind") == "retrieval" for e in manifest["models"].values()):
+            have.add(DEFAULT_RETRIEVAL)
+    missing = [m for m in [*needed, DEFAULT_RETRIEVAL] if m not in have]
+    if not missing:
         return
     from imloc.tools.cli import main
 
-    print(f"exporting the default models into {models} ...")
-    if main(["export", "--out", str(models)]) != 0:
-        raise InputError(f"`imloc export --out {models}` failed; export the models first")
+    print(f"exporting {', '.join(missing)} into {models} ...")
+    if main(["export", *missing, "--out", str(models)]) != 0:
+        raise InputError(f"`imloc export {' '.join(missing)} --out {models}` failed; export the models first")
 
 
 def ensure_map(map_path: Path, data: Path, split: str, preset: str, models: Path, quiet: bool) -> None:
@@ -100,7 +121,9 @@ def run(args: argparse.Namespace) -> int:
         raise DatasetError(f"7-Scenes data not found at {args.data} (pass --data or set IMLOC_7SCENES)")
     models = args.models or args.work / "models"
     map_path = args.map or args.work / f"7scenes-{args.split}-{args.preset}.imloc"
-    ensure_models(models)
+    from imloc.runtime.localizer import default_conf
+
+    ensure_models(models, args.matcher or default_conf["matcher"])
     ensure_map(map_path, args.data, args.split, args.preset, models, args.quiet)
 
     conf = load_config(args.config)
