@@ -183,7 +183,9 @@ def summarize_run(name: str, run: dict, dataset, queries: list) -> tuple[dict, o
            "recall": s["recall"], "map_bytes": int(run["map_bytes"]), "map_images": run["map_images"],
            "query_s": float(np.median(run["times"])) if run["times"] else None,
            "num_queries": s["num_queries"], "num_failed": s["num_missing"],
-           "statuses": {k: run["statuses"].count(k) for k in sorted(set(run["statuses"]))}, **run["extra"]}
+           "statuses": {k: run["statuses"].count(k) for k in sorted(set(run["statuses"]))}, **run["extra"],
+           "per_query": {"names": errors.names, "trans_m": _finite(errors.trans_m), "rot_deg": _finite(errors.rot_deg),
+                         "time_s": [float(t) for t in run["times"]]}}
     return row, errors
 
 
@@ -260,6 +262,11 @@ def run(args: argparse.Namespace) -> int:
     print_table(rows, file=sys.stderr)
     emit_json(out, args.json)
     return 0
+
+
+def _finite(values: np.ndarray) -> list:
+    """JSON has no infinity: a failed query's error is null."""
+    return [float(v) if np.isfinite(v) else None for v in values]
 
 
 def _safe(name: str) -> str:
