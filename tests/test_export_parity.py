@@ -84,3 +84,17 @@ def test_matcher_matches_torch(models_dir, seven_scenes, name):
 @pytest.mark.parametrize("name", ["lighterglue", "lightglue"])
 def test_matcher_matches_torch_all_keypoints(models_dir, seven_scenes, name):
     check_matcher(models_dir, seven_scenes, name, top=None)
+
+
+@pytest.mark.parametrize("size", [(256, 352), (64, 64)])
+def test_xfeat_dynamic_sizes(models_dir, seven_scenes, size):
+    """H, W are dynamic axes: other multiples of 32 give the reference keypoints too (64x64 has fewer than K,
+    so the rest is padding with score 0)."""
+    session = open_session(models_dir, "xfeat")
+    image = to_input(load_rgb(seven_scenes / "frames" / "frame-000100.color.jpg", size))
+    out = session.run(None, {"image": image})
+    result = compare_extractor(out, ReferenceXFeat(None, out[0].shape[1])(image))
+    assert result["same_keypoints"] and result["max_abs_diff"] <= TOL, result
+    if size == (64, 64):
+        assert 0 < result["num_keypoints"] < out[0].shape[1]
+        assert (out[1][0][result["num_keypoints"]:] == 0).all()

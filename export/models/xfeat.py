@@ -54,14 +54,29 @@ def load_backbone(weights: str | Path | None = None) -> nn.Module:
     return net.eval()
 
 
-def sample_grid(h: torch.Tensor, w: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
-    """[1, h*w, 1, 2] grid_sample grid for every pixel, normalised like XFeat's InterpolateSparse2d
-    (x / (W - 1) with align_corners=False: a quirk of the original we keep for identical scores)."""
-    ys = torch.arange(h, dtype=dtype)
-    xs = torch.arange(w, dtype=dtype)
-    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
-    grid = torch.stack([gx / (w - 1), gy / (h - 1)], -1) * 2 - 1
-    return grid.reshape(1, -1, 1, 2)
+def source_coords(n_out: int, n_src, dtype: torch.dtype) -> torch.Tensor:
+    """Where grid_sample (align_corners=False) reads a map of size `n_src` for the pixels 0..n_out-1 of the
+    full-resolution image, normalised like XFeat's InterpolateSparse2d (x / (W - 1): a quirk of the original,
+    kept so scores are identical). Same float ops as torch's grid sampler."""
+    g = 2 * (torch.arange(n_out, dtype=dtype) / (n_out - 1)) - 1
+    return ((g + 1) * n_src - 1) / 2
+
+
+def nearest_rows(n_out: int, n_src: int, dtype: torch.dtype) -> torch.Tensor:
+    """Index of the nearest source row per output row; n_src (one past the end) where grid_sample would read
+    the zero padding."""
+    idx = torch.round(source_coords(n_out, n_src, dtype)).to(torch.int64)
+    return idx.clamp(0, n_src)
+
+
+def bilinear_matrix(n_out: int, n_src, dtype: torch.dtype) -> torch.Tensor:
+    """[n_out, n_src] weights of 1-D linear interpolation with zero padding: a bilinear grid_sample on a
+    regular grid is A_y @ map @ A_x^T, two small MatMuls instead of a GridSample over every pixel."""
+    u = source_coords(n_out, n_src, dtype)
+    lo = torch.floor(u)
+    frac = (u - lo)[:, None]
+    cols = torch.arange(n_src, dtype=dtype)[None, :]
+    return (cols == lo[:, None]).to(dtype) * (1 - frac) + (cols == lo[:, None] + 1).to(dtype) * frac
 
 
 def normalised_positions(kpts: torch.Tensor, h, w) -> torch.Tensor:
@@ -98,10 +113,12 @@ class XFeat(nn.Module):
         local_max = F.max_pool2d(heat, self.conf["nms_kernel"], stride=1, padding=pad)
         candidate = (heat == local_max) & (heat > self.conf["detection_threshold"])
 
-        # score = heatmap (nearest) * reliability (bilinear) at every pixel, as the original samples them
-        grid = sample_grid(h, w, heat.dtype)
-        near = F.grid_sample(heat, grid, mode="nearest", align_corners=False)
-        rel = F.grid_sample(reliability, grid, mode="bilinear", align_corners=False)
+        # score = heatmap (nearest) * reliability (bilinear) at every pixel, sampled as the original does
+        padded = F.pad(heat, (0, 1, 0, 1))  # the zero row/column grid_sample reads past the border
+        near = padded[0, 0].index_select(0, nearest_rows(h, h, heat.dtype))
+        near = near.index_select(1, nearest_rows(w, w, heat.dtype))
+        hr, wr = reliability.shape[-2], reliability.shape[-1]
+        rel = bilinear_matrix(h, hr, heat.dtype) @ reliability[0, 0] @ bilinear_matrix(w, wr, heat.dtype).t()
         dense = (near * rel).reshape(1, -1) * candidate.reshape(1, -1).to(heat.dtype)
         # the original marks its zero padding by position (0, 0), which also drops a real keypoint there
         dense = torch.cat([dense[:, :1] * 0, dense[:, 1:]], 1)
