@@ -9,9 +9,9 @@ Steps (each cached in the work folder, so a second run only localizes again):
   6. evaluate     results files (hloc format) scored against the exact poses like `imloc eval` does, a table,
                   an error-CDF PNG (`imloc plot cdf`) and a PNG of one query's matches
 
-Outputs in the work folder: summary.json, results/{micro,nano}.txt, queries.txt (the localized queries as a
-`list` dataset: `imloc eval results/micro.txt queries.txt --format list` reproduces the table), error_cdf.png,
-matches.png.
+Outputs in the work folder: summary.json, results/{micro,nano}.txt, synthetic_room_queries.txt (the localized
+queries as a `list` dataset: `imloc eval results/micro.txt synthetic_room_queries.txt --format list` reproduces
+the table), error_cdf.png, matches.png.
 """
 
 from __future__ import annotations
@@ -110,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
         ensure_descriptors(path, models_dir, args.device)
 
     _step("5/6 localize queries")
-    queries_list = work / "queries.txt"
+    queries_list = work / "synthetic_room_queries.txt"  # its stem titles the CDF plot
     queries = select_queries(scene_list, conf["queries"], queries_list)
     runs, localizers = {}, {}
     for preset, path in maps.items():
