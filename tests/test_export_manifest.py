@@ -114,3 +114,17 @@ def test_cli_list(capsys):
     out = capsys.readouterr().out
     for name in ("xfeat", "lighterglue", "disk", "lightglue"):
         assert name in out
+
+
+def test_cli_export_writes_graph_and_manifest(tmp_path, capsys):
+    import onnx
+    from imloc.export.padding import misaligned_convs
+
+    assert main(["export", "xfeat", "--num-keypoints", "512", "--no-pad", "--out", str(tmp_path)]) == 0
+    assert "wrote" in capsys.readouterr().out
+    entry = model_entry(load_manifest(tmp_path), "xfeat")
+    assert entry["config"]["num_keypoints"] == 512 and entry["padded_convs"] == 0
+    assert entry["outputs"][0]["shape"] == [1, 512, 2] and entry["inputs"][0]["shape"] == [1, 3, "H", "W"]
+    assert entry["dynamic_axes"] == {"image": {"2": "H", "3": "W"}}
+    assert misaligned_convs(onnx.load(str(tmp_path / entry["file"])))  # --no-pad left them as they were
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".xfeat")]  # no temp files left behind
