@@ -154,6 +154,11 @@ class Localizer:
             raise MapFormatError(f"map {self.map_path} holds no images")
         self.centers = np.array([camera_center(im.R, im.t) for im in self.reader.images], dtype=np.float64)
         self._manifest = read_manifest(self.models_dir)
+        from imloc.runtime.pose import RansacOptions
+
+        rconf = self.conf["ransac"]  # validated now: a typo must fail at start-up, not on every query
+        self.ransac_options = RansacOptions.from_dict(
+            {"max_reproj_error": rconf["max_reproj_error"], "seed": self.conf["seed"], **rconf["options"]})
         self._init_retrieval()
         self._init_matcher()
 
@@ -320,9 +325,7 @@ class Localizer:
 
         if camera.has_distortion:  # the solvers are pinhole: undistort the query points once
             p2d, camera = _undistort(p2d, camera)
-        rconf = self.conf["ransac"]
-        options = {"max_reproj_error": rconf["max_reproj_error"], "seed": self.conf["seed"], **rconf["options"]}
-        return estimate_absolute_pose(p2d, p3d, camera, w, options, backend=rconf["backend"])
+        return estimate_absolute_pose(p2d, p3d, camera, w, self.ransac_options, backend=self.conf["ransac"]["backend"])
 
 
 def _undistort(xy: np.ndarray, camera: Camera) -> tuple[np.ndarray, Camera]:
