@@ -305,7 +305,7 @@ def print_table(summary: dict) -> None:
         ms = f"{r['median_time_s'] * 1000:.0f} ms"
         print(f"{preset:<6} {r['num_images']:>6} {r['map_kb']:>9.1f} {dt:>10} {dr:>10} "
               f"{r['recall_at_threshold']:>17.2f} {ms:>10}")
-    print("(KB = 1000 bytes; '-': more than half of the queries failed; time: median over queries)")
+    print("(KB = 1000 bytes; '-': half or more of the queries failed (infinite median); time: median per query)")
 
 
 def write_plots(work: Path, result_files: dict, queries_list: Path, loc, results: list) -> dict[str, Path]:
