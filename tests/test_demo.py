@@ -79,6 +79,10 @@ def test_bad_options_exit_2(tmp_path, capsys):
     assert "--size" in capsys.readouterr().err
     assert main(["demo", "--workdir", str(tmp_path), "--frames", "3"]) == 2
     assert main(["demo", "--workdir", str(tmp_path), "--keypoints", "8"]) == 2
+    if "CUDAExecutionProvider" not in __import__("onnxruntime").get_available_providers():
+        assert main(["demo", "--workdir", str(tmp_path / "w"), "--device", "cuda"]) == 2
+        assert "CUDAExecutionProvider" in capsys.readouterr().err
+        assert not (tmp_path / "w").exists()  # refused before any work
     (tmp_path / "models").mkdir()
     with pytest.raises(InputError, match="lacks"):
         cmd_demo.ensure_models(tmp_path / "models", "xfeat+lighterglue", explicit=True)

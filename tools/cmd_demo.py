@@ -91,6 +91,7 @@ def run(args: argparse.Namespace) -> int:
     if conf["frames"] < 8 or conf["queries"] < 1:
         raise InputError(f"--frames must be at least 8 and --queries at least 1, "
                          f"got {conf['frames']} and {conf['queries']}")
+    _need("imloc.runtime.models", "runtime models").select_providers(args.device)  # an unusable device fails now
     work = Path(args.workdir)
     work.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
