@@ -81,7 +81,9 @@ def encode_frame(frame, settings: MapSettings, require_depth: bool = True) -> En
     return encode_arrays(frame.name, frame.camera, frame.R, frame.t, frame.load_image(), depth, settings)
 
 
-# Worker processes inherit the frames by fork (frames may hold closures that cannot be pickled).
+# Workers are forked and inherit the frames (which may hold closures that cannot be pickled); a
+# spawned pool would need every caller's script to have a `__main__` guard. Forked workers must not
+# reconfigure OpenCV's thread pool: cv2.setNumThreads in a child of a parent that used cv2 deadlocks.
 _POOL_JOB: tuple | None = None
 
 
@@ -176,12 +178,12 @@ def sample_frames(frames: Sequence, k: int = BUDGET_SAMPLES) -> list:
     return [ordered[i] for i in idx]
 
 
-def budget_estimator(frames: Sequence, descriptor_bytes_per_image: int = 0) -> BudgetEstimator:
+def budget_estimator(frames: Sequence, descriptor_bytes_per_image: int = 0, depth_bits: int = 8) -> BudgetEstimator:
     """An estimator from a few evenly spread frames (their images and depths stay in memory)."""
     samples = [(f.load_image(), f.load_depth()) for f in sample_frames(frames)]
     name_bytes = int(np.mean([len(f.name.encode("utf-8")) for f in frames]))
     per_image = RECORD.itemsize + name_bytes + descriptor_bytes_per_image
-    return BudgetEstimator(samples, len(frames), per_image, HEADER.size + META_ALLOWANCE)
+    return BudgetEstimator(samples, len(frames), per_image, HEADER.size + META_ALLOWANCE, depth_bits)
 
 
 def pack_to_budget(
@@ -194,13 +196,14 @@ def pack_to_budget(
     require_depth: bool = True,
     finalize: Callable[[Path], None] | None = None,
     descriptor_bytes_per_image: int = 0,
+    depth_bits: int = 8,
     log: Callable[[str], None] = print,
 ) -> PackResult:
     """Pick settings along the budget ladder from sample estimates, pack, and check the real size;
     one rung down (and on) while the map does not fit. InputError when nothing fits."""
     if not frames:
         raise DatasetError("no map frames to pack")
-    estimator = budget_estimator(frames, descriptor_bytes_per_image)
+    estimator = budget_estimator(frames, descriptor_bytes_per_image, depth_bits)
     settings = choose_settings(estimator, budget)
     meta = dict(meta or {}, preset="budget")
     meta["settings"] = {"budget_bytes": int(budget)}

@@ -77,6 +77,10 @@ MAX_SIDE = 16384  # pixels, RGB and depth
 MAX_META_BYTES = 16 << 20
 MAX_NAME_BYTES = 4096
 MAX_DESCRIPTOR_DIM = 1 << 16
+# Decoded pixels a blob may claim: 1 Mpx for any blob, more only at <= 16384 pixels per stored byte
+# (a flat, fully invalid 560x420 depth map is ~20 bytes; real images are far below this ratio).
+FREE_PIXELS = 1 << 20
+MAX_PIXELS_PER_BYTE = 1 << 14
 VALIDATE_CHUNK = 256  # records validated at a time
 
 # Test hook: IMLOC_MAP_WRITE_HOOK="exit:<bytes>" ends the process (os._exit) once that many bytes of
@@ -210,9 +214,11 @@ class MapReader:
         if np.any(np.abs(qn - 1.0) > 1e-6):
             raise self._fail("pose quaternions are not unit quaternions")
         self._check_blobs(r["rgb_offset"], r["rgb_nbytes"], blob_end, "RGB")
+        self._check_pixels_per_byte(r["rgb_width"], r["rgb_height"], r["rgb_nbytes"], "RGB")
         d = r[r["has_depth"] == 1]
         self._check_sides(d["depth_width"], d["depth_height"], "depth")
         self._check_blobs(d["depth_offset"], d["depth_nbytes"], blob_end, "depth")
+        self._check_pixels_per_byte(d["depth_width"], d["depth_height"], d["depth_nbytes"], "depth")
         if not np.all(np.isin(d["depth_bits"], codecs.DEPTH_BITS_ALLOWED)):
             raise self._fail(f"depth bits must be one of {codecs.DEPTH_BITS_ALLOWED}")
         nd = r[r["has_depth"] == 0]
@@ -222,6 +228,11 @@ class MapReader:
     def _check_sides(self, w: np.ndarray, h: np.ndarray, kind: str) -> None:
         if np.any(w < 1) or np.any(h < 1) or np.any(w > MAX_SIDE) or np.any(h > MAX_SIDE):
             raise self._fail(f"{kind} sizes outside 1..{MAX_SIDE} pixels")
+
+    def _check_pixels_per_byte(self, w: np.ndarray, h: np.ndarray, nbytes: np.ndarray, kind: str) -> None:
+        # A few bytes claiming a huge image would make the decoder allocate what the file cannot justify.
+        if np.any(w.astype(np.uint64) * h > np.maximum(FREE_PIXELS, nbytes * MAX_PIXELS_PER_BYTE)):
+            raise self._fail(f"{kind} sizes too large for their blob sizes")
 
     def _check_blobs(self, offset: np.ndarray, nbytes: np.ndarray, end: int, kind: str) -> None:
         if np.any(offset < HEADER.size) or np.any(nbytes < 1) or np.any(nbytes > end) or np.any(offset > end):

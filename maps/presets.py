@@ -38,7 +38,7 @@ class MapSettings:
 
     def describe(self) -> str:
         s = f"RGB {self.rgb_size} q{self.quality}, depth {self.depth_size} ({self.depth_bits} bit)"
-        return s + (f", every {self.stride}th frame" if self.stride > 1 else ", every frame")
+        return s + (f", 1 of every {self.stride} frames" if self.stride > 1 else ", every frame")
 
 
 PRESETS: dict[str, MapSettings] = {
@@ -54,13 +54,13 @@ def preset(name: str) -> MapSettings:
     return PRESETS[name]
 
 
-def budget_ladder() -> list[MapSettings]:
+def budget_ladder(depth_bits: int = 8) -> list[MapSettings]:
     """Candidate settings from best to smallest, in the order the budget solver tries them."""
-    full = PRESETS["full"]
+    full = replace(PRESETS["full"], depth_bits=depth_bits)
     rungs = [replace(full, depth_size=d) for d in (560, 280, 140, 70)]
     for rgb, q in ((560, 70), (560, 50), (420, 50), (420, 30), (280, 30)):  # ends at micro
         rungs.append(replace(full, rgb_size=rgb, quality=q, depth_size=70))
-    micro = PRESETS["micro"]
+    micro = replace(PRESETS["micro"], depth_bits=depth_bits)
     rungs += [replace(micro, stride=s) for s in (2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64)]
     return rungs
 
@@ -98,13 +98,16 @@ class BudgetEstimator:
     `samples` are (uint8 RGB HxWx3, float32 depth HxW or None) pairs at the dataset's resolution.
     """
 
-    def __init__(self, samples: list, num_frames: int, per_image_overhead: int, fixed_overhead: int):
+    def __init__(
+        self, samples: list, num_frames: int, per_image_overhead: int, fixed_overhead: int, depth_bits: int = 8
+    ):
         if not samples:
             raise InputError("the budget solver needs at least one frame")
         self.samples = samples
         self.num_frames = num_frames
         self.per_image_overhead = per_image_overhead
         self.fixed_overhead = fixed_overhead
+        self.depth_bits = depth_bits
         self._rgb: dict[tuple[int, int], float] = {}
         self._depth: dict[tuple[int, int], float] = {}
 
@@ -144,7 +147,7 @@ def choose_settings(
 ) -> MapSettings:
     """The first rung of the ladder (from `start`'s rung on, if given) whose estimated size is at most
     (1 - margin) * budget; InputError if even the smallest cannot fit."""
-    ladder = budget_ladder()
+    ladder = budget_ladder(start.depth_bits if start else estimator.depth_bits)
     first = ladder.index(start) if start in ladder else 0
     for s in ladder[first:]:
         if estimator.total(s) <= (1.0 - margin) * budget:
@@ -152,11 +155,11 @@ def choose_settings(
     smallest = ladder[-1]
     raise InputError(
         f"budget {format_size(budget)} cannot fit this map: the smallest setting ({smallest.describe()}, "
-        f"{estimator.kept(smallest)} images) needs about {format_size(estimator.total(smallest))}"
+        f"{estimator.kept(smallest)} image(s)) needs about {format_size(estimator.total(smallest))}"
     )
 
 
 def next_rung(s: MapSettings) -> MapSettings | None:
-    ladder = budget_ladder()
+    ladder = budget_ladder(s.depth_bits)
     i = ladder.index(s)
     return ladder[i + 1] if i + 1 < len(ladder) else None

@@ -56,6 +56,18 @@ def test_round_trip(small_map, frames):
         assert b["rgb"] + b["depth"] + b["descriptors"] + b["metadata"] == b["total"] == small_map.stat().st_size
 
 
+def test_seven_bit_depth(tmp_path, frames):
+    path = tmp_path / "seven.imloc"
+    builder.pack(frames, path, MapSettings(32, 80, 16, depth_bits=7), workers=1, progress=False)
+    with C.open_map(path) as m:
+        f = next(f for f in frames if f.name == m.names[0])
+        small = codecs.resize_depth(f.depth, 16, 12)
+        depth = m.depth(0)
+        assert m.images[0].depth_bits == 7
+        rel = np.abs(depth[small > 0] - small[small > 0]) / small[small > 0]
+        assert 0.014 < rel.max() <= 0.026  # coarser than 8 bits, within the 7-bit bound
+
+
 def test_images_without_depth(tmp_path):
     path = tmp_path / "nodepth.imloc"
     builder.pack(make_frames(2, depth=False), path, SMALL, workers=1, progress=False, require_depth=False)
@@ -293,6 +305,7 @@ def test_blob_checksum_checked_on_read(small_map):
         (lambda r: _set(r, "qvec", [2, 0, 0, 0]), "unit quaternions"),
         (lambda r: _set(r, "tvec", [np.nan, 0, 0]), "non-finite"),
         (lambda r: _set(r, "has_depth", 7), "has_depth"),
+        (lambda r: _set(_set(r, "rgb_width", 16000), "rgb_height", 16000), "too large for their blob"),
     ],
 )
 def test_bad_toc_fields_are_rejected(small_map, edit, message):

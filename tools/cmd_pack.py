@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+from dataclasses import replace
 from pathlib import Path
 
 from imloc.maps.errors import DatasetError, InputError
@@ -23,6 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     size.add_argument("--preset", metavar="|".join(PRESETS), help="storage preset")
     size.add_argument("--budget", metavar="SIZE", help="fit the map in SIZE bytes (e.g. 2MB, 500KB, 1.5MiB)")
     p.add_argument("--depth", default="sensor", metavar="|".join(DEPTH_SOURCES), help="depth source (default sensor)")
+    p.add_argument("--depth-bits", type=int, default=8, metavar="7|8", help="log-depth quantisation bits (default 8)")
     p.add_argument("--out", required=True, help="output map file (.imloc)")
     p.add_argument("--workers", type=int, default=None, help="encoding processes (default: by frame count)")
     p.add_argument("--models", default=None, help="models folder (retrieval descriptors, depth by triangulation)")
@@ -69,7 +71,9 @@ def run(args: argparse.Namespace) -> int:
     if out.is_dir():
         raise InputError(f"--out {out} is a folder; give a file name such as {out / 'scene.imloc'}")
     budget = parse_size(args.budget) if args.budget else None
-    settings = preset(args.preset) if args.preset else None
+    if args.depth_bits not in (7, 8):
+        raise InputError(f"--depth-bits must be 7 or 8, got {args.depth_bits}")
+    settings = replace(preset(args.preset), depth_bits=args.depth_bits) if args.preset else None
     frames = load_map_frames(args.path, args.format, args.split)
 
     if args.depth == "triangulate":
@@ -98,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
     }
     common = dict(workers=args.workers, progress=not args.quiet, finalize=finalize)
     if budget is not None:
-        result = builder.pack_to_budget(frames, out, budget, meta=meta, **common)
+        result = builder.pack_to_budget(frames, out, budget, meta=meta, depth_bits=args.depth_bits, **common)
     else:
         result = builder.pack(frames, out, settings, meta=meta, **common)
     per = result.num_bytes / max(result.num_images, 1)
