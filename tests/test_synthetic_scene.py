@@ -162,3 +162,16 @@ def test_list_dataset_round_trip(tmp_path):
     assert synthetic.make_synthetic_scene(tmp_path / "s", seed=5, num_frames=12, size=(160, 120), conf=conf,
                                           progress=False) == path
     assert (tmp_path / "s" / "synthetic.json").stat().st_mtime_ns == stamp  # cached, not rendered again
+
+
+def test_imloc_pack_reads_the_folder(tmp_path):
+    from imloc.maps.container import open_map
+    from imloc.tools.cli import main
+
+    path = synthetic.make_synthetic_scene(tmp_path / "s", seed=1, num_frames=8, size=(160, 120), conf=TINY,
+                                          progress=False)
+    out = tmp_path / "micro.imloc"
+    assert main(["pack", str(path), "--format", "list", "--preset", "micro", "--out", str(out), "--quiet"]) == 0
+    with open_map(out) as reader:
+        assert [im.name for im in reader.images] == ["frame-0000", "frame-0004"]
+        assert reader.depth(0).max() > 0.25
