@@ -80,9 +80,14 @@ def run(args: argparse.Namespace) -> int:
         mapping = _optional_module("imloc.runtime.mapping", "--depth triangulate")
         # Contract (see docs/ARCHITECTURE.md, "Map format"): frames whose load_depth() gives estimated depth.
         frames = mapping.triangulated_frames(
-            frames, models_dir=args.models, progress=not args.quiet,
-            depth_size=settings.depth_size if settings else None, stride=settings.stride if settings else 1,
-            work_dir=out.parent / f"{out.name}.depth-work", workers=args.workers)
+            frames,
+            models_dir=args.models,
+            progress=not args.quiet,
+            depth_size=settings.depth_size if settings else None,
+            stride=settings.stride if settings else 1,
+            work_dir=out.parent / f"{out.name}.depth-work",
+            workers=args.workers,
+        )
 
     finalize = None
     if args.models and args.retrieval != "none":  # describe with --retrieval, or the manifest's default model
