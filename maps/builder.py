@@ -20,6 +20,7 @@ from . import codecs
 from .container import HEADER, RECORD, EncodedImage, MapWriter, _fsync_dir, open_map
 from .errors import DatasetError, ImlocError, InputError
 from .geometry import Camera
+from .parallel import fork_pool_is_safe
 from .presets import BudgetEstimator, MapSettings, choose_settings, format_size, next_rung
 
 MIN_FRAMES_FOR_POOL = 8  # below this, starting worker processes costs more than it saves
@@ -104,7 +105,7 @@ def encode_frames(
     workers = default_workers(len(frames)) if workers is None else workers
     if workers < 1:
         raise InputError(f"--workers must be >= 1, got {workers}")
-    if workers == 1 or len(frames) < 2 or "fork" not in multiprocessing.get_all_start_methods():
+    if workers == 1 or len(frames) < 2 or not fork_pool_is_safe():
         for f in frames:
             yield encode_frame(f, settings, require_depth)
         return

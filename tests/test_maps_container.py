@@ -350,3 +350,21 @@ def test_missing_and_folder_paths(tmp_path):
         C.open_map(tmp_path / "nope.imloc")
     with pytest.raises(MapFormatError, match="directory"):
         C.open_map(tmp_path)
+
+
+def test_pack_pool_not_forked_once_torch_is_loaded():
+    """A fork pool in a process that has loaded torch hangs; the builder must encode in-process then."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, types; sys.modules['torch'] = types.ModuleType('torch');"
+        "from imloc.maps.parallel import fork_pool_is_safe; print(fork_pool_is_safe())"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+    out = subprocess.run(
+        [sys.executable, "-c", "from imloc.maps.parallel import fork_pool_is_safe; print(fork_pool_is_safe())"],
+        capture_output=True, text=True, check=True,
+    )
+    assert out.stdout.strip() == "True"
