@@ -79,6 +79,41 @@ def bilinear_matrix(n_out: int, n_src, dtype: torch.dtype) -> torch.Tensor:
     return (cols == lo[:, None]).to(dtype) * (1 - frac) + (cols == lo[:, None] + 1).to(dtype) * frac
 
 
+def cubic_weights(t: torch.Tensor, a: float = -0.75) -> torch.Tensor:
+    """[...] fractional offsets -> [..., 4] weights of the taps at floor-1 .. floor+2 (torch's bicubic)."""
+
+    def near(x):  # |x| <= 1
+        return ((a + 2) * x - (a + 3)) * x * x + 1
+
+    def far(x):  # 1 < |x| < 2
+        return ((a * x - 5 * a) * x + 8 * a) * x - 4 * a
+
+    return torch.stack([far(t + 1), near(t), near(1 - t), far(2 - t)], -1)
+
+
+def _taps(coord: torch.Tensor, size_full, size) -> tuple[torch.Tensor, torch.Tensor]:
+    """Full-resolution pixel coordinates [K] -> the 4 tap indices [K,4] on a map of `size` and their weights
+    (0 for taps outside the map: zero padding)."""
+    u = ((2 * (coord / (size_full - 1)) - 1 + 1) * size - 1) / 2
+    lo = torch.floor(u)
+    idx = lo.to(torch.int64)[:, None] + torch.arange(-1, 3)
+    weight = cubic_weights(u - lo) * ((idx >= 0) & (idx < size)).to(u.dtype)
+    return idx.clamp(0, size - 1), weight
+
+
+def bicubic_sample(feats: torch.Tensor, kpts: torch.Tensor, h, w) -> torch.Tensor:
+    """grid_sample(feats, positions, bicubic, zero padding, align_corners=False) at [1,K,2] full-resolution
+    pixels, as 16 gathered taps and their weights: ORT's cubic GridSample was 12 % of the graph's time."""
+    c, hf, wf = feats.shape[1], feats.shape[2], feats.shape[3]
+    ix, wx = _taps(kpts[0, :, 0], w, wf)
+    iy, wy = _taps(kpts[0, :, 1], h, hf)
+    index = (iy[:, :, None] * wf + ix[:, None, :]).reshape(-1)  # [K*16]
+    weight = (wy[:, :, None] * wx[:, None, :]).reshape(-1, 16, 1)
+    # rows of a [h*w, C] table: contiguous copies (a Gather on the last axis is several times slower in ORT)
+    values = feats.reshape(c, -1).t().index_select(0, index).reshape(-1, 16, c)
+    return (values * weight).sum(1)[None]  # [1, K, C]
+
+
 def normalised_positions(kpts: torch.Tensor, h, w) -> torch.Tensor:
     """[1, K, 2] pixel positions -> [1, K, 1, 2] grid_sample grid (same normalisation as above)."""
     gx = 2 * kpts[..., 0] / (w - 1) - 1
@@ -129,8 +164,7 @@ class XFeat(nn.Module):
         x = (idx % w).to(heat.dtype)
         y = torch.div(idx, w, rounding_mode="floor").to(heat.dtype)
         kpts = torch.stack([x, y], -1)
-        desc = F.grid_sample(feats, normalised_positions(kpts, h, w), mode="bicubic", align_corners=False)
-        desc = F.normalize(desc[..., 0].transpose(1, 2), dim=-1)
+        desc = F.normalize(bicubic_sample(feats, kpts, h, w), dim=-1)
         return kpts, scores, desc
 
 
