@@ -34,6 +34,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--matcher", default=None, help="mapping matcher (default: imloc.runtime.mapping's)")
     p.add_argument("--max-covisible", type=int, default=None, help="matched views per map image")
     p.add_argument("--fill", default=None, help="depth grid fill: mesh | cells")
+    p.add_argument("--min-inliers", type=int, default=None, help="inlier observations a depth needs")
     p.add_argument("--topk", type=int, default=5, help="retrieval top-K of the localizer")
     p.add_argument("--loc-matcher", default=None, help="localizer matcher (default: the Localizer's)")
     p.add_argument("--loc-max-keypoints", type=int, default=None, help="localizer keypoints per image")
@@ -56,6 +57,8 @@ def _mapping_conf(args) -> dict:
         conf["covisibility"] = {"max_covisible": args.max_covisible}
     if args.fill:
         conf["densify"] = {"fill": args.fill}
+    if args.min_inliers:
+        conf["triangulation"] = {"min_inliers": args.min_inliers}
     return conf
 
 
@@ -163,8 +166,11 @@ def run(args: argparse.Namespace) -> int:
     settings = preset(args.preset)
     splits = [s for s in args.splits.split(",") if s]
     models = args.models or args.work / "models"
-    ensure_models(models)
     conf = _mapping_conf(args)
+    from imloc.runtime.localizer import default_conf as localizer_defaults
+
+    for matcher in {merge(conf)["matcher"], args.loc_matcher or localizer_defaults["matcher"]}:
+        ensure_models(models, matcher)
     depth_work = args.work / "depth-work"
     if args.fresh and depth_work.exists():
         shutil.rmtree(depth_work)
@@ -178,6 +184,7 @@ def run(args: argparse.Namespace) -> int:
     if args.loc_max_keypoints:
         loc_conf["matching"] = {"max_keypoints": args.loc_max_keypoints}
     out["localizer_conf"] = loc_conf
+    jobs = []
     for k, split in enumerate(splits):
         ds = read_dataset(args.data, "7scenes", split)
         frames = sorted(ds.mapping, key=lambda f: f.name)
@@ -210,6 +217,9 @@ def run(args: argparse.Namespace) -> int:
         tri_frames = triangulated_frames(frames, models, progress=False, depth_size=settings.depth_size,
                                          work_dir=depth_work, conf=conf, stride=settings.stride)
         _pack(tri_frames, maps["triangulate"], args.preset, models, args.quiet, "triangulate")
+        jobs.append((split, queries, maps))
+    # Localization last: the Localizer's ONNX Runtime threads must not exist when the packer forks its pool.
+    for split, queries, maps in jobs:
         for source, path in maps.items():
             row = localize_all(path, models, queries, loc_conf, args.quiet, f"{split}/{source}")
             out["localization"].append({"split": split, "depth": source} | row)

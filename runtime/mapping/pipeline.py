@@ -53,7 +53,17 @@ SPARSE_DEFAULTS = {"min_score": 0.05}  # let the matcher's own filter pass what 
 DENSE_DEFAULTS = {"min_certainty": 0.05, "max_matches": 10**9, "bidirectional": False}
 
 
+# Sparse keypoints are matched in only some of the covisible views (dense pixels in all of them), so the
+# method's "more than 3 inliers" leaves ~10 % of the keypoints; 2 agreeing views (3 rays with the image's own)
+# keep ~3x more and localize better on 7-Scenes s25 (docs/ARCHITECTURE.md, "Depth by triangulation").
+SPARSE_TRIANGULATION = {"min_inliers": 2}
+
+
 def merge(conf: dict | None) -> dict:
+    """Options with defaults filled in (unknown keys are an InputError); sparse matchers get SPARSE_TRIANGULATION
+    unless the caller sets those keys."""
+    from imloc.runtime.matching import DENSE_PIPELINES
+
     conf = dict(conf or {})
     unknown = set(conf) - set(default_conf)
     if unknown:
@@ -64,6 +74,8 @@ def merge(conf: dict | None) -> dict:
         bad = set(sub) - set(default_conf[key])
         if bad:
             raise InputError(f"unknown mapping option(s) {key}.{', '.join(sorted(bad))}")
+        if key == "triangulation" and out["matcher"] not in DENSE_PIPELINES:
+            sub = {**SPARSE_TRIANGULATION, **sub}
         out[key] = {**default_conf[key], **sub}
     return out
 

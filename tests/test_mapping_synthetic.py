@@ -1,0 +1,150 @@
+"""Depth from RGB alone on the synthetic room (exact depth): accuracy, completeness, resume, degenerate
+inputs, and the `imloc pack --depth triangulate` hook end to end. Uses the real XFeat graph (models_dir)."""
+
+import warnings
+
+import cv2
+import numpy as np
+import pytest
+from imloc.maps import synthetic
+from imloc.maps.geometry import Camera, rotmat_to_qvec
+from imloc.maps.readers.base import Frame
+from imloc.runtime.mapping import estimate_depths, load_result, triangulated_frames
+from imloc.runtime.mapping import pipeline as pipeline_mod
+
+CAMERA = Camera("PINHOLE", 640, 480, (500.0, 500.0, 319.5, 239.5))
+FRAME_IDS = list(range(0, 56, 8))  # 7 frames of a 160-frame loop, ~0.3 m and ~18 deg apart
+CONF = {"matcher": "xfeat+mnn"}
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory):
+    """One work dir for the module (the one `imloc pack --out DIR/room.imloc` uses): matches are cached apart
+    from depth results, so every test here matches each image once."""
+    return tmp_path_factory.mktemp("mapping") / "room.imloc.depth-work"
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory):
+    """Frames (PNG files) with exact depth of the synthetic room."""
+    folder = tmp_path_factory.mktemp("room")
+    scene = synthetic.build_scene(seed=0, conf={"texels_per_metre": 200})
+    poses = synthetic.trajectory(160, seed=0, room_size=scene.room_size)
+    frames, depths = [], []
+    for k in FRAME_IDS:
+        R, t = poses[k]
+        rgb, depth = synthetic.render(scene, R, t, CAMERA)
+        path = folder / f"frame-{k:04d}.png"
+        cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        frames.append(Frame(path.stem, path, CAMERA, R, t))
+        depths.append(depth)
+    return folder, frames, depths
+
+
+def _errors(estimate, truth):
+    both = (estimate > 0) & (truth > 0)
+    return np.abs(estimate[both] - truth[both]) / truth[both], both.sum() / (truth > 0).sum()
+
+
+def test_depth_accuracy_and_completeness(room, models_dir, work):
+    _, frames, depths = room
+    targets = [2, 4]
+    files = estimate_depths(frames, models_dir, 640, CONF, work, targets, workers=2, progress=False)
+    for i in targets:
+        res = load_result(files[i])
+        assert res["depth"].shape == (480, 640)
+        rel, completeness = _errors(res["depth"], depths[i])
+        kp, kd = res["keypoints"], res["keypoint_depth"]
+        truth_kp = depths[i][np.rint(kp[:, 1]).astype(int), np.rint(kp[:, 0]).astype(int)]
+        ok = kd > 0
+        rel_kp = np.abs(kd[ok] - truth_kp[ok]) / truth_kp[ok]
+        print(f"image {i}: grid median rel err {np.median(rel):.4f}, completeness {completeness:.3f}, "
+              f"{ok.sum()} keypoints, keypoint median rel err {np.median(rel_kp):.4f}")
+        # Bounds from the measured values (keypoints 1.0-1.8 %, grid 0.8-1.4 %, completeness 0.48) with margin;
+        # the error is parallax-limited: XFeat keypoints are good to ~1 px, the views 5-20 deg apart.
+        assert ok.sum() > 500
+        assert np.median(rel_kp) < 0.025
+        assert np.median(rel) < 0.02 and np.mean(rel < 0.1) > 0.9
+        assert completeness > 0.35
+
+
+def test_resume_does_not_recompute(room, models_dir, work, monkeypatch):
+    _, frames, _ = room
+    files = estimate_depths(frames, models_dir, 80, CONF, work, [3], workers=1, progress=False)
+    stamp = files[3].stat().st_mtime_ns
+
+    def fail(self, *args):
+        raise AssertionError("a finished image was estimated again")
+
+    monkeypatch.setattr(pipeline_mod.DepthEstimator, "estimate", fail)
+    again = estimate_depths(frames, models_dir, 80, CONF, work, [3], workers=1, progress=False)
+    assert again[3] == files[3] and again[3].stat().st_mtime_ns == stamp
+    with pytest.raises(AssertionError, match="again"):  # other settings: a different cache entry
+        estimate_depths(frames, models_dir, 80, {**CONF, "min_confidence": 0.2}, work, [3], workers=1,
+                        progress=False)
+    monkeypatch.undo()
+
+    def no_matching(self, *args):
+        raise AssertionError("matches were computed again")
+
+    # Other triangulation options: a new depth result from the cached matches, no new matching.
+    monkeypatch.setattr(pipeline_mod.DepthEstimator, "observe", no_matching)
+    other = estimate_depths(frames, models_dir, 80, {**CONF, "triangulation": {"min_inliers": 5}}, work, [3],
+                            workers=1, progress=False)
+    assert other[3] != files[3]
+    assert load_result(other[3])["stats"]["matches_cached"]
+
+
+def test_degenerate_inputs_give_invalid_depth_and_a_warning(room, models_dir, work):
+    _, frames, _ = room
+    R = synthetic.look_rotation(np.array([0.0, 0.0, -1.0]) + 1e-3)  # looking at the floor from above the room
+    lonely = Frame("zz-lonely", frames[0].image_path, CAMERA, R, -R @ np.array([0.0, 0.0, 40.0]))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        files = estimate_depths(frames + [lonely], models_dir, 80, CONF, work, [7], workers=1, progress=False)
+    assert any("no covisible" in str(w.message) for w in caught)
+    assert (load_result(files[7])["depth"] == 0).all()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        files = estimate_depths(frames, models_dir, 80, {**CONF, "min_confidence": 1.01}, work, [1],
+                                workers=1, progress=False)
+    assert any("no match with confidence" in str(w.message) for w in caught)
+    assert (load_result(files[1])["depth"] == 0).all()
+
+
+def test_triangulated_frames_stride_and_grid(room, models_dir, work):
+    _, frames, depths = room
+    out = triangulated_frames(frames, models_dir, progress=False, depth_size=90, work_dir=work, conf=CONF,
+                              stride=4, workers=1)
+    assert [f.name for f in out] == [f.name for f in frames]
+    d0 = out[0].load_depth()
+    assert d0.shape == (480, 640) and (d0 > 0).any()
+    results = [p for p in work.glob("*/*.npz") if not p.parent.name.startswith("matches-")]
+    assert sum(np.load(p)["depth"].shape == (68, 90) for p in results) == 2  # frames 0 and 4 (every 4th) up front
+
+
+def test_pack_depth_triangulate_end_to_end(room, models_dir, work):
+    from imloc.maps.codecs import resize_depth
+    from imloc.maps.container import open_map
+    from imloc.tools.cli import main
+
+    folder, frames, depths = room
+    lines = []
+    for f in frames:
+        params = " ".join(f"{v:.10g}" for v in CAMERA.params)
+        pose = " ".join(f"{v:.12g}" for v in [*rotmat_to_qvec(f.R), *f.t])
+        lines.append(f"mapping {f.name} {f.image_path.name} PINHOLE 640 480 {params} {pose}")
+    (folder / "list.txt").write_text("\n".join(lines) + "\n")
+    out = work.parent / "room.imloc"
+    rc = main(["pack", str(folder / "list.txt"), "--format", "list", "--preset", "micro", "--depth", "triangulate",
+               "--models", str(models_dir), "--retrieval", "none", "--out", str(out), "--quiet", "--workers", "1"])
+    assert rc == 0
+    assert work.is_dir()
+    with open_map(out) as m:
+        assert m.meta["created"]["depth"] == "triangulate"
+        i = m.index(frames[3].name)
+        est = m.depth(i)
+        truth = resize_depth(depths[3], est.shape[1], est.shape[0])
+        rel, completeness = _errors(est, truth)
+        assert est.shape == (53, 70) or est.shape == (52, 70)
+        assert completeness > 0.3 and np.median(rel) < 0.03
