@@ -109,13 +109,16 @@ def _has_retrieval(models: Path) -> bool:
 def ensure_map(path: Path, args, preset: str, depth: str, models: Path) -> Path:
     if path.is_file():
         return path
-    from imloc.tools.cli import main
+    import subprocess
 
     path.parent.mkdir(parents=True, exist_ok=True)
     argv = ["pack", str(args.dataset), "--format", args.format, "--preset", preset, "--depth", depth,
             "--out", str(path), "--models", str(models)] + (["--split", args.split] if args.split else [])
-    if main(argv + (["--quiet"] if args.quiet else [])) != 0:
-        raise InputError(f"`imloc {' '.join(argv)}` failed")
+    # A child process: the packer forks worker pools, which must not inherit this process's ORT threads.
+    done = subprocess.run([sys.executable, "-m", "imloc.tools.cli", *argv, *(["--quiet"] if args.quiet else [])],
+                          stdout=sys.stderr, stderr=subprocess.PIPE, text=True)
+    if done.returncode != 0:
+        raise InputError(f"`imloc {' '.join(argv)}` failed: {done.stderr.strip().splitlines()[-1:] or ''}")
     return path
 
 
