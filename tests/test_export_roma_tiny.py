@@ -32,6 +32,29 @@ def tiny_checkpoint(tmp_path_factory) -> Path:
     return path
 
 
+def argmax_reliable(model, images: np.ndarray, eps: float = 2e-4, reach: int = 4) -> dict[str, np.ndarray]:
+    """Pixels whose output cannot depend on a near-tie of the coarse best match (the one discrete step in
+    tiny RoMa: an argmax over the global correlation). A coarse cell is a near-tie when its best and second-best
+    correlations differ by less than `eps` (float32 noise between torch and ORT is ~1e-6 there); cells within
+    `reach` coarse cells (the coarse and fine refiners' receptive field) of one are masked.
+    -> {"fwd": [B, H, W] bool on the query grid, "rev": [B, H, W] on the ref grid}, True = comparable."""
+    import torch.nn.functional as F
+
+    x = torch.from_numpy(images)
+    with torch.no_grad():
+        coarse = model.extract(x)["coarse"]
+    b = x.shape[0] - 1
+    q, r = coarse[:1].expand(b, -1, -1, -1), coarse[1:]
+    out = {}
+    for name, (f0, f1) in {"fwd": (q, r), "rev": (r, q)}.items():
+        corr = torch.einsum("bci,bcj->bji", f0.flatten(2), f1.flatten(2)) / f0.shape[1] ** 0.5
+        top2 = corr.topk(2, dim=1).values
+        tie = ((top2[:, 0] - top2[:, 1]) < eps).float().reshape(b, 1, *f0.shape[-2:])
+        tie = F.max_pool2d(tie, 2 * reach + 1, stride=1, padding=reach)
+        out[name] = F.interpolate(tie, size=x.shape[-2:], mode="nearest")[:, 0].numpy() == 0
+    return out
+
+
 def test_checkpoint_roundtrip(tiny_checkpoint):
     model = load_tiny_roma(tiny_checkpoint)
     saved = torch.load(tiny_checkpoint, weights_only=True)
@@ -76,10 +99,14 @@ def test_onnx_parity_on_7scenes(tiny_checkpoint, seven_scenes, tmp_path):
     got = run_ort(ort_session(onnx_path), images[:1], images[1:])
     with torch.no_grad():
         want = model({"query": torch.from_numpy(images[:1]), "refs": torch.from_numpy(images[1:])})
+    reliable = argmax_reliable(model, images)
     for key in ("warp", "certainty", "warp_rev", "certainty_rev"):
         assert got[key].shape == tuple(want[key].shape)
-        diff = np.abs(got[key] - want[key].numpy()).max()
-        assert diff <= 1e-4, f"{key}: max abs diff {diff}"
+        diff = np.abs(got[key] - want[key].numpy())
+        diff = diff.max(axis=-1) if diff.ndim == 4 else diff
+        mask = reliable["rev" if key.endswith("_rev") else "fwd"]
+        assert mask.mean() > 0.75, f"{key}: only {mask.mean():.3f} of the pixels are away from argmax near-ties"
+        assert diff[mask].max() <= 1e-4, f"{key}: max abs diff {diff[mask].max()}"
     assert got["warp"].shape == (2, *size, 4)
     # the query grid half of warp is the constant pixel-centre grid
     h, w = size
