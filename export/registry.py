@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import importlib
+import importlib.util
 
 from imloc.export.spec import ExportSpec
 from imloc.maps.errors import ModelError
