@@ -35,6 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-covisible", type=int, default=None, help="matched views per map image")
     p.add_argument("--fill", default=None, help="depth grid fill: mesh | cells")
     p.add_argument("--min-inliers", type=int, default=None, help="inlier observations a depth needs")
+    p.add_argument("--max-edge", type=float, default=None, help="mesh fill: longest triangle edge (image pixels)")
     p.add_argument("--topk", type=int, default=5, help="retrieval top-K of the localizer")
     p.add_argument("--loc-matcher", default=None, help="localizer matcher (default: the Localizer's)")
     p.add_argument("--loc-max-keypoints", type=int, default=None, help="localizer keypoints per image")
@@ -55,8 +56,8 @@ def _mapping_conf(args) -> dict:
         conf["matcher"] = args.matcher
     if args.max_covisible:
         conf["covisibility"] = {"max_covisible": args.max_covisible}
-    if args.fill:
-        conf["densify"] = {"fill": args.fill}
+    if args.fill or args.max_edge:
+        conf["densify"] = {k: v for k, v in (("fill", args.fill), ("max_edge", args.max_edge)) if v}
     if args.min_inliers:
         conf["triangulation"] = {"min_inliers": args.min_inliers}
     return conf

@@ -18,7 +18,7 @@ from imloc.maps.errors import InputError
 from imloc.maps.geometry import Camera, camera_center
 
 default_conf = {
-    "max_covisible": 6,  # matched views per image (the method uses up to 50; each costs one match on CPU)
+    "max_covisible": 20,  # matched views per image (the method uses up to 50); 6 or 10 localize worse on s25
     "depth_range": (0.5, 8.0),  # metres: where scene points may be (indoor default; scale it for outdoor maps)
     "samples": (8, 6, 6),  # pixel grid columns, rows, depths
     "min_overlap": 0.1,
