@@ -129,16 +129,19 @@ def test_onnx_parity_on_7scenes(checkpoints, seven_scenes, tmp_path):
         model({"query": torch.zeros(1, 3, 112, 112), "refs": torch.zeros(1, 3, 112, 112)})
 
 
-def test_cg_solve_matches_cholesky_in_reduced_model(checkpoints, seven_scenes):
-    """The exported GP solve (CG) against RoMa's Cholesky solve on the same weights (8 x 8 coarse grid)."""
-    images = torch.from_numpy(load_frames(seven_scenes, ["frame-000100", "frame-000125"], (168, 168)))
-    outs = {}
-    for solver in ("cholesky", "cg"):
-        model = load_roma(*checkpoints, {**REDUCED, "gp": {"solver": solver}})
-        with torch.no_grad():
-            outs[solver] = model({"query": images[:1], "refs": images[1:]})
-    for key in ("warp", "certainty", "warp_rev", "certainty_rev"):
-        assert float((outs["cg"][key] - outs["cholesky"][key]).abs().max()) <= 1e-4, key
+def test_cg_solve_matches_cholesky():
+    """The exported GP solve (fixed-iteration CG) against RoMa's Cholesky solve, on a cosine kernel of smooth
+    features over a 16 x 16 grid (strongly correlated neighbours, as real features are)."""
+    from imloc.export.models.roma_gp import GP, cos_kernel, solve_cg, solve_cholesky
+
+    gen = torch.Generator().manual_seed(0)
+    feats = torch.nn.functional.avg_pool2d(torch.randn(1, 32, 24, 24, generator=gen), 9, stride=1)  # [1, 32, 16, 16]
+    y = feats.flatten(2).transpose(1, 2)
+    k_yy = cos_kernel(y, y, 0.2)
+    f = GP({"gp_dim": 64}).pos_embedding(16, 16, torch.float32)
+    exact = solve_cholesky(k_yy.double(), f.double(), 0.1)
+    err = {n: float((solve_cg(k_yy, f, 0.1, n).double() - exact).norm() / exact.norm()) for n in (8, 32, 128)}
+    assert err[128] < 1e-5 and err[8] > err[32] > err[128], err
 
 
 @pytest.mark.slow
