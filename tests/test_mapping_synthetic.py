@@ -148,3 +148,53 @@ def test_pack_depth_triangulate_end_to_end(room, models_dir, work):
         rel, completeness = _errors(est, truth)
         assert est.shape == (53, 70) or est.shape == (52, 70)
         assert completeness > 0.3 and np.median(rel) < 0.03
+
+
+class _ExactMatcher:
+    """Stands in for a matcher: every 7th pixel of the image, matched to where its true depth projects."""
+
+    def __init__(self, frames, depths):
+        self.frames, self.depths = frames, depths
+
+    def extract_query(self, image):
+        return {"image": image}
+
+    def match(self, query, j):
+        from imloc.runtime.matching import Matches
+
+        i = next(k for k, im in enumerate(self.images) if im is query["image"])
+        ys, xs = np.mgrid[3:240 * 2:7, 3:320 * 2:7]
+        xy = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
+        z = self.depths[i][ys.ravel(), xs.ravel()].astype(np.float64)
+        K = CAMERA.K
+        cam = np.stack([(xy[:, 0] - K[0, 2]) / K[0, 0] * z, (xy[:, 1] - K[1, 2]) / K[1, 1] * z, z], 1)
+        (Ri, ti), (Rj, tj) = (self.frames[i].R, self.frames[i].t), (self.frames[j].R, self.frames[j].t)
+        x = ((cam - ti) @ Ri) @ Rj.T + tj
+        uv = x[:, :2] / x[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+        ok = (z > 0) & (x[:, 2] > 0) & (uv[:, 0] > 0) & (uv[:, 0] < 639) & (uv[:, 1] > 0) & (uv[:, 1] < 479)
+        return Matches(xy[ok].astype(np.float32), uv[ok].astype(np.float32), np.ones(int(ok.sum()), np.float32))
+
+
+def test_exact_matches_give_exact_depth(room):
+    """Pipeline geometry (rays, bearings, relative poses, grid placement) without a learned matcher."""
+    from imloc.runtime.mapping.covisibility import covisible_images
+
+    _, frames, depths = room
+    est = object.__new__(pipeline_mod.DepthEstimator)
+    est.frames, est.conf, est.depth_size, est.dense = frames, pipeline_mod.merge(CONF), 640, False
+    images = [f.load_image() for f in frames]
+    est.matcher = _ExactMatcher(frames, depths)
+    est.matcher.images = images
+    frames[3].load_image = lambda: images[3]  # the same array the fake matcher recognises
+    try:
+        cov = covisible_images([f.camera for f in frames], [(f.R, f.t) for f in frames], targets=[3])[3]
+        res = est.estimate(3, cov)
+    finally:
+        del frames[3].load_image
+    kp, kd = res["keypoints"], res["keypoint_depth"]
+    truth = depths[3][np.rint(kp[:, 1]).astype(int), np.rint(kp[:, 0]).astype(int)]
+    ok = kd > 0
+    assert ok.mean() > 0.5
+    np.testing.assert_allclose(kd[ok], truth[ok], rtol=2e-4)  # float32 pixel positions
+    rel, completeness = _errors(res["depth"], depths[3])
+    assert np.median(rel) < 1e-3 and completeness > 0.5
