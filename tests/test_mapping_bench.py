@@ -11,3 +11,11 @@ def test_bench_depth_missing_data(tmp_path, capsys):
 def test_bench_depth_unknown_preset(seven_scenes, tmp_path, capsys):
     assert main(["bench", "depth", "--data", str(seven_scenes), "--preset", "huge", "--work", str(tmp_path)]) == 2
     assert "unknown preset" in capsys.readouterr().err
+
+
+def test_pack_triangulate_needs_models(seven_scenes, tmp_path, capsys):
+    rc = main(["pack", str(seven_scenes), "--format", "7scenes", "--split", "s25", "--preset", "micro",
+               "--depth", "triangulate", "--out", str(tmp_path / "m.imloc"), "--quiet"])
+    assert rc == 2
+    assert "needs a models folder" in capsys.readouterr().err
+    assert not (tmp_path / "m.imloc").exists()
