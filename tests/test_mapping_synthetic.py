@@ -121,6 +121,9 @@ def test_triangulated_frames_stride_and_grid(room, models_dir, work):
     assert d0.shape == (480, 640) and (d0 > 0).any()
     results = [p for p in work.glob("*/*.npz") if not p.parent.name.startswith("matches-")]
     assert sum(np.load(p)["depth"].shape == (68, 90) for p in results) == 2  # frames 0 and 4 (every 4th) up front
+    assert out[1].load_depth().shape == (480, 640)  # a frame the stride drops is estimated on demand
+    results = [p for p in work.glob("*/*.npz") if not p.parent.name.startswith("matches-")]
+    assert sum(np.load(p)["depth"].shape == (68, 90) for p in results) == 3
 
 
 def test_pack_depth_triangulate_end_to_end(room, models_dir, work):
