@@ -31,6 +31,7 @@ import numpy as np
 from imloc.maps import codecs
 from imloc.maps.errors import InputError, ModelError
 from imloc.maps.geometry import Camera
+from imloc.maps.parallel import fork_pool_is_safe
 
 from . import covisibility as covis_mod
 from . import densify as densify_mod
@@ -326,6 +327,8 @@ def estimate_depths(frames, models_dir, depth_size: int = 560, conf: dict | None
     _JOB.update(frames=frames, models_dir=models_dir, conf=conf, depth_size=depth_size, covisible=covisible,
                 files=files, match_files=match_files, estimator=None)
     workers = max(1, min(workers or (os.cpu_count() or 1), len(todo) or 1))
+    if not fork_pool_is_safe():
+        workers = 1
     try:
         if workers == 1 or len(todo) < 2:
             results = map(_run_one, todo)
