@@ -45,6 +45,10 @@ default_conf = {
     "min_correspondences": 12,  # fewer lifted matches: too_few_matches
     "min_inliers": 30,  # fewer: low_inlier_support
     "min_inlier_ratio": 0.05,
+    # inliers huddled in one spot "support" a degenerate pose (measured: a random-weight dense matcher whose warps
+    # collapse gave 10 000 inliers for a camera 3 km away); the 10-90 % range of inlier pixels must cover this
+    # fraction of the image width and height
+    "min_inlier_spread": 0.05,
     "seed": 0,
     "keep_correspondences": False,  # Result.correspondences = the 2D-3D set given to RANSAC (benchmarks)
 }
@@ -276,6 +280,11 @@ class Localizer:
             status = "low_inlier_support"
             message = (f"{n_in} inliers ({ratio:.1%}) < min_inliers {self.conf['min_inliers']} or "
                        f"min_inlier_ratio {self.conf['min_inlier_ratio']:.1%}")
+        elif status == "ok":
+            spread = inlier_spread(p2d[inliers], camera.width, camera.height)
+            if spread < self.conf["min_inlier_spread"]:
+                status = "low_inlier_support"
+                message = f"inliers cover {spread:.1%} of the image (< min_inlier_spread)"
         return Result(status, R=pose.R, t=pose.t, num_inliers=n_in, inlier_ratio=ratio, times=times, message=message,
                       inliers_per_image={self.names[i]: int(inliers[owner == k].sum()) for k, i in enumerate(indices)},
                       ransac_iterations=int(getattr(pose, "num_iterations", 0) or 0), **base)
@@ -332,6 +341,14 @@ class Localizer:
         if camera.has_distortion:  # the solvers are pinhole: undistort the query points once
             p2d, camera = _undistort(p2d, camera)
         return estimate_absolute_pose(p2d, p3d, camera, w, self.ransac_options, backend=self.conf["ransac"]["backend"])
+
+
+def inlier_spread(xy: np.ndarray, width: int, height: int) -> float:
+    """min over x and y of the 10-90 % percentile range of `xy [N, 2]`, as a fraction of the image side."""
+    if len(xy) < 2:
+        return 0.0
+    lo, hi = np.percentile(xy, [10, 90], axis=0)
+    return float(min((hi[0] - lo[0]) / width, (hi[1] - lo[1]) / height))
 
 
 def _undistort(xy: np.ndarray, camera: Camera) -> tuple[np.ndarray, Camera]:

@@ -53,3 +53,14 @@ def test_undistort_points():
     c = np.array([319.5, 239.5])
     x = (und[1] - c) / 500.0
     np.testing.assert_allclose(x * (1 - 0.1 * (x**2).sum()) * 500.0 + c, xy[1], atol=1e-3)
+
+
+def test_inlier_spread_flags_huddled_inliers():
+    from imloc.runtime.localizer import inlier_spread
+
+    rng = np.random.default_rng(0)
+    spread_out = rng.uniform([0, 0], [640, 480], size=(500, 2))
+    huddle = rng.normal([320, 240], 3.0, size=(500, 2))
+    assert inlier_spread(spread_out, 640, 480) > 0.7
+    assert inlier_spread(huddle, 640, 480) < 0.02
+    assert inlier_spread(np.zeros((1, 2)), 640, 480) == 0.0
