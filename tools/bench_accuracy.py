@@ -118,7 +118,8 @@ def ensure_map(path: Path, args, preset: str, depth: str, models: Path) -> Path:
     done = subprocess.run([sys.executable, "-m", "imloc.tools.cli", *argv, *(["--quiet"] if args.quiet else [])],
                           stdout=sys.stderr, stderr=subprocess.PIPE, text=True)
     if done.returncode != 0:
-        raise InputError(f"`imloc {' '.join(argv)}` failed: {done.stderr.strip().splitlines()[-1:] or ''}")
+        last = (done.stderr.strip().splitlines() or ["no message"])[-1]
+        raise InputError(f"`imloc {' '.join(argv)}` failed: {last}")
     return path
 
 
