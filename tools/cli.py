@@ -14,6 +14,7 @@ COMMAND_MODULES = [
     "imloc.tools.cmd_export",
     "imloc.tools.cmd_pack",
     "imloc.tools.cmd_info",
+    "imloc.tools.cmd_describe",
     "imloc.tools.cmd_localize",
     "imloc.tools.cmd_eval",
     "imloc.tools.cmd_bench",
