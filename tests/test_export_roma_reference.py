@@ -103,8 +103,9 @@ def test_full_roma_matches_reference(seven_scenes, tmp_path):
                 "fine": imagenet_normalize(images)}, tmp_path / "inputs.pt")
     ref = run_reference({"model": "roma", "conf": build_roma(conf).conf, "weights": str(weights),
                          "dinov2_weights": str(dino), "inputs": str(tmp_path / "inputs.pt")}, tmp_path)
-    # Certainty logits pass ~50 wide convs after the coarse step: torch 2.13 (ours) vs 2.14 (reference) sum in a
-    # different order, measured 1.0e-4 / 1.3e-4 max (p99 4e-5 / 5e-5) at 560/864; warps agree to 5e-7.
+    # Certainty is float32-noise sensitive with random weights: measured 1.0e-4 / 1.3e-4 max (p99 4e-5 / 5e-5)
+    # at 560/864 vs the reference (torch 2.13 vs 2.14), the same as between our own CG and Cholesky runs;
+    # warps agree to 5e-7.
     for solver, tol_warp, tol_cert in (("cholesky", 1e-4, 5e-4), ("cg", 1e-3, 1e-3)):
         model = load_roma(weights, dino, {**conf, "gp": {"solver": solver}})
         with torch.no_grad():
