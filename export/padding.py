@@ -78,9 +78,29 @@ class _Graph:
         return name
 
 
+def bypass_identity_weights(model: onnx.ModelProto) -> onnx.ModelProto:
+    """Point consumers of `Identity(initializer)` at the initializer itself. The TorchScript exporter emits
+    such Identity nodes for weights used twice (RoMa's VGG, projections and refiners run in the coarse and
+    the upsampling pass), and the padding pass only pads convs whose weights are constants."""
+    inits = {t.name for t in model.graph.initializer}
+    alias = {n.output[0]: n.input[0] for n in model.graph.node if n.op_type == "Identity" and n.input[0] in inits}
+    if not alias:
+        return model
+    outputs = {o.name for o in model.graph.output}
+    keep = [n for n in model.graph.node if not (n.op_type == "Identity" and n.output[0] in alias
+                                                 and n.output[0] not in outputs)]
+    for node in keep:
+        for i, name in enumerate(node.input):
+            if name in alias and name not in outputs:
+                node.input[i] = alias[name]
+    del model.graph.node[:]
+    model.graph.node.extend(keep)
+    return model
+
+
 def pad_conv_channels(model: onnx.ModelProto, multiple: int = MULTIPLE) -> tuple[onnx.ModelProto, int]:
     """Return (padded copy of `model`, number of Conv nodes changed). See the module docstring."""
-    model = onnx.ModelProto.FromString(model.SerializeToString())
+    model = bypass_identity_weights(onnx.ModelProto.FromString(model.SerializeToString()))
     graph = model.graph
     g = _Graph(graph)
     padded: dict[str, tuple[int, int, str]] = {}  # real tensor name -> (channels, padded channels, padded name)

@@ -194,3 +194,18 @@ def test_full_size_onnx_parity(seven_scenes, tmp_path):
     diffs = {k: float(np.abs(got[k] - want[k].numpy()).max()) for k in got}
     print(f"full-size RoMa ORT vs torch at {coarse}/{up}:", diffs, "file MB", path.stat().st_size / 1e6)
     assert max(diffs.values()) <= 1e-4, diffs
+
+
+def test_registry_export_pads_shared_weights(checkpoints, tmp_path):
+    """`imloc export roma` (the registry path, reduced configuration): a manifest entry is written and every
+    Conv of the padded graph is aligned to multiples of 8."""
+    import onnx
+    from imloc.export.onnx_export import export_model
+    from imloc.export.padding import misaligned_convs
+
+    roma_pth, dinov2_pth = checkpoints
+    up = REDUCED["upsample_res"]
+    entry = export_model("roma", tmp_path, conf={**REDUCED, "dinov2_weights": str(dinov2_pth)},
+                         weights=roma_pth, resolution=tuple(up), log=lambda *_: None)
+    assert entry["padded_convs"] > 0
+    assert misaligned_convs(onnx.load(str(tmp_path / entry["file"]))) == []
