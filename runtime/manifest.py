@@ -15,6 +15,7 @@ import os
 from pathlib import Path
 
 from imloc.maps.errors import ModelError
+from imloc.maps.parallel import note_thread_pools_started
 
 MANIFEST_NAME = "manifest.json"
 FORMAT = "imloc-models"
@@ -105,8 +106,10 @@ def open_session(models_dir: str | os.PathLike, name: str, manifest: dict | None
 
     manifest = manifest or load_manifest(models_dir)
     entry = model_entry(manifest, name)
-    return ort.InferenceSession(
+    session = ort.InferenceSession(
         str(Path(models_dir) / entry["file"]),
         session_options(threads),
         providers=providers or ["CPUExecutionProvider"],
     )
+    note_thread_pools_started()
+    return session

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 from imloc.maps.errors import ModelError
+from imloc.maps.parallel import note_thread_pools_started
 
 PROVIDERS = {
     "cpu": "CPUExecutionProvider",
@@ -65,6 +66,7 @@ class OnnxModel:
         providers = select_providers(device)
         try:
             self.session = ort.InferenceSession(str(self.path), options, providers=providers)
+            note_thread_pools_started()
         except Exception as e:  # ORT raises its own exception types for corrupt or unsupported graphs
             raise ModelError(f"model {self.name}: ONNX Runtime cannot load {self.path}: {e}") from e
         self.providers = self.session.get_providers()

@@ -368,3 +368,26 @@ def test_pack_pool_not_forked_once_torch_is_loaded():
         capture_output=True, text=True, check=True,
     )
     assert out.stdout.strip() == "True"
+
+
+def test_pack_pool_not_forked_once_an_onnx_session_is_open(tmp_path):
+    """Same for ONNX Runtime: its thread pools do not survive a fork either."""
+    import subprocess
+    import sys
+
+    import onnx
+    from onnx import TensorProto, helper
+
+    graph = helper.make_graph([helper.make_node("Relu", ["x"], ["y"])], "g",
+                              [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1])])
+    path = tmp_path / "relu.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), str(path))
+    code = (
+        "import sys; from imloc.maps.parallel import fork_pool_is_safe; print(fork_pool_is_safe());"
+        "from imloc.runtime.models import OnnxModel; OnnxModel(sys.argv[1], threads=1);"
+        "print(fork_pool_is_safe())"
+    )
+    out = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["True", "False"]
