@@ -1,6 +1,5 @@
 """`imloc pack` and `imloc info` end to end (real 7-Scenes frames) and their one-line errors."""
 
-import importlib.util
 import json
 
 import pytest
@@ -85,10 +84,3 @@ def test_pack_errors(seven_scenes, tmp_path, capsys):
     rc, _, err = run_cli(capsys, "pack", seven_scenes, "--format", "7scenes", "--preset", "micro", "--out", tmp_path)
     assert_one_line_error(rc, err, "is a folder")
     assert out.read_bytes() == b"previous map"  # nothing replaced the old file
-
-
-@pytest.mark.skipif(importlib.util.find_spec("imloc.runtime.mapping") is not None, reason="triangulation is built")
-def test_pack_triangulate_hook_missing(seven_scenes, tmp_path, capsys):
-    rc, _, err = run_cli(capsys, "pack", seven_scenes, "--format", "7scenes", "--split", "s50", "--preset", "nano",
-                         "--depth", "triangulate", "--out", tmp_path / "t.imloc", "--quiet")  # fmt: skip
-    assert_one_line_error(rc, err, "imloc.runtime.mapping")
