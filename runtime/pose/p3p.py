@@ -92,62 +92,6 @@ def p3p(x: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarra
         t_out[b_idx[good], slot[good]] = t[good]
     return R_out, t_out, valid
 
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        dX12, dX13, dX23 = X[:, 0] - X[:, 1], X[:, 0] - X[:, 2], X[:, 1] - X[:, 2]
-        a12, a13, a23 = (np.einsum("bi,bi->b", d, d) for d in (dX12, dX13, dX23))
-        b12 = np.einsum("bi,bi->b", x[:, 0], x[:, 1])
-        b13 = np.einsum("bi,bi->b", x[:, 0], x[:, 2])
-        b23 = np.einsum("bi,bi->b", x[:, 1], x[:, 2])
-
-        D1 = np.zeros((B, 3, 3))
-        D1[:, 0, 0] = a23
-        D1[:, 0, 1] = D1[:, 1, 0] = -a23 * b12
-        D1[:, 1, 1] = a23 - a12
-        D1[:, 1, 2] = D1[:, 2, 1] = a12 * b23
-        D1[:, 2, 2] = -a12
-        D2 = np.zeros((B, 3, 3))
-        D2[:, 0, 0] = a23
-        D2[:, 0, 2] = D2[:, 2, 0] = -a23 * b13
-        D2[:, 1, 1] = -a13
-        D2[:, 1, 2] = D2[:, 2, 1] = a13 * b23
-        D2[:, 2, 2] = a23 - a13
-        DX1, DX2 = _adjugate_columns(D1), _adjugate_columns(D2)
-
-        # det(D1 + gamma * D2) = c3 gamma^3 + c2 gamma^2 + c1 gamma + c0; one real root is enough.
-        c3 = np.einsum("bi,bi->b", D2[:, :, 0], DX2[:, :, 0])
-        c2 = np.einsum("bij,bij->b", D1, DX2) / c3
-        c1 = np.einsum("bij,bij->b", D2, DX1) / c3
-        c0 = np.einsum("bi,bi->b", D1[:, :, 0], DX1[:, :, 0]) / c3
-        gamma = _one_cubic_root(c2, c1, c0)
-
-        D0 = D1 + gamma[:, None, None] * D2
-        E0, E1, sig1, sig2 = _eig3x3_known_zero(D0)
-        s = np.sqrt(-sig2 / sig1)
-
-        # Collinear or coincident world points make this singular: those samples get no solution.
-        A = _stack_columns(dX12, dX13, _cross(dX12, dX13))
-        det = np.linalg.det(A)
-        solvable = np.abs(det) > 1e-12 * np.maximum(a12, a13) ** 1.5 * np.sqrt(np.maximum(a12, a13)) + 1e-300
-        solvable &= np.isfinite(det)
-        XX = np.full_like(A, np.nan)
-        XX[solvable] = np.linalg.inv(A[solvable])
-
-        slot = 0
-        for sign in (1.0, -1.0):
-            u = E0 - (sign * s)[:, None] * E1  # [B, 3]: u . lambda = 0
-            for lam, ok in _depths_from_line(u, a12, a13, a23, b12, b13, b23):
-                lam = _refine_depths(lam, a12, a13, a23, b12, b13, b23)
-                v1 = lam[:, 0:1] * x[:, 0] - lam[:, 1:2] * x[:, 1]
-                v2 = lam[:, 0:1] * x[:, 0] - lam[:, 2:3] * x[:, 2]
-                R = _stack_columns(v1, v2, _cross(v1, v2)) @ XX
-                t = lam[:, 0:1] * x[:, 0] - np.einsum("bij,bj->bi", R, X[:, 0])
-                ok = ok & np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(axis=1)
-                R_out[:, slot][ok] = R[ok]
-                t_out[:, slot][ok] = t[ok]
-                valid[:, slot] = ok
-                slot += 1
-    return R_out, t_out, valid
-
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Cross product over the last axis (np.cross costs more in axis handling than in arithmetic here)."""
