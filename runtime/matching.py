@@ -99,6 +99,26 @@ class MapImageSource:
             return sum(d.nbytes for d in self._depth.values() if d is not None)
 
 
+
+class FrameImageSource:
+    """The `MapImageSource` interface over dataset frames (RGB at each frame's own resolution), for map
+    building and the baselines, which match frames before (or without) any map file."""
+
+    def __init__(self, frames):
+        self.frames = list(frames)
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def size(self, index: int) -> tuple[int, int]:
+        cam = self.frames[index].camera
+        return cam.width, cam.height
+
+    original_size = size
+
+    def rgb(self, index: int) -> np.ndarray:
+        return self.frames[index].load_image()
+
 class SparseMatcher:
     """Extractor + matcher. `match(query, index)` with `query = self.extract_query(image)`."""
 

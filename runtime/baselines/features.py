@@ -7,32 +7,10 @@ sparse matcher copies bit for bit from the keypoint arrays.
 
 from __future__ import annotations
 
-import threading
-
 import numpy as np
 from imloc.maps.errors import InputError
 
-from ..matching import Matches, SparseMatcher, build_matcher
-
-
-class FrameImageSource:
-    """`MapImageSource`-like access to dataset frames (RGB at the frame's own resolution)."""
-
-    def __init__(self, frames: list):
-        self.frames = list(frames)
-        self._lock = threading.Lock()
-
-    def __len__(self) -> int:
-        return len(self.frames)
-
-    def size(self, index: int) -> tuple[int, int]:
-        cam = self.frames[index].camera
-        return cam.width, cam.height
-
-    original_size = size
-
-    def rgb(self, index: int) -> np.ndarray:
-        return self.frames[index].load_image()
+from ..matching import FrameImageSource, Matches, SparseMatcher, build_matcher
 
 
 def build_frame_matcher(name: str, load, frames: list, conf: dict | None = None) -> SparseMatcher:

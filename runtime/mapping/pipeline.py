@@ -81,23 +81,6 @@ def merge(conf: dict | None) -> dict:
     return out
 
 
-class FrameImageSource:
-    """The `MapImageSource` interface over dataset frames (images at their original size)."""
-
-    def __init__(self, frames):
-        self.frames = frames
-
-    def __len__(self) -> int:
-        return len(self.frames)
-
-    def size(self, index: int) -> tuple[int, int]:
-        cam = self.frames[index].camera
-        return cam.width, cam.height
-
-    original_size = size
-
-    def rgb(self, index: int) -> np.ndarray:
-        return self.frames[index].load_image()
 
 
 def depth_grid_size(camera: Camera, depth_size: int) -> tuple[int, int]:
@@ -124,7 +107,13 @@ class DepthEstimator:
     """Estimates one map image's depth from its matches to covisible images (frames with known poses)."""
 
     def __init__(self, frames, models_dir, conf: dict, depth_size: int):
-        from imloc.runtime.matching import DENSE_PIPELINES, DenseMatcher, SparseMatcher, build_matcher
+        from imloc.runtime.matching import (
+            DENSE_PIPELINES,
+            DenseMatcher,
+            FrameImageSource,
+            SparseMatcher,
+            build_matcher,
+        )
         from imloc.runtime.models import load_model
 
         self.frames, self.conf, self.depth_size = frames, conf, int(depth_size)
