@@ -46,3 +46,8 @@ class ExportSpec:
                 shape = [a if isinstance(a, int) else d for a, d in zip(actual, shape)]
             out.append({"name": io.name, "shape": shape, "dtype": io.dtype, "meaning": io.meaning})
         return out
+
+
+def image_example_inputs(conf: dict, resolution: tuple[int, int]) -> tuple[torch.Tensor, ...]:
+    """Tracing input of a one-image graph: a random RGB image of `resolution` (h, w) in [0, 1]."""
+    return (torch.rand(1, 3, *resolution),)

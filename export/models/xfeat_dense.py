@@ -19,7 +19,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from imloc.export.models.xfeat import load_backbone, shipped_weights
-from imloc.export.spec import IO, ExportSpec
+from imloc.export.spec import IO, ExportSpec, image_example_inputs
 from torch import nn
 
 default_conf = {
@@ -100,10 +100,6 @@ class XFeatDenseMatch(nn.Module):
         return matches[None], scores[None], refined[None]
 
 
-def example_image(conf: dict, resolution: tuple[int, int]) -> tuple[torch.Tensor, ...]:
-    return (torch.rand(1, 3, *resolution),)
-
-
 def example_pair(conf: dict, resolution: tuple[int, int]) -> tuple[torch.Tensor, ...]:
     """Random features (some pairs are mutual, so the refinement branch is traced with data);
     different counts so K0 and K1 are traced apart."""
@@ -120,7 +116,7 @@ SPEC = ExportSpec(
     kind="extractor",
     build=lambda conf, weights: XFeatDense(conf, weights).eval(),
     default_conf=default_conf,
-    example_inputs=example_image,
+    example_inputs=image_example_inputs,
     inputs=[IO("image", [1, 3, "H", "W"], "float32", "RGB in [0, 1], exactly the export resolution")],
     outputs=[
         IO("keypoints", [1, "K", 2], "float32", "coarse (x, y) pixels, both scales, sorted by reliability per scale"),
