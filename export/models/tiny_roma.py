@@ -34,20 +34,8 @@ class TinyRoMa(nn.Module):
         self.conf = {**self.default_conf, **(conf or {})}
         self.xfeat = nn.ModuleList([_xfeat_trunk()])
         match_dim, fine_dim = 256, 64
-        self.coarse_matcher = nn.Sequential(
-            BasicLayer(64 + 64 + 2, match_dim),
-            BasicLayer(match_dim, match_dim),
-            BasicLayer(match_dim, match_dim),
-            BasicLayer(match_dim, match_dim),
-            nn.Conv2d(match_dim, 3, kernel_size=1, bias=True, padding=0),
-        )
-        self.fine_matcher = nn.Sequential(
-            BasicLayer(24 + 24 + 2, fine_dim),
-            BasicLayer(fine_dim, fine_dim),
-            BasicLayer(fine_dim, fine_dim),
-            BasicLayer(fine_dim, fine_dim),
-            nn.Conv2d(fine_dim, 3, kernel_size=1, bias=True, padding=0),
-        )
+        self.coarse_matcher = _matcher_head(64 + 64 + 2, match_dim)
+        self.fine_matcher = _matcher_head(24 + 24 + 2, fine_dim)
 
     def extract(self, images: torch.Tensor) -> dict:
         """images [N, 3, H, W] RGB in [0, 1] -> {"fine": [N, 24, H'/4, W'/4], "coarse": [N, 64, H'/8, W'/8]},
@@ -129,3 +117,12 @@ def load_tiny_roma(checkpoint: str | Path | dict[str, torch.Tensor], conf: dict 
     """tiny RoMa v1 from `tiny_roma_v1_outdoor.pth` (or a state dict of that layout), in eval mode."""
     state = checkpoint if isinstance(checkpoint, dict) else read_checkpoint(checkpoint, "tiny RoMa v1")
     return load_checked(build_tiny_roma(conf), state, "tiny RoMa v1").eval()
+
+
+def _matcher_head(in_dim: int, dim: int) -> nn.Sequential:
+    """Four BasicLayers and a 1x1 conv to (flow x, flow y, certainty): indices 0-4 as in the official keys."""
+    return nn.Sequential(
+        BasicLayer(in_dim, dim),
+        *(BasicLayer(dim, dim) for _ in range(3)),
+        nn.Conv2d(dim, 3, kernel_size=1, bias=True, padding=0),
+    )
