@@ -16,6 +16,7 @@ from pathlib import Path
 
 from imloc.maps.errors import ModelError
 from imloc.maps.parallel import note_thread_pools_started
+from imloc.runtime.denormals import flush_denormals, keep_fp_state
 
 MANIFEST_NAME = "manifest.json"
 FORMAT = "imloc-models"
@@ -85,31 +86,52 @@ def model_entry(manifest: dict, name: str) -> dict:
         raise ModelError(f"model {name!r} is not in the manifest (have: {have})") from None
 
 
-def session_options(threads: int | None = None):
-    """ONNX Runtime options measured best for these graphs on CPU (see `imloc bench export`):
-    full graph optimisation, sequential execution, intra-op threads = all cores unless given."""
+def session_options(threads: int | None = None, inter_threads: int = 1, spinning: bool = False):
+    """The ONNX Runtime options every session of the project uses on CPU (see `imloc bench export`): full graph
+    optimisation, sequential execution, intra-op threads = all cores unless given, denormals flushed on the pool
+    threads (`imloc.runtime.denormals` does the calling thread), and no spin-waiting workers: they burn the cores
+    other sessions and threads need (measured: LighterGlue 1024 keypoints on a loaded 2-core machine 3.7 s
+    spinning vs 2.3 s not; on an idle machine it makes no difference)."""
     import onnxruntime as ort
 
     options = ort.SessionOptions()
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    options.intra_op_num_threads = threads or (os.cpu_count() or 1)
-    options.inter_op_num_threads = 1
-    options.log_severity_level = 3
+    options.intra_op_num_threads = int(threads or (os.cpu_count() or 1))
+    options.inter_op_num_threads = int(inter_threads)
+    options.log_severity_level = 3  # warnings about unused initializers etc. are noise for users
+    options.add_session_config_entry("session.set_denormal_as_zero", "1")
+    options.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
     return options
+
+
+class Session:
+    """An `onnxruntime.InferenceSession` whose `run` flushes denormals on the calling thread too
+    (`imloc.runtime.denormals`); everything else is the session's own."""
+
+    def __init__(self, session):
+        self.session = session
+
+    def run(self, output_names, feeds, run_options=None):
+        with flush_denormals():
+            return self.session.run(output_names, feeds, run_options)
+
+    def __getattr__(self, name: str):
+        return getattr(self.session, name)
 
 
 def open_session(models_dir: str | os.PathLike, name: str, manifest: dict | None = None, threads: int | None = None,
                  providers: list[str] | None = None):
-    """An onnxruntime.InferenceSession for model `name` with the default options."""
+    """A `Session` (InferenceSession with denormal flushing) for model `name` with the default options."""
     import onnxruntime as ort
 
     manifest = manifest or load_manifest(models_dir)
     entry = model_entry(manifest, name)
-    session = ort.InferenceSession(
-        str(Path(models_dir) / entry["file"]),
-        session_options(threads),
-        providers=providers or ["CPUExecutionProvider"],
-    )
+    with keep_fp_state():
+        session = ort.InferenceSession(
+            str(Path(models_dir) / entry["file"]),
+            session_options(threads),
+            providers=providers or ["CPUExecutionProvider"],
+        )
     note_thread_pools_started()
-    return session
+    return Session(session)

@@ -15,6 +15,8 @@ import numpy as np
 import onnxruntime as ort
 from imloc.maps.errors import ModelError
 from imloc.maps.parallel import note_thread_pools_started
+from imloc.runtime.denormals import flush_denormals, keep_fp_state
+from imloc.runtime.manifest import session_options
 
 PROVIDERS = {
     "cpu": "CPUExecutionProvider",
@@ -55,17 +57,11 @@ class OnnxModel:
         self.spec = dict(spec or {})
         if not self.path.is_file():
             raise ModelError(f"model {self.name}: file not found: {self.path}")
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = int(threads)  # 0 = ONNX Runtime's default (all cores)
-        options.inter_op_num_threads = int(inter_threads)
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        options.log_severity_level = 3  # warnings about unused initializers etc. are noise for users
-        # Spin-waiting workers burn the cores other sessions and threads need (measured: LighterGlue 1024
-        # keypoints on a loaded 2-core machine 3.7 s spinning vs 2.3 s not); on an idle machine it makes no difference
-        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        options = session_options(threads or None, inter_threads)  # 0 / None: all cores
         providers = select_providers(device)
         try:
-            self.session = ort.InferenceSession(str(self.path), options, providers=providers)
+            with keep_fp_state():
+                self.session = ort.InferenceSession(str(self.path), options, providers=providers)
             note_thread_pools_started()
         except Exception as e:  # ORT raises its own exception types for corrupt or unsupported graphs
             raise ModelError(f"model {self.name}: ONNX Runtime cannot load {self.path}: {e}") from e
@@ -95,7 +91,8 @@ class OnnxModel:
                 raise ModelError(f"model {self.name}: unexpected input {key!r}; inputs: {sorted(self.inputs)}")
             dtype = _ORT_TYPES.get(self.inputs[key].type, None)
             feeds[key] = np.ascontiguousarray(value, dtype=dtype)
-        outputs = self.session.run(self.output_names, feeds)
+        with flush_denormals():
+            outputs = self.session.run(self.output_names, feeds)
         return dict(zip(self.output_names, outputs))
 
 

@@ -108,10 +108,11 @@ def bicubic_sample(feats: torch.Tensor, kpts: torch.Tensor, h, w) -> torch.Tenso
     ix, wx = _taps(kpts[0, :, 0], w, wf)
     iy, wy = _taps(kpts[0, :, 1], h, hf)
     index = (iy[:, :, None] * wf + ix[:, None, :]).reshape(-1)  # [K*16]
-    weight = (wy[:, :, None] * wx[:, None, :]).reshape(-1, 16, 1)
+    weight = (wy[:, :, None] * wx[:, None, :]).reshape(-1, 1, 16)
     # rows of a [h*w, C] table: contiguous copies (a Gather on the last axis is several times slower in ORT)
     values = feats.reshape(c, -1).t().index_select(0, index).reshape(-1, 16, c)
-    return (values * weight).sum(1)[None]  # [1, K, C]
+    # the 16-tap sum as K [1,16]@[16,C] products: ORT MatMul 1.5 ms vs Mul + ReduceSum 4.8 ms (K = 4096)
+    return (weight @ values).reshape(1, -1, c)  # [1, K, C]
 
 
 def normalised_positions(kpts: torch.Tensor, h, w) -> torch.Tensor:
@@ -132,9 +133,11 @@ class XFeat(nn.Module):
 
     def heatmap(self, logits: torch.Tensor) -> torch.Tensor:
         """[B,65,H/8,W/8] keypoint logits -> [B,1,H,W] full-resolution heatmap (dustbin dropped)."""
-        scores = F.softmax(logits, 1)[:, :64]
-        b, _, h, w = scores.shape
-        heat = scores.permute(0, 2, 3, 1).reshape(b, h, w, 8, 8)
+        # softmax on the last axis after the channels-last permute the pixel shuffle needs anyway: ORT's
+        # Softmax over axis 1 transposes in and out around the kernel
+        scores = F.softmax(logits.permute(0, 2, 3, 1), -1)[..., :64]
+        b, h, w, _ = scores.shape
+        heat = scores.reshape(b, h, w, 8, 8)
         return heat.permute(0, 1, 3, 2, 4).reshape(b, 1, h * 8, w * 8)
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
