@@ -7,6 +7,7 @@ Methods (`--methods`; matcher-dependent ones run once per `--matchers` entry, na
   hloc        hloc-style structure-based map: pycolmap triangulation + 2D-3D pose (pycolmap, 12 px)
   full, micro, nano                the product's maps with the dataset's sensor depth
   full_tri, micro_tri, nano_tri    the product's maps with depth triangulated from the map images
+  full_fused, micro_fused, nano_fused   triangulated depth where estimated, sensor depth elsewhere
 
 One row per method: median translation / rotation error (failures count as infinite), recall at the
 dataset's thresholds, map bytes, median query time. Packed maps and exported models are cached in --work.
@@ -26,7 +27,8 @@ import numpy as np
 from imloc.maps.errors import ImlocError, InputError
 
 BASELINES = ("top1", "interp", "hloc")
-PRODUCT = ("full", "micro", "nano", "full_tri", "micro_tri", "nano_tri")
+PRODUCT = ("full", "micro", "nano", "full_tri", "micro_tri", "nano_tri", "full_fused", "micro_fused", "nano_fused")
+DEPTH_SUFFIXES = {"": "sensor", "tri": "triangulate", "fused": "fused"}
 DEFAULT_METHODS = ["top1", "interp", "hloc", "full", "micro", "nano"]
 
 
@@ -123,14 +125,27 @@ def ensure_map(path: Path, args, preset: str, depth: str, models: Path) -> Path:
     return path
 
 
+def reuse_depth_work(tri_map: Path, fused_map: Path) -> None:
+    """Copy the _tri map's triangulation cache (keyed by settings, covisible set and pose, so valid for
+    the same preset and split) next to the fused map, which then skips re-estimating depth."""
+    import shutil
+
+    src, dst = Path(f"{tri_map}.depth-work"), Path(f"{fused_map}.depth-work")
+    if src.is_dir() and not dst.exists() and not fused_map.exists():
+        shutil.copytree(src, dst)
+
+
 def run_product(method: str, matcher: str, args, dataset, queries: list, models: Path) -> dict:
     from imloc.runtime.localizer import Localizer
     from tqdm import tqdm
 
-    preset, _, tri = method.partition("_")
-    depth = "triangulate" if tri else "sensor"
-    tag = _safe(f"{dataset.name}-{args.split or 'all'}-{preset}-{depth}")
-    map_path = ensure_map(args.work / "maps" / f"{tag}.imloc", args, preset, depth, models)
+    preset, _, suffix = method.partition("_")
+    depth = DEPTH_SUFFIXES[suffix]
+    tag = _safe(f"{dataset.name}-{args.split or 'all'}-{preset}")
+    map_path = args.work / "maps" / f"{tag}-{depth}.imloc"
+    if depth == "fused":  # same triangulation as the _tri map: reuse its cached per-image estimates
+        reuse_depth_work(args.work / "maps" / f"{tag}-triangulate.imloc", map_path)
+    map_path = ensure_map(map_path, args, preset, depth, models)
     conf = {"device": args.device, "matcher": matcher, "retrieval": {"topk": args.topk}}
     if args.max_keypoints:
         conf["matching"] = {"max_keypoints": args.max_keypoints}

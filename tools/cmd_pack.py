@@ -12,7 +12,7 @@ from imloc.maps.errors import DatasetError, InputError
 from imloc.maps.presets import PRESETS, format_size, parse_size, preset
 
 FORMATS = ("7scenes", "colmap", "kapture", "cambridge", "list", "auto")
-DEPTH_SOURCES = ("sensor", "triangulate")
+DEPTH_SOURCES = ("sensor", "triangulate", "fused")  # fused: triangulated where estimated, sensor elsewhere
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -23,7 +23,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     size = p.add_mutually_exclusive_group(required=True)
     size.add_argument("--preset", metavar="|".join(PRESETS), help="storage preset")
     size.add_argument("--budget", metavar="SIZE", help="fit the map in SIZE bytes (e.g. 2MB, 500KB, 1.5MiB)")
-    p.add_argument("--depth", default="sensor", metavar="|".join(DEPTH_SOURCES), help="depth source (default sensor)")
+    p.add_argument(
+        "--depth",
+        default="sensor",
+        metavar="|".join(DEPTH_SOURCES),
+        help="depth source (default sensor): sensor, triangulate (from the map images; needs --models) or fused "
+        "(triangulated where estimated, sensor elsewhere; needs --models)",
+    )
     p.add_argument("--depth-bits", type=int, default=8, metavar="7|8", help="log-depth quantisation bits (default 8)")
     p.add_argument("--out", required=True, help="output map file (.imloc)")
     p.add_argument("--workers", type=int, default=None, help="encoding processes (default: by frame count)")
@@ -76,10 +82,10 @@ def run(args: argparse.Namespace) -> int:
     settings = replace(preset(args.preset), depth_bits=args.depth_bits) if args.preset else None
     frames = load_map_frames(args.path, args.format, args.split)
 
-    if args.depth == "triangulate":
-        mapping = _optional_module("imloc.runtime.mapping", "--depth triangulate")
+    if args.depth in ("triangulate", "fused"):
+        mapping = _optional_module("imloc.runtime.mapping", f"--depth {args.depth}")
         # Contract (see docs/ARCHITECTURE.md, "Map format"): frames whose load_depth() gives estimated depth.
-        frames = mapping.triangulated_frames(
+        estimated = mapping.triangulated_frames(
             frames,
             models_dir=args.models,
             progress=not args.quiet,
@@ -88,6 +94,11 @@ def run(args: argparse.Namespace) -> int:
             work_dir=out.parent / f"{out.name}.depth-work",
             workers=args.workers,
         )
+        if args.depth == "fused":  # imloc.maps.depth_fusion: why and what it measured
+            from imloc.maps.depth_fusion import fused_frames
+
+            estimated = fused_frames(frames, estimated)
+        frames = estimated
 
     finalize = None
     if args.models and args.retrieval != "none":  # describe with --retrieval, or the manifest's default model

@@ -1,0 +1,66 @@
+"""Fused map depth: multi-view triangulated depth where it exists, registered sensor depth elsewhere.
+
+Why: on 7-Scenes redkitchen the Kinect depth, registered to the colour camera, disagrees with the depth that
+the colour images and the map poses imply (triangulation from the map images): median |sensor / triangulated
+- 1| is 3-5 % per pixel and the per-image median ratio ranges 0.90-1.11 (s25). Localizing queries with
+points from the triangulated depth puts them closer to the poses (their pseudo ground truth comes from the
+same tracking), but triangulation leaves holes (too few agreeing views), which cost recall on sparse maps.
+Taking the triangulated value where there is one and the sensor's elsewhere keeps both: measured with the
+same matches (xfeat+mnn, top-5, 3 RANSAC seeds) full map median translation error s25 1.45 -> 1.23 cm (31 of
+40 queries better), s50 1.82 -> 1.71 cm (43 of 60), s10 0.68 -> 0.67 cm (63 of 100); docs/RESULTS.md.
+Torch-free: the estimated frames come from `imloc.runtime.mapping.triangulated_frames`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import replace
+
+import numpy as np
+
+from .errors import DatasetError, InputError
+
+
+def fuse_depth(estimated: np.ndarray, sensor: np.ndarray | None) -> np.ndarray:
+    """float32 HxW: `estimated` where it is valid (finite, > 0), else `sensor` (0 = invalid in both)."""
+    est = np.asarray(estimated, dtype=np.float32)
+    if est.ndim != 2:
+        raise InputError(f"estimated depth must be HxW, got shape {est.shape}")
+    est_ok = np.isfinite(est) & (est > 0)
+    if sensor is None:
+        return np.where(est_ok, est, 0).astype(np.float32)
+    sen = np.asarray(sensor, dtype=np.float32)
+    if sen.shape != est.shape:
+        raise InputError(f"sensor depth {sen.shape} and estimated depth {est.shape} differ in size")
+    sen_ok = np.isfinite(sen) & (sen > 0)
+    return np.where(est_ok, est, np.where(sen_ok, sen, 0)).astype(np.float32)
+
+
+class FusedDepth:
+    """Depth loader of one frame: `fuse_depth(estimated(), sensor())`."""
+
+    def __init__(self, name: str, estimated, sensor):
+        self.name, self.estimated, self.sensor = name, estimated, sensor
+
+    def __call__(self) -> np.ndarray:
+        est = self.estimated()
+        if est is None:
+            raise DatasetError(f"map frame {self.name} has no estimated depth to fuse")
+        sen = self.sensor() if self.sensor is not None else None
+        if sen is not None and sen.shape != est.shape:
+            raise DatasetError(f"map frame {self.name}: sensor depth {sen.shape} and estimated depth {est.shape} "
+                               "differ in size")
+        return fuse_depth(est, sen)
+
+
+def fused_frames(sensor_frames: Sequence, estimated_frames: Sequence) -> list:
+    """`sensor_frames` (the dataset's, with sensor depth) whose `load_depth()` fuses in the depth of the
+    frame of the same name in `estimated_frames`. Frames without sensor depth keep the estimate alone."""
+    by_name = {f.name: f for f in estimated_frames}
+    out = []
+    for f in sensor_frames:
+        est = by_name.get(f.name)
+        if est is None:
+            raise DatasetError(f"map frame {f.name} has no estimated depth to fuse")
+        out.append(replace(f, depth_loader=FusedDepth(f.name, est.load_depth, f.depth_loader)))
+    return out

@@ -1,0 +1,76 @@
+"""Fused map depth (imloc.maps.depth_fusion): triangulated where estimated, sensor elsewhere."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from imloc.maps.depth_fusion import fuse_depth, fused_frames
+from imloc.maps.errors import DatasetError, InputError
+from imloc.maps.geometry import Camera
+from imloc.maps.readers.base import Frame
+from imloc.tools.cli import main
+
+CAMERA = Camera("PINHOLE", 8, 6, (10.0, 10.0, 3.5, 2.5))
+
+
+def _depths():
+    """A sensor plane at 2.1 m with a hole, an estimate at 2.0 m on the left half with its own holes."""
+    sensor = np.full((6, 8), 2.1, np.float32)
+    sensor[0, :] = 0  # sensor hole (top row)
+    estimated = np.zeros((6, 8), np.float32)
+    estimated[:, :4] = 2.0
+    estimated[3, 1] = np.nan  # not valid either
+    estimated[4, 2] = -1.0
+    return estimated, sensor
+
+
+def test_fuse_prefers_estimate_and_fills_from_sensor():
+    estimated, sensor = _depths()
+    fused = fuse_depth(estimated, sensor)
+    assert fused.dtype == np.float32 and fused.shape == (6, 8)
+    assert np.all(fused[:, :4][np.isfinite(estimated[:, :4]) & (estimated[:, :4] > 0)] == 2.0)
+    assert fused[3, 1] == pytest.approx(2.1) and fused[4, 2] == pytest.approx(2.1)  # invalid estimate: sensor
+    assert np.all(fused[1:, 4:] == pytest.approx(2.1))  # no estimate: sensor
+    assert np.all(fused[0, 4:] == 0)  # neither: invalid
+    assert np.all(fused[0, :4] == 2.0)  # the estimate fills the sensor's hole
+    assert np.all(np.isfinite(fused))
+
+
+def test_fuse_without_sensor_and_shape_mismatch():
+    estimated, _ = _depths()
+    alone = fuse_depth(estimated, None)
+    assert np.all(alone[:, 4:] == 0) and alone[3, 1] == 0 and alone[0, 0] == 2.0
+    with pytest.raises(InputError, match="differ in size"):
+        fuse_depth(estimated, np.ones((5, 8), np.float32))
+    with pytest.raises(InputError, match="HxW"):
+        fuse_depth(np.ones(4, np.float32), None)
+
+
+def _frame(name, depth=None):
+    return Frame(name, Path(f"{name}.png"), CAMERA, np.eye(3), np.zeros(3),
+                 None if depth is None else (lambda: depth))
+
+
+def test_fused_frames_pair_by_name():
+    estimated, sensor = _depths()
+    sensor_frames = [_frame("b", sensor), _frame("a", sensor * 2), _frame("c")]
+    est_frames = [_frame("a", estimated), _frame("b", estimated), _frame("c", estimated)]
+    out = fused_frames(sensor_frames, est_frames)
+    assert [f.name for f in out] == ["b", "a", "c"]
+    assert out[0].load_depth()[1, 6] == pytest.approx(2.1) and out[1].load_depth()[1, 6] == pytest.approx(4.2)
+    assert out[0].load_depth()[1, 0] == 2.0
+    assert np.all(out[2].load_depth()[:, 4:] == 0)  # no sensor depth: the estimate alone
+    assert sensor_frames[0].load_depth()[1, 0] == pytest.approx(2.1)  # the inputs are not modified
+    with pytest.raises(DatasetError, match="b has no estimated depth"):
+        fused_frames(sensor_frames, est_frames[:1])
+    bad = fused_frames([_frame("a", np.ones((5, 8), np.float32))], [_frame("a", estimated)])
+    with pytest.raises(DatasetError, match="differ in size"):
+        bad[0].load_depth()
+
+
+def test_pack_fused_needs_models(seven_scenes, tmp_path, capsys):
+    rc = main(["pack", str(seven_scenes), "--format", "7scenes", "--split", "s25", "--preset", "micro",
+               "--depth", "fused", "--out", str(tmp_path / "m.imloc"), "--quiet"])
+    assert rc == 2
+    assert "needs a models folder" in capsys.readouterr().err
+    assert not (tmp_path / "m.imloc").exists()
