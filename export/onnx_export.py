@@ -122,6 +122,9 @@ def export_model(
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    multi = getattr(spec, "export_graphs", None)  # several graphs + a parent entry (adaptive LightGlue)
+    if multi is not None:
+        return multi(spec, out_dir, conf, Path(weights_path), resolution, fp16, opset, log)
     entry_name = f"{name}_fp16" if fp16 else name
     t0 = time.perf_counter()
     log(f"[{entry_name}] building {spec.description or name}")

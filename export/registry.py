@@ -14,6 +14,8 @@ MODELS: dict[str, str] = {
     "lighterglue": "imloc.export.models.lighterglue:SPEC",
     "disk": "imloc.export.models.disk:SPEC",
     "lightglue": "imloc.export.models.lightglue:SPEC",
+    "lightglue_adaptive": "imloc.export.models.lightglue_adaptive:SPEC",
+    "lighterglue_adaptive": "imloc.export.models.lightglue_adaptive:LIGHTER_SPEC",
     "xfeat_dense": "imloc.export.models.xfeat_dense:SPEC",
     "xfeat_dense_match": "imloc.export.models.xfeat_dense:MATCH_SPEC",
     "xfeat_gem_pyr": "imloc.export.models.default_retrieval:SPEC",
