@@ -55,6 +55,7 @@ class _Graph:
         # a module called twice (XFeat* runs the backbone per scale) shares weights through Identity nodes
         self.identity = {n.output[0]: n.input[0] for n in graph.node if n.op_type == "Identity"}
         self.counter = 0
+        self.padded_copies: dict[tuple, str] = {}
 
     def array(self, name: str) -> np.ndarray | None:
         while name in self.identity and name not in self.inits:
@@ -76,6 +77,14 @@ class _Graph:
         name = f"{base}__pad{MULTIPLE}_{self.counter}"
         self.graph.initializer.append(numpy_helper.from_array(array, name))
         return name
+
+    def add_padded(self, source: str, array: np.ndarray, fill: float = 0.0) -> str:
+        """`add` for a padded copy of initializer `source`: weights shared by several nodes (a module run twice)
+        stay one initializer after padding (RoMa's VGG and refiners had 61 MB of duplicates)."""
+        key = (source, array.shape, fill)
+        if key not in self.padded_copies:
+            self.padded_copies[key] = self.add(source, array)
+        return self.padded_copies[key]
 
 
 def bypass_identity_weights(model: onnx.ModelProto) -> onnx.ModelProto:
@@ -126,7 +135,7 @@ def pad_conv_channels(model: onnx.ModelProto, multiple: int = MULTIPLE) -> tuple
                 a = g.array(ins[i])
                 if a is None or a.shape != (c,):
                     raise ModelError(f"{op} {node.name}: parameter {ins[i]} is not a constant of {c} channels")
-                node.input[i] = g.add(ins[i], pad_axis(a, 0, p, fill))
+                node.input[i] = g.add_padded(ins[i], pad_axis(a, 0, p, fill), fill)
             mark_padded(node, c, p)
         elif op in CHANNELWISE_UNARY and ins and ins[0] in padded and len(node.output) == 1:
             c, p, pname = padded[ins[0]]
@@ -229,9 +238,9 @@ def _pad_conv(node, g: _Graph, padded, input_pads, nodes, multiple, mark_padded)
             mark_padded(node, cout, pout)
     if (w.shape, None if bias is None else bias.shape) == before:
         return 0
-    node.input[1] = g.add(ins[1], w)
+    node.input[1] = g.add_padded(ins[1], w)
     if bias is not None:
-        node.input[2] = g.add(ins[2], bias)
+        node.input[2] = g.add_padded(ins[2], bias)
     return 1
 
 

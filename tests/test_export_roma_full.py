@@ -208,4 +208,67 @@ def test_registry_export_pads_shared_weights(checkpoints, tmp_path):
     entry = export_model("roma", tmp_path, conf={**REDUCED, "dinov2_weights": str(dinov2_pth)},
                          weights=roma_pth, resolution=tuple(up), log=lambda *_: None)
     assert entry["padded_convs"] > 0
-    assert misaligned_convs(onnx.load(str(tmp_path / entry["file"]))) == []
+    model = onnx.load(str(tmp_path / entry["file"]))
+    assert misaligned_convs(model) == []
+    # weights shared by the coarse and the upsampling pass stay one (padded) initializer each
+    sources = [t.name.split("__pad8_")[0] for t in model.graph.initializer if "__pad8_" in t.name]
+    sources = [s for s in sources if not s.startswith(("slice_", "channel_pads"))]
+    assert sources and len(sources) == len(set(sources))
+
+
+@pytest.mark.slow
+def test_full_size_registry_export(seven_scenes, tmp_path):
+    """`imloc export roma --weights roma_outdoor.pth --out DIR` at the released size (ViT-L/14, 560 coarse /
+    864 upsampled), through the CLI, the registry and the padding pass (on by default), with the DINOv2 file
+    found next to the RoMa file under its official name. Checks the manifest entry, that every Conv is aligned
+    to multiples of 8, and ORT vs the torch module at the same weights on a real 7-Scenes pair.
+    About 20 min and 14 GB peak RSS on a 2-core machine (the export alone 7 min)."""
+    import onnx
+    from imloc.export.padding import misaligned_convs
+    from imloc.runtime.manifest import load_manifest, model_entry
+    from imloc.tools.cli import main
+
+    model = build_roma()
+    model.load_state_dict(random_state(model, seed=9))
+    weights, dinov2 = tmp_path / "roma_outdoor.pth", tmp_path / "dinov2_vitl14_pretrain.pth"
+    torch.save(roma_state_dict(model), weights)
+    torch.save(model.encoder.dinov2.state_dict(), dinov2)
+    del model
+    out = tmp_path / "models"
+    assert main(["export", "roma", "--weights", str(weights), "--out", str(out)]) == 0
+
+    entry = model_entry(load_manifest(out), "roma")  # also verifies the graph's sha256
+    assert entry["kind"] == "dense_matcher" and entry["resolution"] == [864, 864] and entry["precision"] == "fp32"
+    assert entry["config"]["coarse_res"] == [560, 560] and entry["config"]["upsample_res"] == [864, 864]
+    assert entry["config"]["gp"]["solver"] == "cg" and entry["weights"] == "roma_outdoor.pth"
+    assert [io["shape"] for io in entry["inputs"]] == [[1, 3, 864, 864], ["B", 3, 864, 864]]
+    assert [io["name"] for io in entry["outputs"]] == ["warp", "certainty", "warp_rev", "certainty_rev"]
+    assert entry["padded_convs"] > 100  # refiners (1377/1137/569/... channels), projections to 9, the 3-channel image
+    path = out / entry["file"]
+    graph = onnx.load(str(path))
+    assert misaligned_convs(graph) == []
+    del graph
+
+    images = load_frames(seven_scenes, ["frame-000100", "frame-000125"], (864, 864))
+    got = run_ort(ort_session(path), images[:1], images[1:])
+    model = load_roma(weights, dinov2)
+    with torch.no_grad():
+        want = model({"query": torch.from_numpy(images[:1]), "refs": torch.from_numpy(images[1:])})
+    diffs = {k: float(np.abs(got[k] - want[k].numpy()).max()) for k in got}
+    print("full-size RoMa via `imloc export`, ORT vs torch at 560/864:", diffs, "MB", path.stat().st_size / 1e6)
+    assert all(got[k].shape == tuple(want[k].shape) for k in got)
+    assert max(diffs.values()) <= 1e-4, diffs
+
+
+def test_dinov2_checkpoint_next_to_roma(tmp_path):
+    """`imloc export roma` has one --weights path per model: DINOv2 is taken from the config key, else from its
+    official file name beside the RoMa file; a missing file names where it was looked for."""
+    from imloc.export.models.roma_export import dinov2_checkpoint_path
+
+    conf = {"dinov2": {"arch": "vitl14"}, "dinov2_weights": None}
+    roma = tmp_path / "roma_indoor.pth"
+    with pytest.raises(ModelError, match=r"dinov2_vitl14_pretrain\.pth next to roma_indoor\.pth"):
+        dinov2_checkpoint_path(conf, roma)
+    (tmp_path / "dinov2_vitl14_pretrain.pth").write_bytes(b"")
+    assert dinov2_checkpoint_path(conf, roma) == tmp_path / "dinov2_vitl14_pretrain.pth"
+    assert dinov2_checkpoint_path({**conf, "dinov2_weights": "/x/dino.pth"}, roma) == Path("/x/dino.pth")

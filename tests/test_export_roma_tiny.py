@@ -114,3 +114,39 @@ def test_onnx_parity_on_7scenes(tiny_checkpoint, seven_scenes, tmp_path):
     # a different batch size runs through the same graph (B is dynamic)
     one = run_ort(ort_session(onnx_path), images[:1], images[2:3])
     assert np.abs(one["warp"][0] - got["warp"][1]).max() <= 1e-4
+
+
+@pytest.mark.slow
+def test_registry_export_at_560(tiny_checkpoint, seven_scenes, tmp_path):
+    """`imloc export tiny_roma --weights tiny_roma_v1_outdoor.pth --out DIR` at the default 560 x 560 (CLI,
+    registry, padding on): manifest entry, every Conv aligned to 8, ORT vs torch on real pairs (B = 2, masked
+    as in test_onnx_parity_on_7scenes)."""
+    import onnx
+    from imloc.export.padding import misaligned_convs
+    from imloc.runtime.manifest import load_manifest, model_entry
+    from imloc.tools.cli import main
+
+    out = tmp_path / "models"
+    assert main(["export", "tiny_roma", "--weights", str(tiny_checkpoint), "--out", str(out)]) == 0
+    entry = model_entry(load_manifest(out), "tiny_roma")
+    assert entry["kind"] == "dense_matcher" and entry["resolution"] == [560, 560] and entry["padded_convs"] > 0
+    assert entry["config"]["internal_multiple"] == 32 and entry["config"]["exact_softmax"] is False
+    assert [io["shape"] for io in entry["inputs"]] == [[1, 3, 560, 560], ["B", 3, 560, 560]]
+    path = out / entry["file"]
+    assert misaligned_convs(onnx.load(str(path))) == []
+
+    images = load_frames(seven_scenes, ["frame-000100", "frame-000110", "frame-000125"], (560, 560))
+    model = load_tiny_roma(tiny_checkpoint)
+    got = run_ort(ort_session(path), images[:1], images[1:])
+    with torch.no_grad():
+        want = model({"query": torch.from_numpy(images[:1]), "refs": torch.from_numpy(images[1:])})
+    reliable = argmax_reliable(model, images)
+    stats = {}
+    for key in ("warp", "certainty", "warp_rev", "certainty_rev"):
+        diff = np.abs(got[key] - want[key].numpy())
+        diff = diff.max(axis=-1) if diff.ndim == 4 else diff
+        mask = reliable["rev" if key.endswith("_rev") else "fwd"]
+        stats[key] = {"all": float(diff.max()), "masked": float(diff[mask].max()), "kept": float(mask.mean())}
+    print("tiny RoMa via `imloc export`, ORT vs torch at 560:", stats)
+    for key, s in stats.items():
+        assert s["kept"] > 0.3 and s["masked"] <= 1e-4, (key, s)

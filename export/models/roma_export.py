@@ -164,14 +164,27 @@ def _build_tiny(conf: dict, weights: str | None) -> nn.Module:
     return DenseMatcherGraph(model).eval()
 
 
+def dinov2_checkpoint_path(conf: dict, weights: str | Path) -> Path:
+    """The DINOv2 checkpoint for RoMa: the config's `dinov2_weights`, else the official file name
+    (`dinov2_vitl14_pretrain.pth`) next to the RoMa checkpoint. `imloc export roma --weights roma_outdoor.pth`
+    has no second weights flag, and romatch's hub cache keeps both files in one folder."""
+    if conf.get("dinov2_weights"):
+        return Path(conf["dinov2_weights"])
+    sibling = Path(weights).with_name(f"dinov2_{conf['dinov2']['arch']}_pretrain.pth")
+    if not sibling.is_file():
+        raise ModelError(f"RoMa needs the DINOv2 checkpoint: put {sibling.name} next to {Path(weights).name} "
+                         f"(looked for {sibling}) or set the config key dinov2_weights")
+    return sibling
+
+
 def _build_roma(conf: dict, weights: str | None) -> nn.Module:
     from imloc.export.models.roma import load_roma
 
+    if not weights:
+        raise ModelError("RoMa needs --weights roma_outdoor.pth (or roma_indoor.pth: same architecture)")
     conf = dict(conf)
-    dinov2 = conf.pop("dinov2_weights")
-    if not weights or not dinov2:
-        raise ModelError("RoMa needs --weights roma_outdoor.pth (or roma_indoor.pth) and the config key "
-                         "dinov2_weights=dinov2_vitl14_pretrain.pth")
+    dinov2 = dinov2_checkpoint_path(conf, weights)
+    del conf["dinov2_weights"]
     return DenseMatcherGraph(load_roma(weights, dinov2, conf)).eval()
 
 
