@@ -74,3 +74,21 @@ def test_pack_fused_needs_models(seven_scenes, tmp_path, capsys):
     assert rc == 2
     assert "needs a models folder" in capsys.readouterr().err
     assert not (tmp_path / "m.imloc").exists()
+
+
+def test_bench_accuracy_fused_methods_and_cache_reuse(tmp_path):
+    from imloc.tools.bench_accuracy import DEPTH_SUFFIXES, parse_methods, reuse_depth_work
+
+    plan = parse_methods(["full_fused", "micro_fused", "full"], ["xfeat+mnn"])
+    assert plan == [("full_fused", "xfeat+mnn"), ("micro_fused", "xfeat+mnn"), ("full", "xfeat+mnn")]
+    assert DEPTH_SUFFIXES["fused"] == "fused" and DEPTH_SUFFIXES["tri"] == "triangulate"
+    tri, fused = tmp_path / "s-full-triangulate.imloc", tmp_path / "s-full-fused.imloc"
+    (tmp_path / "s-full-triangulate.imloc.depth-work" / "key").mkdir(parents=True)
+    (tmp_path / "s-full-triangulate.imloc.depth-work" / "key" / "a.npz").write_bytes(b"x")
+    reuse_depth_work(tri, fused)
+    assert (tmp_path / "s-full-fused.imloc.depth-work" / "key" / "a.npz").read_bytes() == b"x"
+    (tmp_path / "s-full-triangulate.imloc.depth-work" / "key" / "b.npz").write_bytes(b"y")
+    reuse_depth_work(tri, fused)  # an existing cache is left alone
+    assert not (tmp_path / "s-full-fused.imloc.depth-work" / "key" / "b.npz").exists()
+    reuse_depth_work(tmp_path / "none.imloc", tmp_path / "other.imloc")  # nothing to reuse: no-op
+    assert not (tmp_path / "other.imloc.depth-work").exists()

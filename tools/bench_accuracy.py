@@ -29,7 +29,8 @@ from imloc.maps.errors import ImlocError, InputError
 BASELINES = ("top1", "interp", "hloc")
 PRODUCT = ("full", "micro", "nano", "full_tri", "micro_tri", "nano_tri", "full_fused", "micro_fused", "nano_fused")
 DEPTH_SUFFIXES = {"": "sensor", "tri": "triangulate", "fused": "fused"}
-DEFAULT_METHODS = ["top1", "interp", "hloc", "full", "micro", "nano"]
+# full_fused: the most accurate full map on s25 and s50 (imloc.maps.depth_fusion, docs/RESULTS.md)
+DEFAULT_METHODS = ["top1", "interp", "hloc", "full", "micro", "nano", "full_fused"]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
