@@ -28,13 +28,14 @@ def confidence_threshold(layer_index: int, n_layers: int) -> np.float32:
 class AdaptiveLightGlue:
     """Call with kpts0 [1,M,2], kpts1 [1,N,2] (pixels), desc0 [1,M,D], desc1 [1,N,D], size0, size1 [1,2] (w, h)
     -> {"matches0": [1,M] int64 (index into image 1, -1 = none), "mscores0": [1,M] float32}, in the original
-    keypoint indexing (the fixed matcher's contract). `last_stats` describes the latest call: layers run, points
-    kept per image after each layer, whether it stopped early."""
+    keypoint indexing (the fixed matcher's contract). `last_stats` describes the latest call: layers run,
+    points per image given and after each pruning, whether it stopped early. `manifest`: the folder's manifest
+    if the caller has read (and verified) it already."""
 
     def __init__(self, models_dir: str | os.PathLike, name: str = "lightglue_adaptive", device: str = "auto",
-                 threads: int = 0):
+                 threads: int = 0, manifest: dict | None = None):
         self.models_dir = Path(models_dir)
-        models = read_manifest(models_dir)["models"]
+        models = (manifest or read_manifest(models_dir))["models"]
         if name not in models:
             raise ModelError(f"models folder {models_dir} has no model {name!r}; it has: {', '.join(sorted(models))}")
         self.name = name
@@ -101,7 +102,8 @@ class AdaptiveLightGlue:
         m, n = self._check(kpts0, desc0, size0, 0), self._check(kpts1, desc1, size1, 1)
         matches0 = np.full((1, m), -1, np.int64)
         mscores0 = np.zeros((1, m), np.float32)
-        self.last_stats = {"layers": 0, "stopped_early": False, "points0": [m], "points1": [n]}
+        stats = {"layers": 0, "stopped_early": False, "points0": [m], "points1": [n]}
+        self.last_stats = stats  # one dict per call: concurrent calls never mix their figures
         if m == 0 or n == 0:
             return {"matches0": matches0, "mscores0": mscores0}
         e0 = self.encoder(kpts=kpts0, size=size0, desc=desc0)
@@ -110,7 +112,6 @@ class AdaptiveLightGlue:
         d1, cos1, sin1 = e1["proj_desc"], e1["cos"], e1["sin"]
         ind0, ind1 = np.arange(m), np.arange(n)
         early_stop, prune = self.depth_confidence > 0, self.width_confidence > 0
-        stats = self.last_stats
         i = 0
         for i in range(self.n_layers):
             if d0.shape[1] == 0 or d1.shape[1] == 0:
