@@ -15,6 +15,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -24,7 +25,10 @@ from imloc.maps.geometry import Camera, camera_center
 from . import images as images_mod
 from . import lifting as lifting_mod
 from .matching import DENSE_PIPELINES, DenseMatcher, MapImageSource, Matches, SparseMatcher, build_matcher
-from .models import OnnxModel, read_manifest
+from .models import OnnxModel, open_model, read_manifest
+
+if TYPE_CHECKING:
+    from .lightglue_adaptive import AdaptiveLightGlue
 
 default_conf = {
     "device": "auto",  # auto | cpu | cuda | tensorrt | openvino | coreml | directml
@@ -167,14 +171,14 @@ class Localizer:
         self._init_matcher()
 
     # -- set-up ----------------------------------------------------------------------------------------
-    def _load(self, name: str) -> OnnxModel:
+    def _load(self, name: str) -> OnnxModel | AdaptiveLightGlue:
         """Model `name` from the manifest read (and sha256-verified) once at start-up."""
         spec = self._manifest["models"].get(name)
         if spec is None:
             raise ModelError(f"models folder {self.models_dir} has no model {name!r} (needed by matcher "
                              f"{self.conf['matcher']}); it has: {', '.join(sorted(self._manifest['models']))}")
-        return OnnxModel(self.models_dir / spec["file"], name=name, spec=spec, device=self.conf["device"],
-                         threads=self.conf["threads"])
+        return open_model(self.models_dir, name, spec, device=self.conf["device"], threads=self.conf["threads"],
+                          manifest=self._manifest)
 
     def _init_retrieval(self) -> None:
         from imloc.runtime.retrieval import Retriever, default_retrieval_name, retrieval_models

@@ -119,6 +119,7 @@ class FrameImageSource:
     def rgb(self, index: int) -> np.ndarray:
         return self.frames[index].load_image()
 
+
 class SparseMatcher:
     """Extractor + matcher. `match(query, index)` with `query = self.extract_query(image)`."""
 
@@ -345,6 +346,9 @@ PIPELINES = {
     # name: (extractor model, matcher model or None for mutual nearest neighbours)
     "xfeat+lighterglue": ("xfeat", "lighterglue"),
     "disk+lightglue": ("disk", "lightglue"),
+    # upstream's early exit and point pruning (runtime.lightglue_adaptive): the same matches as adaptive torch
+    "xfeat+lighterglue_adaptive": ("xfeat", "lighterglue_adaptive"),
+    "disk+lightglue_adaptive": ("disk", "lightglue_adaptive"),
     "xfeat+mnn": ("xfeat", None),
     "xfeat*": ("xfeat_dense", "xfeat_dense_match"),  # semi-dense XFeat: dense extractor + MNN-and-refine graph
 }

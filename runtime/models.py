@@ -96,9 +96,19 @@ class OnnxModel:
         return dict(zip(self.output_names, outputs))
 
 
-def load_model(models_dir: str | os.PathLike, name: str, device: str = "auto", threads: int = 0) -> OnnxModel:
+def load_model(models_dir: str | os.PathLike, name: str, device: str = "auto", threads: int = 0):
     """The model `name` of a models folder, checked against its manifest (`imloc.runtime.manifest`)."""
-    spec = model_spec(models_dir, name)
+    return open_model(models_dir, name, model_spec(models_dir, name), device=device, threads=threads)
+
+
+def open_model(models_dir: str | os.PathLike, name: str, spec: dict, device: str = "auto", threads: int = 0,
+               manifest: dict | None = None):
+    """`OnnxModel` for a one-graph entry; `AdaptiveLightGlue` for a multi-graph matcher (its entry's
+    `config.parts`), which takes the same call. `manifest`: the folder's manifest, if already read and verified."""
+    if "parts" in spec.get("config", {}):
+        from imloc.runtime.lightglue_adaptive import AdaptiveLightGlue
+
+        return AdaptiveLightGlue(models_dir, name, device=device, threads=threads, manifest=manifest)
     return OnnxModel(Path(models_dir) / spec["file"], name=name, spec=spec, device=device, threads=threads)
 
 

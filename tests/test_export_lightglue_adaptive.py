@@ -126,3 +126,29 @@ def test_bad_and_empty_inputs(adaptive_dir):
     assert (out["matches0"] == -1).all() and out["matches0"].shape == (1, 10)
     with pytest.raises(ModelError, match="multi-graph"):
         AdaptiveLightGlue(adaptive_dir, "lighterglue_adaptive.layer0")
+
+
+def test_runtime_pipeline_uses_the_adaptive_matcher(adaptive_dir, models_dir, seven_scenes):
+    """`xfeat+lighterglue_adaptive` through the runtime's loader and SparseMatcher on two real frames: the adaptive
+    runner is picked from the manifest entry, it prunes, and its matches are (almost all) the fixed graph's."""
+    from imloc.maps.readers import read_dataset
+    from imloc.runtime.matching import FrameImageSource, build_matcher
+    from imloc.runtime.models import load_model
+
+    frames = read_dataset(seven_scenes, "7scenes", "s25").mapping[:2]  # frames 0 and 25
+
+    def load(name):
+        return load_model(adaptive_dir if name.endswith("_adaptive") else models_dir, name, device="cpu")
+
+    conf = {"max_keypoints": 1024}
+    adaptive = build_matcher("xfeat+lighterglue_adaptive", load, FrameImageSource(frames), conf)
+    fixed = build_matcher("xfeat+lighterglue", load, FrameImageSource(frames), conf)
+    assert isinstance(adaptive.matcher, AdaptiveLightGlue)
+    image = frames[0].load_image()
+    got = adaptive.match(adaptive.extract_query(image), 1)
+    assert adaptive.matcher.last_stats["points0"][-1] < adaptive.matcher.last_stats["points0"][0]  # it pruned
+    ref = fixed.match(fixed.extract_query(image), 1)
+    assert len(got.query_xy) > 200
+    pairs = {tuple(np.round(np.r_[q, m], 2)) for q, m in zip(ref.query_xy, ref.map_xy)}
+    same = sum(tuple(np.round(np.r_[q, m], 2)) in pairs for q, m in zip(got.query_xy, got.map_xy))
+    assert same >= 0.9 * len(ref.query_xy)
