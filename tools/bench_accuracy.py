@@ -321,12 +321,15 @@ def plot_cdf(curves: dict, dataset, split: str | None, path: Path) -> None:
     finite_r = np.concatenate([e.rot_deg[np.isfinite(e.rot_deg)] for e in curves.values()] or [np.zeros(1)])
     max_t = max(2 * thresholds[0][0], float(np.percentile(finite_t, 90)) if len(finite_t) else 0)
     max_r = max(2 * thresholds[0][1], float(np.percentile(finite_r, 90)) if len(finite_r) else 0)
-    for name, err in curves.items():
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for k, (name, err) in enumerate(curves.items()):
         n = len(err.names)
+        # past the colour cycle (10 colours), change the line style so no two curves look alike
+        style = {"color": colors[k % len(colors)], "linestyle": ("-", "--", ":")[(k // len(colors)) % 3]}
         for ax, values in ((ax_t, err.trans_m), (ax_r, err.rot_deg)):
             v = np.sort(values[np.isfinite(values)])
             y = np.arange(1, len(v) + 1) / n
-            ax.step(np.r_[0, v, 1e9], np.r_[0, y, y[-1] if len(y) else 0], where="post", label=name)
+            ax.step(np.r_[0, v, 1e9], np.r_[0, y, y[-1] if len(y) else 0], where="post", label=name, **style)
     for ax, limit, idx, unit in ((ax_t, max_t, 0, "translation error (m)"), (ax_r, max_r, 1, "rotation error (deg)")):
         for th in sorted({t[idx] for t in thresholds}):
             if th <= limit:
