@@ -222,7 +222,7 @@ def test_full_size_registry_export(seven_scenes, tmp_path):
     864 upsampled), through the CLI, the registry and the padding pass (on by default), with the DINOv2 file
     found next to the RoMa file under its official name. Checks the manifest entry, that every Conv is aligned
     to multiples of 8, and ORT vs the torch module at the same weights on a real 7-Scenes pair.
-    About 20 min and 14 GB peak RSS on a 2-core machine (the export alone 7 min)."""
+    Measured 8.4 min and 13.8 GB peak RSS on a shared 2-core machine (the export 4-7 min of it)."""
     import onnx
     from imloc.export.padding import misaligned_convs
     from imloc.runtime.manifest import load_manifest, model_entry
