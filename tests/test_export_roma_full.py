@@ -272,3 +272,17 @@ def test_dinov2_checkpoint_next_to_roma(tmp_path):
     (tmp_path / "dinov2_vitl14_pretrain.pth").write_bytes(b"")
     assert dinov2_checkpoint_path(conf, roma) == tmp_path / "dinov2_vitl14_pretrain.pth"
     assert dinov2_checkpoint_path({**conf, "dinov2_weights": "/x/dino.pth"}, roma) == Path("/x/dino.pth")
+
+
+def test_export_cli_dinov2_flag_is_checked(tmp_path, capsys):
+    """`--dinov2-weights` is RoMa's only, and must name a file; both are one-line errors before any export."""
+    from imloc.tools.cli import main
+
+    assert main(["export", "xfeat", "--dinov2-weights", str(tmp_path / "d.pth"), "--out", str(tmp_path)]) == 2
+    assert "does not apply to xfeat" in capsys.readouterr().err
+    roma = tmp_path / "roma_outdoor.pth"
+    roma.write_bytes(b"")
+    args = ["export", "roma", "--weights", str(roma), "--dinov2-weights", str(tmp_path / "missing.pth")]
+    assert main([*args, "--out", str(tmp_path)]) == 2
+    assert "file not found" in capsys.readouterr().err
+    assert not (tmp_path / "manifest.json").exists()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from imloc.maps.errors import InputError
 
@@ -28,6 +29,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="tracing/parity resolution recorded in the manifest (default per model, 480x640)")
     p.add_argument("--num-keypoints", type=int, default=None, metavar="K",
                    help="extractors: fixed keypoint count K of the graph")
+    p.add_argument("--dinov2-weights", default=None, metavar="PATH",
+                   help="RoMa: the DINOv2 ViT-L/14 checkpoint (default: dinov2_vitl14_pretrain.pth beside --weights)")
     p.add_argument("--fp16", action="store_true", help="float16 weights and compute, float32 inputs/outputs")
     p.add_argument("--no-pad", action="store_true", help="do not pad convolution channels to multiples of 8")
     p.set_defaults(func=run)
@@ -64,6 +67,12 @@ def run(args: argparse.Namespace) -> int:
             if "num_keypoints" not in spec.default_conf:
                 raise InputError(f"--num-keypoints does not apply to {name} ({spec.kind})")
             conf["num_keypoints"] = args.num_keypoints
+        if args.dinov2_weights is not None:
+            if "dinov2_weights" not in spec.default_conf:
+                raise InputError(f"--dinov2-weights does not apply to {name} (RoMa only)")
+            if not Path(args.dinov2_weights).is_file():
+                raise InputError(f"--dinov2-weights: file not found: {args.dinov2_weights}")
+            conf["dinov2_weights"] = str(args.dinov2_weights)
         weights = args.weights[i] if args.weights else None
         print(f"({i + 1}/{len(names)}) exporting {name}", flush=True)
         export_model(name, args.out, conf=conf, weights=weights, resolution=args.resolution, fp16=args.fp16,
