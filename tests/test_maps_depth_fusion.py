@@ -92,3 +92,18 @@ def test_bench_accuracy_fused_methods_and_cache_reuse(tmp_path):
     assert not (tmp_path / "s-full-fused.imloc.depth-work" / "key" / "b.npz").exists()
     reuse_depth_work(tmp_path / "none.imloc", tmp_path / "other.imloc")  # nothing to reuse: no-op
     assert not (tmp_path / "other.imloc.depth-work").exists()
+
+
+def test_bench_accuracy_min_cossim_checks(seven_scenes, tmp_path, capsys):
+    import argparse
+
+    from imloc.tools.bench_accuracy import matching_options
+
+    assert matching_options(argparse.Namespace(max_keypoints=None, min_cossim=None)) == {}
+    assert matching_options(argparse.Namespace(max_keypoints=1024, min_cossim=0.9)) == {"max_keypoints": 1024,
+                                                                                         "min_cossim": 0.9}
+    base = ["bench", "accuracy", str(seven_scenes), "--format", "7scenes", "--split", "s25", "--work", str(tmp_path)]
+    assert main([*base, "--min-cossim", "1.5"]) == 2
+    assert "--min-cossim must be in [-1, 1]" in capsys.readouterr().err
+    assert main([*base, "--min-cossim", "0.9", "--matchers", "xfeat+lighterglue"]) == 2
+    assert "mutual-nearest-neighbour" in capsys.readouterr().err

@@ -44,6 +44,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--matchers", nargs="+", default=["xfeat+mnn"], metavar="NAME",
                    help="matcher pipelines (default xfeat+mnn)")
     p.add_argument("--max-keypoints", type=int, default=None, help="keep the best N keypoints per image (all methods)")
+    p.add_argument("--min-cossim", type=float, default=None, metavar="C",
+                   help="mutual-NN matchers: minimum descriptor cosine similarity (all methods; default the matcher's)")
     p.add_argument("--topk", type=int, default=5, help="retrieved map images per query (default 5)")
     p.add_argument("--max-queries", type=int, default=None, metavar="N", help="N queries spread over the split")
     p.add_argument("--work", type=Path, default=Path("out/bench-accuracy"), help="cache folder: maps, models, results")
@@ -126,6 +128,14 @@ def ensure_map(path: Path, args, preset: str, depth: str, models: Path) -> Path:
     return path
 
 
+def matching_options(args) -> dict:
+    """Matcher options every method gets alike (product and baselines)."""
+    out = {"max_keypoints": args.max_keypoints} if args.max_keypoints else {}
+    if args.min_cossim is not None:
+        out["min_cossim"] = args.min_cossim
+    return out
+
+
 def reuse_depth_work(tri_map: Path, fused_map: Path) -> None:
     """Copy the _tri map's triangulation cache (keyed by settings, covisible set and pose, so valid for
     the same preset and split) next to the fused map, which then skips re-estimating depth."""
@@ -148,8 +158,8 @@ def run_product(method: str, matcher: str, args, dataset, queries: list, models:
         reuse_depth_work(args.work / "maps" / f"{tag}-triangulate.imloc", map_path)
     map_path = ensure_map(map_path, args, preset, depth, models)
     conf = {"device": args.device, "matcher": matcher, "retrieval": {"topk": args.topk}}
-    if args.max_keypoints:
-        conf["matching"] = {"max_keypoints": args.max_keypoints}
+    if matching_options(args):
+        conf["matching"] = matching_options(args)
     loc = Localizer(map_path, models, conf)
     t0 = time.perf_counter()
     loc.warm_up()  # map-side features once: per-query time is that of a running device
@@ -169,7 +179,7 @@ def run_baselines(methods: list[str], matcher: str | None, args, dataset, querie
     from imloc.runtime.baselines.localizer import BaselineLocalizer
     from tqdm import tqdm
 
-    conf = {"topk": args.topk, "matching": {"max_keypoints": args.max_keypoints} if args.max_keypoints else {}}
+    conf = {"topk": args.topk, "matching": matching_options(args)}
     t0 = time.perf_counter()
     loc = BaselineLocalizer(dataset.mapping, models, matcher or "xfeat+mnn", tuple(methods), conf,
                             device=args.device, progress=not args.quiet)
@@ -214,6 +224,10 @@ def run(args: argparse.Namespace) -> int:
     from imloc.maps.results import write_results
     from imloc.tools.jsonout import emit_json
 
+    if args.min_cossim is not None and not -1.0 <= args.min_cossim <= 1.0:
+        raise InputError(f"--min-cossim must be in [-1, 1], got {args.min_cossim}")
+    if args.min_cossim is not None and any(m != "xfeat+mnn" for m in args.matchers):
+        raise InputError("--min-cossim applies to the mutual-nearest-neighbour matcher (xfeat+mnn) only")
     if args.topk < 1:
         raise InputError(f"--topk must be at least 1, got {args.topk}")
     if args.max_queries is not None and args.max_queries < 1:
@@ -245,7 +259,8 @@ def run(args: argparse.Namespace) -> int:
                 runs[f"{method}/{matcher}"] = {"error": str(e)}
 
     rows, curves = [], {}
-    results_dir = args.work / "results" / _safe(f"{dataset.name}-{args.split or 'all'}")
+    options = "".join(f"-{k}{v}" for k, v in matching_options(args).items())  # keep runs with other options apart
+    results_dir = args.work / "results" / _safe(f"{dataset.name}-{args.split or 'all'}{options}")
     for method, matcher in plan:
         name = method if matcher is None else f"{method}/{matcher}"
         r = runs.get(name)
@@ -272,6 +287,7 @@ def run(args: argparse.Namespace) -> int:
         "topk": args.topk,
         "matchers": args.matchers,
         "max_keypoints": args.max_keypoints,
+        "min_cossim": args.min_cossim,
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, device {args.device}",
         "load_average": list(os.getloadavg()),
         "methods": rows,
