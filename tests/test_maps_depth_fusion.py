@@ -107,3 +107,34 @@ def test_bench_accuracy_min_cossim_checks(seven_scenes, tmp_path, capsys):
     assert "--min-cossim must be in [-1, 1]" in capsys.readouterr().err
     assert main([*base, "--min-cossim", "0.9", "--matchers", "xfeat+lighterglue"]) == 2
     assert "mutual-nearest-neighbour" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_pack_fused_on_7scenes(seven_scenes, models_dir, tmp_path):
+    """`imloc pack --depth fused` on real data: the stored depth is the triangulated one where that exists
+    and covers at least what either source covers alone (nano s50: 3 map images, all 20 as covisible views)."""
+    from imloc.maps.container import open_map
+
+    work = tmp_path / "tri.imloc.depth-work"
+    maps = {}
+    for depth in ("sensor", "triangulate", "fused"):
+        out = tmp_path / f"{'tri' if depth == 'triangulate' else depth}.imloc"
+        if depth == "fused":
+            import shutil
+
+            shutil.copytree(work, tmp_path / "fused.imloc.depth-work")  # same estimate, not recomputed
+        rc = main(["pack", str(seven_scenes), "--format", "7scenes", "--split", "s50", "--preset", "nano",
+                   "--depth", depth, "--models", str(models_dir), "--retrieval", "none", "--out", str(out),
+                   "--quiet", "--workers", "1"])
+        assert rc == 0
+        maps[depth] = out
+    with open_map(maps["sensor"]) as s, open_map(maps["triangulate"]) as t, open_map(maps["fused"]) as f:
+        assert f.meta["created"]["depth"] == "fused" and f.num_images == 3
+        for i in range(f.num_images):
+            ds, dt, df = s.depth(i), t.depth(i), f.depth(i)
+            assert (df > 0).mean() >= max((ds > 0).mean(), (dt > 0).mean()) - 0.02
+            both = (dt > 0) & (df > 0)
+            assert both.mean() > 0.1
+            assert np.median(np.abs(df[both] / dt[both] - 1)) < 0.002  # the estimate, not the sensor, where it exists
+            only_sensor = (dt == 0) & (ds > 0) & (df > 0)
+            assert np.median(np.abs(df[only_sensor] / ds[only_sensor] - 1)) < 0.002
