@@ -138,3 +138,18 @@ def test_pack_fused_on_7scenes(seven_scenes, models_dir, tmp_path):
             assert np.median(np.abs(df[both] / dt[both] - 1)) < 0.002  # the estimate, not the sensor, where it exists
             only_sensor = (dt == 0) & (ds > 0) & (df > 0)
             assert np.median(np.abs(df[only_sensor] / ds[only_sensor] - 1)) < 0.002
+
+
+def test_bench_ablation_variants_and_errors(seven_scenes, tmp_path, capsys):
+    from imloc.tools.bench_ablation import parse_variants
+
+    assert parse_variants(["a={}", 'b={"depth": "fused", "ransac": {"max_reproj_error": 6}}']) == [
+        ("a", {}), ("b", {"depth": "fused", "ransac": {"max_reproj_error": 6}})]
+    for bad, message in (["x"], "NAME=JSON"), (["x={"], "not JSON"), (["x=[1]"], "must be an object"), \
+            (['x={"depth": "lidar"}'], "depth must be one of"), (["x={}", "x={}"], "unique"):
+        with pytest.raises(InputError, match=message):
+            parse_variants(bad)
+    rc = main(["bench", "ablation", str(seven_scenes), "--format", "7scenes", "--split", "s25", "--variants", "a={}",
+               "--work", str(tmp_path)])
+    assert rc == 2
+    assert "run `imloc bench accuracy ... --methods full` first" in capsys.readouterr().err

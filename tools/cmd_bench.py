@@ -13,6 +13,7 @@ BENCH_MODULES = [
     "imloc.tools.bench_runtime",
     "imloc.tools.bench_depth",
     "imloc.tools.bench_accuracy",
+    "imloc.tools.bench_ablation",
     "imloc.tools.bench_retrieval",
 ]
 

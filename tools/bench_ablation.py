@@ -1,0 +1,163 @@
+"""`imloc bench ablation DATASET --format F --split S`: one change at a time to the product's localization, on
+cached matches, averaged over RANSAC seeds and compared query by query.
+
+Each query is matched once per matching setting (the Localizer's own retrieval and matcher on the
+`--depth-base` map of the preset, from `imloc bench accuracy`'s WORK/maps); every variant then re-runs lifting
+and LO-RANSAC with its own depth source and options over `--seeds` seeds. Variants: `NAME=JSON`, where JSON
+is a Localizer config (`{"ransac": {"max_reproj_error": 6.0}}`) plus an optional `"depth"`: `sensor`,
+`triangulate` or `fused` (the preset's map with that depth, which must exist; the maps share their RGB, so the
+cached matches hold for all). The first variant is the reference: for each other one the paired per-query
+difference of seed-averaged errors is reported (median, and how many queries it improves). Medians of a few
+dozen queries move by ~0.1 cm with the seed alone (docs/RESULTS.md), hence the seeds and the pairing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from imloc.maps.errors import InputError
+
+DEPTHS = ("sensor", "triangulate", "fused")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("ablation", help="one change at a time on cached matches, over RANSAC seeds, paired",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("dataset", type=Path)
+    p.add_argument("--format", default="auto")
+    p.add_argument("--split", default=None)
+    p.add_argument("--preset", default="full", help="maps WORK/maps/<dataset>-<split>-<preset>-<depth>.imloc")
+    p.add_argument("--depth-base", default="sensor", choices=DEPTHS, help="map the matches are computed on")
+    p.add_argument("--variants", nargs="+", required=True, metavar="NAME=JSON",
+                   help='e.g. default={} fused=\'{"depth": "fused"}\' 6px=\'{"ransac": {"max_reproj_error": 6.0}}\'')
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--topk", type=int, default=5)
+    p.add_argument("--work", type=Path, default=Path("out/bench-accuracy"))
+    p.add_argument("--models", type=Path, default=None, help="default WORK/models")
+    p.add_argument("--json", default=None, metavar="FILE")
+    p.set_defaults(func=run)
+
+
+def parse_variants(items: list[str]) -> list[tuple[str, dict]]:
+    out = []
+    for item in items:
+        name, sep, text = item.partition("=")
+        if not sep or not name:
+            raise InputError(f"variant {item!r}: write NAME=JSON, e.g. 6px='{{\"ransac\": {{...}}}}'")
+        try:
+            conf = json.loads(text or "{}")
+        except json.JSONDecodeError as e:
+            raise InputError(f"variant {name}: not JSON ({e.msg})") from None
+        if not isinstance(conf, dict):
+            raise InputError(f"variant {name}: JSON must be an object, got {text!r}")
+        if conf.get("depth", "sensor") not in DEPTHS:
+            raise InputError(f"variant {name}: depth must be one of {', '.join(DEPTHS)}, got {conf['depth']!r}")
+        out.append((name, conf))
+    if len({n for n, _ in out}) != len(out):
+        raise InputError("variant names must be unique")
+    return out
+
+
+def match_queries(loc, queries: list) -> dict:
+    """{query name: (map indices, [Matches], query camera)} with the Localizer's retrieval and matcher."""
+    out = {}
+    for q in queries:
+        image, camera = loc._prepare(q.load_image(), q.camera)
+        indices = [i for i, _ in loc._retrieve(image, None)]
+        query = loc.matcher.extract_query(image)
+        out[q.name] = (indices, [loc.matcher.match(query, i) for i in indices], camera)
+    return out
+
+
+def localize_cached(loc, matches: dict, queries: list) -> dict:
+    """{query name: (R, t)} for the queries the Localizer's checks accept, from cached matches."""
+    poses = {}
+    for q in queries:
+        indices, ms, camera = matches[q.name]
+        depths = {i: loc.maps.depth(i) for i in indices}
+        p2d, p3d, w, _ = loc._lift(indices, ms, depths)
+        if len(p2d) < max(4, loc.conf["min_correspondences"]):
+            continue
+        pose = loc._estimate(p2d, p3d, w, camera)
+        n_in = int(np.sum(pose.inliers)) if pose.inliers is not None else 0
+        if pose.status == "ok" and n_in >= loc.conf["min_inliers"] and n_in >= loc.conf["min_inlier_ratio"] * len(p2d):
+            poses[q.name] = (pose.R, pose.t)
+    return poses
+
+
+def run(args: argparse.Namespace) -> int:
+    from imloc.maps.metrics import compute_errors, summarize
+    from imloc.maps.readers import read_dataset
+    from imloc.runtime.localizer import Localizer
+    from imloc.tools.jsonout import emit_json
+    from tqdm import tqdm
+
+    if args.seeds < 1:
+        raise InputError(f"--seeds must be at least 1, got {args.seeds}")
+    variants = parse_variants(args.variants)
+    dataset = read_dataset(args.dataset, args.format, args.split)
+    queries = [q for q in dataset.queries if q.has_pose]
+    if not queries:
+        raise InputError(f"{args.dataset} split {args.split!r} has no queries with ground-truth poses")
+    models = args.models or args.work / "models"
+    tag = f"{dataset.name}-{args.split or 'all'}-{args.preset}"
+
+    def map_path(depth: str) -> Path:
+        path = args.work / "maps" / f"{tag}-{depth}.imloc"
+        if not path.is_file():
+            suffix = {"sensor": "", "triangulate": "_tri", "fused": "_fused"}[depth]
+            raise InputError(f"{path} is missing: run `imloc bench accuracy ... --methods {args.preset}{suffix}` first")
+        return path
+
+    gt = [(q.name, q.R, q.t) for q in queries]
+    cached: dict[str, dict] = {}
+    rows, reference = [], None
+    for name, conf in tqdm(variants, desc="variants", unit="variant"):
+        conf = dict(conf)
+        depth = conf.pop("depth", "sensor")
+        base = {"device": "cpu", "retrieval": {"topk": args.topk}}
+        key = json.dumps(conf.get("matching", {}), sort_keys=True)
+        if key not in cached:
+            t0 = time.perf_counter()
+            loc = Localizer(map_path(args.depth_base), models, {**base, "matching": conf.get("matching", {})})
+            cached[key] = match_queries(loc, queries)
+            print(f"matched {len(queries)} queries ({key}) in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+        per_seed = []
+        for seed in range(args.seeds):
+            loc = Localizer(map_path(depth), models, {**base, **conf, "seed": seed})
+            errors = compute_errors(localize_cached(loc, cached[key], queries), gt)
+            per_seed.append((errors, summarize(errors, dataset.recall_thresholds or [(0.05, 5.0)])))
+        trans = np.mean([np.minimum(e.trans_m, 1.0) for e, _ in per_seed], axis=0)  # a miss counts as 1 m
+        rot = np.mean([np.minimum(e.rot_deg, 180.0) for e, _ in per_seed], axis=0)
+        medians = [s["median_trans_m"] if s["median_trans_m"] is not None else np.inf for _, s in per_seed]
+        row = {"name": name, "depth": depth, "config": conf,
+               "median_trans_m": float(np.mean(medians)), "median_trans_m_sd": float(np.std(medians)),
+               "median_rot_deg": float(np.mean([s["median_rot_deg"] or np.inf for _, s in per_seed])),
+               "recall": float(np.mean([next(iter(s["recall"].values())) for _, s in per_seed])),
+               "per_query_trans_m": trans.tolist(), "per_query_rot_deg": rot.tolist()}
+        if reference is None:
+            reference = (trans, rot)
+        else:
+            row["paired_median_dtrans_m"] = float(np.median(trans - reference[0]))
+            row["paired_median_drot_deg"] = float(np.median(rot - reference[1]))
+            row["queries_better"] = int(np.sum(trans < reference[0]))
+        rows.append(row)
+        tqdm.write(format_row(row, len(queries)), file=sys.stderr)
+    emit_json({"benchmark": "ablation", "dataset": dataset.name, "split": args.split, "preset": args.preset,
+               "depth_base": args.depth_base, "seeds": args.seeds, "topk": args.topk, "num_queries": len(queries),
+               "query_names": [q.name for q in queries], "variants": rows}, args.json)
+    return 0
+
+
+def format_row(row: dict, n: int) -> str:
+    s = (f"{row['name']:<24} {100 * row['median_trans_m']:6.2f} +- {100 * row['median_trans_m_sd']:.2f} cm "
+         f"{row['median_rot_deg']:5.2f} deg recall {row['recall']:.3f}")
+    if "queries_better" in row:
+        s += (f" | paired {100 * row['paired_median_dtrans_m']:+.3f} cm {row['paired_median_drot_deg']:+.3f} deg, "
+              f"better on {row['queries_better']}/{n}")
+    return s
