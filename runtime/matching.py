@@ -127,7 +127,10 @@ class SparseMatcher:
         "max_size": None,  # working size (longest side) of both images; None: the query's own size
         "size_multiple": None,  # sides divisible by this; None: the extractor's manifest config (XFeat 32, DISK 16)
         "min_score": 0.1,  # matcher confidence threshold (LightGlue's filter_threshold)
-        "min_cossim": 0.82,  # mutual-nearest-neighbour matcher only (XFeat's default)
+        # mutual-nearest-neighbour matcher only. XFeat's own default is 0.82; 0.9 drops ambiguous mutual matches
+        # that pass the 8 px inlier test and pull the refined pose: 7-Scenes full map s25 1.52 -> 1.30 cm, s50
+        # 1.84 -> 1.74, s10 0.68 -> 0.66 (docs/RESULTS.md, "Matcher threshold"); the baselines keep 0.82
+        "min_cossim": 0.9,
         "max_keypoints": None,  # keep the best N keypoints per image (matcher cost grows with N0 * N1)
         "cache_map_features": True,
     }

@@ -12,10 +12,14 @@ from imloc.maps.errors import InputError
 
 from ..matching import FrameImageSource, Matches, SparseMatcher, build_matcher
 
+# The baselines at their own best mutual-NN threshold, XFeat's 0.82: the product's stricter 0.9 costs the hloc-style
+# map points and recall (7-Scenes s50 recall 0.900 -> 0.817, docs/RESULTS.md "Matcher threshold")
+BASELINE_MATCHING = {"min_cossim": 0.82}
+
 
 def build_frame_matcher(name: str, load, frames: list, conf: dict | None = None) -> SparseMatcher:
     """The runtime's matcher pipeline `name` over dataset frames. Only sparse pipelines keep keypoints."""
-    matcher = build_matcher(name, load, FrameImageSource(frames), conf)
+    matcher = build_matcher(name, load, FrameImageSource(frames), {**BASELINE_MATCHING, **(conf or {})})
     if not isinstance(matcher, SparseMatcher):
         raise InputError(f"the structure-based baselines need a sparse matcher (keypoints), not {name!r}")
     return matcher

@@ -50,7 +50,9 @@ default_conf = {
     "threads": 1,  # ONNX Runtime threads per worker process (the pool already uses the cores)
 }
 
-SPARSE_DEFAULTS = {"min_score": 0.05}  # let the matcher's own filter pass what min_confidence keeps
+# min_score: let the matcher's own filter pass what min_confidence keeps; min_cossim: the mutual-NN threshold the
+# triangulated and fused depths were measured with (XFeat's 0.82; the query-time default is stricter)
+SPARSE_DEFAULTS = {"min_score": 0.05, "min_cossim": 0.82}
 DENSE_DEFAULTS = {"min_certainty": 0.05, "max_matches": 10**9, "bidirectional": False}
 
 
