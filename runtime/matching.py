@@ -127,10 +127,14 @@ class SparseMatcher:
         "max_size": None,  # working size (longest side) of both images; None: the query's own size
         "size_multiple": None,  # sides divisible by this; None: the extractor's manifest config (XFeat 32, DISK 16)
         "min_score": 0.1,  # matcher confidence threshold (LightGlue's filter_threshold)
-        # mutual-nearest-neighbour matcher only. XFeat's own default is 0.82; 0.9 drops ambiguous mutual matches
-        # that pass the 8 px inlier test and pull the refined pose: 7-Scenes full map s25 1.52 -> 1.30 cm, s50
-        # 1.84 -> 1.74, s10 0.68 -> 0.66 (docs/RESULTS.md, "Matcher threshold"); the baselines keep 0.82
-        "min_cossim": 0.9,
+        # mutual-nearest-neighbour matcher only: XFeat's default threshold, and a stricter one used for a pair when
+        # at least `min_strict_matches` pass it. The strict one drops ambiguous mutual matches that pass the 8 px
+        # inlier test and pull the refined pose (7-Scenes full map s25 1.52 -> 1.30 cm, s50 1.84 -> 1.74, s10 0.68
+        # -> 0.66; docs/RESULTS.md "Matcher threshold"), but alone it starves wide-baseline pairs (nano s50 recall
+        # 0.57 -> 0.37), which keep the loose threshold
+        "min_cossim": 0.82,
+        "strict_cossim": 0.9,  # None: off
+        "min_strict_matches": 200,
         "max_keypoints": None,  # keep the best N keypoints per image (matcher cost grows with N0 * N1)
         "cache_map_features": True,
     }
@@ -199,6 +203,10 @@ class SparseMatcher:
         ref = self.map_features(index, query["max_size"], image)
         if self.matcher is None:
             i0, i1, conf = _mutual_nn(query, ref, self.conf["min_cossim"])
+            strict = self.conf["strict_cossim"]
+            if strict is not None and (conf >= strict).sum() >= self.conf["min_strict_matches"]:
+                keep = conf >= strict
+                i0, i1, conf = i0[keep], i1[keep], conf[keep]
         else:
             out = self.matcher(
                 kpts0=query["keypoints_work"][None], kpts1=ref["keypoints_work"][None],

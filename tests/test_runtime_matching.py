@@ -208,3 +208,28 @@ def test_xfeat_star_uses_refined_query_keypoints():
     m = matcher.match(matcher.extract_query(np.zeros((420, 560, 3), np.uint8)), 0)
     np.testing.assert_allclose(m.query_xy, FRACTIONS[:3] * [560, 420] - 0.5 + 1.0, atol=1e-4)
     np.testing.assert_allclose(m.map_xy, FRACTIONS[:3] * [140, 105] - 0.5, atol=1e-4)
+
+
+class TiltedExtractor(FakeExtractor):
+    """As FakeExtractor, but the map image's (all-zero) descriptors are tilted away from the query's: cosine
+    similarity of pair i is COS[i]."""
+
+    COS = np.array([0.95, 0.95, 0.85, 0.85])
+
+    def __call__(self, image):
+        out = super().__call__(image)
+        if image.max() == 0:  # the map image
+            desc = out["descriptors"].copy()
+            desc[0, :4] = np.eye(4, 8) * self.COS[:, None] + np.eye(8)[7] * np.sqrt(1 - self.COS[:, None] ** 2)
+            out["descriptors"] = desc
+        return out
+
+
+@pytest.mark.parametrize(("strict", "min_strict", "kept"), [(0.9, 2, [0, 1]), (0.9, 3, [0, 1, 2, 3]),
+                                                            (None, 2, [0, 1, 2, 3])])
+def test_mutual_nn_strict_threshold_only_with_enough_strict_matches(strict, min_strict, kept):
+    matcher = SparseMatcher(TiltedExtractor(), None, FakeMaps(), {
+        "size_multiple": 1, "min_cossim": 0.82, "strict_cossim": strict, "min_strict_matches": min_strict})
+    m = matcher.match(matcher.extract_query(np.ones((210, 280, 3), np.uint8)), 0)
+    np.testing.assert_allclose(m.query_xy, FRACTIONS[kept] * [280, 210] - 0.5, atol=1e-4)
+    np.testing.assert_allclose(m.confidence, TiltedExtractor.COS[kept], atol=1e-6)

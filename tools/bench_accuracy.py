@@ -131,8 +131,9 @@ def ensure_map(path: Path, args, preset: str, depth: str, models: Path) -> Path:
 def matching_options(args) -> dict:
     """Matcher options every method gets alike (product and baselines)."""
     out = {"max_keypoints": args.max_keypoints} if args.max_keypoints else {}
-    if args.min_cossim is not None:
+    if args.min_cossim is not None:  # one fixed threshold for every method: the product's strict pairs off
         out["min_cossim"] = args.min_cossim
+        out["strict_cossim"] = None
     return out
 
 

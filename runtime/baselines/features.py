@@ -12,9 +12,9 @@ from imloc.maps.errors import InputError
 
 from ..matching import FrameImageSource, Matches, SparseMatcher, build_matcher
 
-# The baselines at their own best mutual-NN threshold, XFeat's 0.82: the product's stricter 0.9 costs the hloc-style
+# The baselines at their own best mutual-NN threshold, XFeat's 0.82: the product's strict 0.9 pairs cost the hloc-style
 # map points and recall (7-Scenes s50 recall 0.900 -> 0.817, docs/RESULTS.md "Matcher threshold")
-BASELINE_MATCHING = {"min_cossim": 0.82}
+BASELINE_MATCHING = {"min_cossim": 0.82, "strict_cossim": None}
 
 
 def build_frame_matcher(name: str, load, frames: list, conf: dict | None = None) -> SparseMatcher:

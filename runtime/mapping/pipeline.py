@@ -52,7 +52,7 @@ default_conf = {
 
 # min_score: let the matcher's own filter pass what min_confidence keeps; min_cossim: the mutual-NN threshold the
 # triangulated and fused depths were measured with (XFeat's 0.82; the query-time default is stricter)
-SPARSE_DEFAULTS = {"min_score": 0.05, "min_cossim": 0.82}
+SPARSE_DEFAULTS = {"min_score": 0.05, "min_cossim": 0.82, "strict_cossim": None}
 DENSE_DEFAULTS = {"min_certainty": 0.05, "max_matches": 10**9, "bidirectional": False}
 
 
