@@ -100,8 +100,9 @@ def test_bench_accuracy_min_cossim_checks(seven_scenes, tmp_path, capsys):
     from imloc.tools.bench_accuracy import matching_options
 
     assert matching_options(argparse.Namespace(max_keypoints=None, min_cossim=None)) == {}
-    assert matching_options(argparse.Namespace(max_keypoints=1024, min_cossim=0.9)) == {"max_keypoints": 1024,
-                                                                                         "min_cossim": 0.9}
+    # one fixed threshold for every method: the product's per-pair strict threshold is switched off
+    assert matching_options(argparse.Namespace(max_keypoints=1024, min_cossim=0.9)) == {
+        "max_keypoints": 1024, "min_cossim": 0.9, "strict_cossim": None}
     base = ["bench", "accuracy", str(seven_scenes), "--format", "7scenes", "--split", "s25", "--work", str(tmp_path)]
     assert main([*base, "--min-cossim", "1.5"]) == 2
     assert "--min-cossim must be in [-1, 1]" in capsys.readouterr().err
