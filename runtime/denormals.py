@@ -45,46 +45,38 @@ def supported() -> bool:
     return _LIBM is not None
 
 
-def mxcsr() -> int | None:
-    """The calling thread's MXCSR register (None where unsupported); for tests and diagnostics."""
+def _get_env():
+    """The calling thread's fenv_t as a buffer, or None where unsupported or unreadable."""
     if _LIBM is None:
         return None
     env = ctypes.create_string_buffer(_ENV_BYTES)
-    if _LIBM.fegetenv(env) != 0:
-        return None
-    return int.from_bytes(env.raw[_MXCSR_OFFSET:_MXCSR_OFFSET + 4], "little")
+    return env if _LIBM.fegetenv(env) == 0 else None
+
+
+def mxcsr() -> int | None:
+    """The calling thread's MXCSR register (None where unsupported); for tests and diagnostics."""
+    env = _get_env()
+    return None if env is None else int.from_bytes(env.raw[_MXCSR_OFFSET:_MXCSR_OFFSET + 4], "little")
 
 
 @contextmanager
 def keep_fp_state() -> Iterator[None]:
     """The calling thread's floating-point environment (MXCSR included) is restored when the block ends."""
-    if _LIBM is None:
-        yield
-        return
-    saved = ctypes.create_string_buffer(_ENV_BYTES)
-    ok = _LIBM.fegetenv(saved) == 0
+    saved = _get_env()
     try:
         yield
     finally:
-        if ok:
+        if saved is not None:
             _LIBM.fesetenv(saved)
 
 
 @contextmanager
 def flush_denormals() -> Iterator[None]:
     """Within the block, the calling thread flushes denormal results and inputs to zero."""
-    if _LIBM is None:
+    with keep_fp_state():
+        env = _get_env()
+        if env is not None:
+            bits = int.from_bytes(env.raw[_MXCSR_OFFSET:_MXCSR_OFFSET + 4], "little") | _FTZ_DAZ
+            ctypes.memmove(ctypes.addressof(env) + _MXCSR_OFFSET, bits.to_bytes(4, "little"), 4)
+            _LIBM.fesetenv(env)
         yield
-        return
-    saved = ctypes.create_string_buffer(_ENV_BYTES)
-    if _LIBM.fegetenv(saved) != 0:
-        yield
-        return
-    flushed = ctypes.create_string_buffer(saved.raw, _ENV_BYTES)
-    bits = int.from_bytes(saved.raw[_MXCSR_OFFSET:_MXCSR_OFFSET + 4], "little") | _FTZ_DAZ
-    ctypes.memmove(ctypes.addressof(flushed) + _MXCSR_OFFSET, bits.to_bytes(4, "little"), 4)
-    _LIBM.fesetenv(flushed)
-    try:
-        yield
-    finally:
-        _LIBM.fesetenv(saved)
