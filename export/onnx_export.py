@@ -179,10 +179,6 @@ def export_model(
 
 def run_onnx(path: str | os.PathLike, feeds: dict[str, np.ndarray], threads: int | None = None) -> list[np.ndarray]:
     """One ORT CPU run with the runtime's default session options (for parity checks)."""
-    import onnxruntime as ort
-    from imloc.runtime.denormals import keep_fp_state
-    from imloc.runtime.manifest import Session, session_options
+    from imloc.runtime.manifest import create_session
 
-    with keep_fp_state():
-        session = ort.InferenceSession(str(path), session_options(threads), providers=["CPUExecutionProvider"])
-    return Session(session).run(None, feeds)
+    return create_session(path, threads).run(None, feeds)

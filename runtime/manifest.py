@@ -120,18 +120,22 @@ class Session:
         return getattr(self.session, name)
 
 
-def open_session(models_dir: str | os.PathLike, name: str, manifest: dict | None = None, threads: int | None = None,
-                 providers: list[str] | None = None):
-    """A `Session` (InferenceSession with denormal flushing) for model `name` with the default options."""
+def create_session(path: str | os.PathLike, threads: int | None = None, providers: list[str] | None = None,
+                   inter_threads: int = 1) -> Session:
+    """A `Session` on the graph at `path` with `session_options`: created with the caller's floating-point state
+    kept (ORT may set FTZ/DAZ on the creating thread for good), and noted for `maps.parallel` (no forking after)."""
     import onnxruntime as ort
 
-    manifest = manifest or load_manifest(models_dir)
-    entry = model_entry(manifest, name)
     with keep_fp_state():
-        session = ort.InferenceSession(
-            str(Path(models_dir) / entry["file"]),
-            session_options(threads),
-            providers=providers or ["CPUExecutionProvider"],
-        )
+        session = ort.InferenceSession(str(path), session_options(threads, inter_threads),
+                                       providers=providers or ["CPUExecutionProvider"])
     note_thread_pools_started()
     return Session(session)
+
+
+def open_session(models_dir: str | os.PathLike, name: str, manifest: dict | None = None, threads: int | None = None,
+                 providers: list[str] | None = None) -> Session:
+    """A `Session` (InferenceSession with denormal flushing) for model `name` with the default options."""
+    manifest = manifest or load_manifest(models_dir)
+    entry = model_entry(manifest, name)
+    return create_session(Path(models_dir) / entry["file"], threads, providers)

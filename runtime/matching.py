@@ -99,7 +99,6 @@ class MapImageSource:
             return sum(d.nbytes for d in self._depth.values() if d is not None)
 
 
-
 class FrameImageSource:
     """The `MapImageSource` interface over dataset frames (RGB at each frame's own resolution), for map
     building and the baselines, which match frames before (or without) any map file."""

@@ -14,9 +14,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 from imloc.maps.errors import ModelError
-from imloc.maps.parallel import note_thread_pools_started
-from imloc.runtime.denormals import flush_denormals, keep_fp_state
-from imloc.runtime.manifest import session_options
+from imloc.runtime.manifest import create_session
 
 PROVIDERS = {
     "cpu": "CPUExecutionProvider",
@@ -57,12 +55,9 @@ class OnnxModel:
         self.spec = dict(spec or {})
         if not self.path.is_file():
             raise ModelError(f"model {self.name}: file not found: {self.path}")
-        options = session_options(threads or None, inter_threads)  # 0 / None: all cores
         providers = select_providers(device)
-        try:
-            with keep_fp_state():
-                self.session = ort.InferenceSession(str(self.path), options, providers=providers)
-            note_thread_pools_started()
+        try:  # threads 0 / None: all cores
+            self.session = create_session(self.path, threads or None, providers, inter_threads)
         except Exception as e:  # ORT raises its own exception types for corrupt or unsupported graphs
             raise ModelError(f"model {self.name}: ONNX Runtime cannot load {self.path}: {e}") from e
         self.providers = self.session.get_providers()
@@ -91,8 +86,7 @@ class OnnxModel:
                 raise ModelError(f"model {self.name}: unexpected input {key!r}; inputs: {sorted(self.inputs)}")
             dtype = _ORT_TYPES.get(self.inputs[key].type, None)
             feeds[key] = np.ascontiguousarray(value, dtype=dtype)
-        with flush_denormals():
-            outputs = self.session.run(self.output_names, feeds)
+        outputs = self.session.run(self.output_names, feeds)  # flushes denormals (manifest.Session)
         return dict(zip(self.output_names, outputs))
 
 

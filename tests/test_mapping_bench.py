@@ -13,9 +13,3 @@ def test_bench_depth_unknown_preset(seven_scenes, tmp_path, capsys):
     assert "unknown preset" in capsys.readouterr().err
 
 
-def test_pack_triangulate_needs_models(seven_scenes, tmp_path, capsys):
-    rc = main(["pack", str(seven_scenes), "--format", "7scenes", "--split", "s25", "--preset", "micro",
-               "--depth", "triangulate", "--out", str(tmp_path / "m.imloc"), "--quiet"])
-    assert rc == 2
-    assert "needs a models folder" in capsys.readouterr().err
-    assert not (tmp_path / "m.imloc").exists()

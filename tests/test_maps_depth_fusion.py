@@ -68,9 +68,10 @@ def test_fused_frames_pair_by_name():
         bad[0].load_depth()
 
 
-def test_pack_fused_needs_models(seven_scenes, tmp_path, capsys):
+@pytest.mark.parametrize("depth", ["triangulate", "fused"])
+def test_pack_estimated_depth_needs_models(seven_scenes, tmp_path, capsys, depth):
     rc = main(["pack", str(seven_scenes), "--format", "7scenes", "--split", "s25", "--preset", "micro",
-               "--depth", "fused", "--out", str(tmp_path / "m.imloc"), "--quiet"])
+               "--depth", depth, "--out", str(tmp_path / "m.imloc"), "--quiet"])
     assert rc == 2
     assert "needs a models folder" in capsys.readouterr().err
     assert not (tmp_path / "m.imloc").exists()
