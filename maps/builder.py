@@ -65,8 +65,9 @@ def encode_arrays(
             raise DatasetError(f"{name}: depth must be HxW, got shape {depth.shape}")
         dw, dh = codecs.stored_size(depth.shape[1], depth.shape[0], settings.depth_size)
         small = codecs.resize_depth(depth, dw, dh)
+        enc.depth_range = codecs.stored_depth_range(small, settings.depth_range)
         enc.depth, enc.depth_size, enc.depth_bits = (
-            codecs.encode_depth(small, settings.depth_bits),
+            codecs.encode_depth(small, settings.depth_bits, enc.depth_range),
             (dw, dh),
             settings.depth_bits,
         )

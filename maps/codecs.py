@@ -4,13 +4,15 @@ RGB: Lanczos resize so that the longest side equals the preset size (aspect pres
 upscaled), then lossy JPEG XL at a quality (libjxl's quality scale, mapped to a butteraugli
 distance by `JxlEncoderDistanceFromQuality`).
 
-Depth: metres -> log-quantised codes -> lossless JPEG XL (8-bit grey).
-- Valid depths are positive and finite. Valid depths outside [DEPTH_MIN, DEPTH_MAX] are clipped
-  into the range (the method's choice: a far wall beyond 128 m is still a usable point).
+Depth: metres -> log-quantised codes -> lossless JPEG XL (8- or 16-bit grey).
+- Each image's codes span its own depth range (lo, hi), stored in its record (format version 2):
+  `depth_range_of` takes the valid depths' min and max, so nothing is clipped, any unit works and the
+  step adapts to the scene (an object at 0.5 m gets ~0.1 % steps instead of the fixed range's 2.5 %).
+  Version 1 maps used one fixed range, LEGACY_DEPTH_RANGE = 0.25-128 m, clipping depths outside it.
 - 0, negative, NaN and inf are invalid and get code 0.
-- With `bits` b, valid codes are 1..2^b-1 spread uniformly over log(DEPTH_MIN)..log(DEPTH_MAX);
-  code c decodes to exp(log(DEPTH_MIN) + (c - 1) * step). Rounding to the nearest code gives a
-  relative error of at most exp(step / 2) - 1: 1.24 % at 8 bits, 2.5 % at 7 bits.
+- With `bits` b, valid codes are 1..2^b-1 spread uniformly over log(lo)..log(hi); code c decodes to
+  exp(log(lo) + (c - 1) * step). Rounding to the nearest code gives a relative error of at most
+  exp(step / 2) - 1: 1.24 % at 8 bits over the legacy range.
 """
 
 from __future__ import annotations
@@ -20,9 +22,11 @@ import numpy as np
 
 from .errors import InputError, MapFormatError
 
-DEPTH_MIN = 0.25  # metres
+DEPTH_MIN = 0.25  # metres: the fixed range of format version 1 maps
 DEPTH_MAX = 128.0
-DEPTH_BITS_ALLOWED = (7, 8)
+LEGACY_DEPTH_RANGE = (DEPTH_MIN, DEPTH_MAX)
+DEPTH_BITS_ALLOWED = (7, 8, 16)
+MIN_RANGE_RATIO = 1.001  # hi / lo of a flat depth map, so the log step stays positive
 RGB_EFFORT = 3  # libjxl effort: 3 is ~4x faster than the default 5 and no larger at our sizes
 DEPTH_EFFORT = 2  # lossless effort 2 is ~35 % smaller than 1 and as fast; 5 saves 20 % more at 10x the time
 
@@ -66,44 +70,82 @@ def decode_rgb(blob: bytes | memoryview, width: int, height: int) -> np.ndarray:
     return out
 
 
-def quantize_depth(depth: np.ndarray, bits: int = 8) -> np.ndarray:
-    """float metres HxW -> uint8 codes (0 = invalid, 1..2^bits-1 log-spaced over the depth range)."""
+def depth_range_of(depth: np.ndarray) -> tuple[float, float]:
+    """(lo, hi) of an image's valid depths, as float32 values with lo <= every depth <= hi (the stored
+    range); the legacy range for an image without valid depth."""
+    d = np.asarray(depth, dtype=np.float32)
+    valid = d[np.isfinite(d) & (d > 0)]
+    if valid.size == 0:
+        return LEGACY_DEPTH_RANGE
+    lo, hi = np.float32(valid.min()), np.float32(valid.max())
+    hi = max(hi, np.float32(lo * MIN_RANGE_RATIO))
+    return float(lo), float(hi)
+
+
+def stored_depth_range(depth: np.ndarray, mode: str) -> tuple[float, float]:
+    """The range a map stores for this (already downsized) depth: its own ("image") or the v1 one ("fixed")."""
+    if mode not in ("image", "fixed"):
+        raise InputError(f"depth range mode must be 'image' or 'fixed', got {mode!r}")
+    return depth_range_of(depth) if mode == "image" else LEGACY_DEPTH_RANGE
+
+
+def check_depth_range(depth_range: tuple[float, float]) -> tuple[float, float]:
+    lo, hi = (float(v) for v in depth_range)
+    if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo and hi > lo):
+        raise InputError(f"depth range must be finite with 0 < lo < hi, got {depth_range}")
+    return lo, hi
+
+
+def _log_step(bits: int, depth_range: tuple[float, float]) -> tuple[float, float, int]:
     levels = _levels(bits)
+    lo, hi = check_depth_range(depth_range)
+    return np.log(lo), (np.log(hi) - np.log(lo)) / (levels - 1), levels
+
+
+def quantize_depth(depth: np.ndarray, bits: int = 8, depth_range: tuple[float, float] = LEGACY_DEPTH_RANGE
+                   ) -> np.ndarray:
+    """float metres HxW -> codes (uint8, uint16 at 16 bits; 0 = invalid, 1..2^bits-1 log-spaced over the range,
+    depths outside it clipped)."""
+    log_lo, step, levels = _log_step(bits, depth_range)
     d = np.asarray(depth, dtype=np.float64)
     valid = np.isfinite(d) & (d > 0)
-    logd = np.log(np.clip(np.where(valid, d, DEPTH_MIN), DEPTH_MIN, DEPTH_MAX))
-    step = (np.log(DEPTH_MAX) - np.log(DEPTH_MIN)) / (levels - 1)
-    codes = 1 + np.rint((logd - np.log(DEPTH_MIN)) / step)
-    return np.where(valid, codes, 0).astype(np.uint8)
+    logd = np.log(np.where(valid, d, 1.0))
+    codes = np.clip(1 + np.rint((logd - log_lo) / step), 1, levels)
+    return np.where(valid, codes, 0).astype(_code_dtype(bits))
 
 
-def dequantize_depth(codes: np.ndarray, bits: int = 8) -> np.ndarray:
-    """uint8 codes -> float32 metres, 0.0 where the code is 0."""
-    levels = _levels(bits)
-    step = (np.log(DEPTH_MAX) - np.log(DEPTH_MIN)) / (levels - 1)
-    table = np.zeros(256, np.float32)
-    table[1 : levels + 1] = np.exp(np.log(DEPTH_MIN) + np.arange(levels) * step)
+def dequantize_depth(codes: np.ndarray, bits: int = 8, depth_range: tuple[float, float] = LEGACY_DEPTH_RANGE
+                     ) -> np.ndarray:
+    """codes -> float32 metres, 0.0 where the code is 0."""
+    log_lo, step, levels = _log_step(bits, depth_range)
+    table = np.zeros(levels + 1, np.float32)
+    table[1:] = np.exp(log_lo + np.arange(levels) * step)
     return table[codes]
 
 
-def encode_depth(depth: np.ndarray, bits: int = 8) -> bytes:
+def encode_depth(depth: np.ndarray, bits: int = 8, depth_range: tuple[float, float] = LEGACY_DEPTH_RANGE) -> bytes:
     """float32 metres HxW -> lossless JPEG XL of the log codes."""
     if depth.ndim != 2:
         raise InputError(f"depth must be HxW, got shape {depth.shape}")
-    codes = quantize_depth(depth, bits)
+    codes = quantize_depth(depth, bits, depth_range)
     return bytes(imagecodecs.jpegxl_encode(codes, level=101, effort=DEPTH_EFFORT, lossless=True, numthreads=1))
 
 
-def decode_depth(blob: bytes | memoryview, width: int, height: int, bits: int = 8) -> np.ndarray:
+def decode_depth(blob: bytes | memoryview, width: int, height: int, bits: int = 8,
+                 depth_range: tuple[float, float] = LEGACY_DEPTH_RANGE) -> np.ndarray:
     """Lossless JPEG XL codes -> float32 metres HxW (0.0 = invalid)."""
-    codes = np.empty((height, width), np.uint8)
+    codes = np.empty((height, width), _code_dtype(bits))
     try:
         imagecodecs.jpegxl_decode(blob, out=codes, numthreads=1)
     except (ValueError, RuntimeError) as e:
         raise MapFormatError(f"undecodable depth blob ({width}x{height}): {e}") from None
     if codes.max(initial=0) > _levels(bits):
         raise MapFormatError(f"depth codes exceed {bits}-bit range")
-    return dequantize_depth(codes, bits)
+    return dequantize_depth(codes, bits, depth_range)
+
+
+def _code_dtype(bits: int) -> type:
+    return np.uint16 if bits > 8 else np.uint8
 
 
 def resize_depth(

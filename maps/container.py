@@ -1,6 +1,7 @@
 """The `*.imloc` map container: one file, memory-mapped, decoded lazily, edited atomically.
 
-Layout (all integers little-endian), version 1:
+Layout (all integers little-endian), version 2 (version 1 is still read: its records lack the depth
+range, and its depth codes span the fixed LEGACY_DEPTH_RANGE):
 
     [0, 96)            header (see HEADER below), crc32-protected
     [96, toc_offset)   blobs: JPEG XL RGB, JPEG XL depth codes, fp16 descriptor sets, back to back
@@ -15,6 +16,7 @@ TOC, checked whenever the blob is read (and by `MapReader.verify()` for all). Op
 header and the TOC (the records stay in the memory map), so its memory does not grow with the image
 data. Nothing is unpickled or evaluated: the TOC is numbers, UTF-8 and JSON, validated field by field.
 
+Each record holds the depth range (lo, hi) its depth codes span (`codecs`: per image, float32).
 Descriptor set `name` is one blob of float16 [num_images, dim] in image order.
 """
 
@@ -39,7 +41,8 @@ from .errors import ImlocError, InputError, MapFormatError
 from .geometry import CAMERA_MODELS, Camera, qvec_to_rotmat, rotmat_to_qvec
 
 MAGIC = b"IMLOCMAP"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 # magic, version, header size, num_images, toc_offset, records_size, names_size, meta_size,
 # record size, reserved, toc digest (blake2b-128), reserved, crc32 of the preceding 92 bytes
 HEADER = struct.Struct("<8sII QQQQQ II 16s 12s I")
@@ -48,7 +51,7 @@ assert HEADER.size == 96
 # Camera model ids are part of the file format: append only.
 CAMERA_MODEL_IDS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
 MAX_CAMERA_PARAMS = 8
-RECORD = np.dtype(
+RECORD_V1 = np.dtype(
     [
         ("name_offset", "<u8"),
         ("name_size", "<u4"),
@@ -73,6 +76,8 @@ RECORD = np.dtype(
         ("depth_digest", "u1", (16,)),
     ]
 )
+RECORD = np.dtype(RECORD_V1.descr + [("depth_min", "<f4"), ("depth_max", "<f4")])
+RECORDS = {1: RECORD_V1, 2: RECORD}
 MAX_SIDE = 16384  # pixels, RGB and depth
 MAX_META_BYTES = 16 << 20
 MAX_NAME_BYTES = 4096
@@ -105,6 +110,7 @@ class MapImage:
     rgb_size: tuple[int, int]
     depth_size: tuple[int, int] | None
     depth_bits: int | None
+    depth_range: tuple[float, float] | None = None  # (lo, hi) metres the depth codes span
 
 
 @dataclass
@@ -120,6 +126,7 @@ class EncodedImage:
     depth: bytes | None = None
     depth_size: tuple[int, int] | None = None
     depth_bits: int = 8
+    depth_range: tuple[float, float] = codecs.LEGACY_DEPTH_RANGE
 
 
 # --------------------------------------------------------------------------------------------- reading
@@ -161,13 +168,16 @@ class MapReader:
             raise self._fail(f"not an imloc map (magic {magic!r}, expected {MAGIC!r})")
         if zlib.crc32(head[: HEADER.size - 4]) != crc:
             raise self._fail("header checksum mismatch (corrupted header)")
-        if version != FORMAT_VERSION:
-            raise self._fail(f"unsupported format version {version} (this build reads version {FORMAT_VERSION})")
-        if header_size != HEADER.size or record_size != RECORD.itemsize or reserved0 or any(reserved1):
-            raise self._fail("header fields inconsistent with format version 1")
+        if version not in READABLE_VERSIONS:
+            raise self._fail(f"unsupported format version {version} (this build reads versions "
+                             f"{', '.join(map(str, READABLE_VERSIONS))})")
+        self.version = int(version)
+        record_dtype = RECORDS[self.version]
+        if header_size != HEADER.size or record_size != record_dtype.itemsize or reserved0 or any(reserved1):
+            raise self._fail(f"header fields inconsistent with format version {version}")
         if toc_offset < HEADER.size or toc_offset % 8 or toc_offset > self.file_size:
             raise self._fail(f"TOC offset {toc_offset} outside the file ({self.file_size} bytes)")
-        if n > (self.file_size - toc_offset) // RECORD.itemsize or records_size != n * RECORD.itemsize:
+        if n > (self.file_size - toc_offset) // record_dtype.itemsize or records_size != n * record_dtype.itemsize:
             raise self._fail(f"image count {n} does not fit the file (truncated or corrupted)")
         if meta_size > MAX_META_BYTES or names_size > n * MAX_NAME_BYTES:
             raise self._fail("absurd TOC section sizes")
@@ -182,7 +192,7 @@ class MapReader:
             toc.release()
         self.num_images = int(n)
         self.toc_offset = int(toc_offset)
-        self.records = np.frombuffer(self._mm, RECORD, count=n, offset=toc_offset)
+        self.records = np.frombuffer(self._mm, record_dtype, count=n, offset=toc_offset)
         self._names_offset = toc_offset + records_size
         self._names_size = names_size
         meta_at = self._names_offset + names_size
@@ -221,9 +231,17 @@ class MapReader:
         self._check_pixels_per_byte(d["depth_width"], d["depth_height"], d["depth_nbytes"], "depth")
         if not np.all(np.isin(d["depth_bits"], codecs.DEPTH_BITS_ALLOWED)):
             raise self._fail(f"depth bits must be one of {codecs.DEPTH_BITS_ALLOWED}")
+        if self.version >= 2:
+            lo, hi = d["depth_min"], d["depth_max"]
+            if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo > 0) and np.all(hi > lo)):
+                raise self._fail("depth ranges must be finite with 0 < lo < hi")
+        elif np.any(d["depth_bits"] > 8):
+            raise self._fail("format version 1 stores 7- or 8-bit depth only")
         nd = r[r["has_depth"] == 0]
         if np.any(nd["depth_nbytes"]) or np.any(nd["depth_offset"]) or np.any(nd["depth_width"]):
             raise self._fail("depth fields set on an image without depth")
+        if self.version >= 2 and (np.any(nd["depth_min"]) or np.any(nd["depth_max"])):
+            raise self._fail("depth range set on an image without depth")
 
     def _check_sides(self, w: np.ndarray, h: np.ndarray, kind: str) -> None:
         if np.any(w < 1) or np.any(h < 1) or np.any(w > MAX_SIDE) or np.any(h > MAX_SIDE):
@@ -345,7 +363,13 @@ class MapReader:
             rgb_size=(int(rec["rgb_width"]), int(rec["rgb_height"])),
             depth_size=(int(rec["depth_width"]), int(rec["depth_height"])) if has_depth else None,
             depth_bits=int(rec["depth_bits"]) if has_depth else None,
+            depth_range=self._depth_range(rec) if has_depth else None,
         )
+
+    def _depth_range(self, rec) -> tuple[float, float]:
+        if self.version == 1:
+            return codecs.LEGACY_DEPTH_RANGE
+        return float(rec["depth_min"]), float(rec["depth_max"])
 
     def rgb_camera(self, i: int | str) -> Camera:
         im = self.image(i)
@@ -388,7 +412,7 @@ class MapReader:
             return None
         w, h, bits = int(rec["depth_width"]), int(rec["depth_height"]), int(rec["depth_bits"])
         try:
-            return codecs.decode_depth(blob, w, h, bits)
+            return codecs.decode_depth(blob, w, h, bits, self._depth_range(rec))
         except MapFormatError as e:
             raise self._fail(f"image {i}: {e}") from None
 
@@ -503,6 +527,7 @@ class _Entry:
     depth_size: tuple[int, int] | None
     depth: bytes | tuple[int, int, bytes] | None
     depth_bits: int
+    depth_range: tuple[float, float]
 
 
 class MapWriter:
@@ -534,6 +559,7 @@ class MapWriter:
                         (int(rec["depth_offset"]), int(rec["depth_nbytes"]), bytes(rec["depth_digest"]))
                         if has_depth else None,
                         int(rec["depth_bits"]) if has_depth else 8,
+                        base._depth_range(rec),
                     )
                 )  # fmt: skip
                 self._name_set.add(im.name)
@@ -584,12 +610,13 @@ class MapWriter:
         has_depth = image.depth is not None
         if has_depth and image.depth_bits not in codecs.DEPTH_BITS_ALLOWED:
             raise InputError(f"depth bits must be one of {codecs.DEPTH_BITS_ALLOWED}")
+        depth_range = codecs.check_depth_range(image.depth_range) if has_depth else codecs.LEGACY_DEPTH_RANGE
         q = rotmat_to_qvec(R)
         self._entries.append(
             _Entry(
                 image.name, image.camera, q / np.linalg.norm(q), t, tuple(image.rgb_size), bytes(image.rgb),
                 tuple(image.depth_size) if has_depth else None, bytes(image.depth) if has_depth else None,
-                image.depth_bits,
+                image.depth_bits, depth_range,
             )
         )  # fmt: skip
         self._name_set.add(image.name)
@@ -685,6 +712,7 @@ class MapWriter:
                 rec["depth_width"], rec["depth_height"] = e.depth_size
                 rec["depth_offset"], rec["depth_nbytes"], d = put(e.depth)
                 rec["depth_digest"] = np.frombuffer(d, np.uint8)
+                rec["depth_min"], rec["depth_max"] = e.depth_range
         sets = {}
         for name in sorted(self._descriptors):
             ds = self._descriptors[name]

@@ -10,7 +10,10 @@ from __future__ import annotations
 import re
 from dataclasses import asdict, dataclass, replace
 
+from .codecs import DEPTH_BITS_ALLOWED
 from .errors import InputError
+
+DEPTH_RANGES = ("image", "fixed")  # see codecs.stored_depth_range
 
 
 @dataclass(frozen=True)
@@ -23,6 +26,7 @@ class MapSettings:
     depth_size: int = 560
     depth_bits: int = 8
     stride: int = 1
+    depth_range: str = "image"  # "image": codes span each image's own depth range; "fixed": 0.25-128 m (v1)
 
     def __post_init__(self) -> None:
         for field in ("rgb_size", "depth_size", "stride"):
@@ -30,8 +34,10 @@ class MapSettings:
                 raise InputError(f"{field} must be a positive integer, got {getattr(self, field)!r}")
         if not 1 <= self.quality <= 100:
             raise InputError(f"JPEG XL quality must be in 1..100, got {self.quality}")
-        if self.depth_bits not in (7, 8):
-            raise InputError(f"depth bits must be 7 or 8, got {self.depth_bits}")
+        if self.depth_bits not in DEPTH_BITS_ALLOWED:
+            raise InputError(f"depth bits must be one of {DEPTH_BITS_ALLOWED}, got {self.depth_bits}")
+        if self.depth_range not in DEPTH_RANGES:
+            raise InputError(f"depth range must be one of {', '.join(DEPTH_RANGES)}, got {self.depth_range!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -121,16 +127,17 @@ class BudgetEstimator:
         return self._rgb[key]
 
     def depth_bytes(self, s: MapSettings) -> float:
-        from .codecs import encode_depth, resize_depth, stored_size
+        from .codecs import encode_depth, resize_depth, stored_depth_range, stored_size
 
-        key = (s.depth_size, s.depth_bits)
+        key = (s.depth_size, s.depth_bits, s.depth_range)
         if key not in self._depth:
             sizes = []
             for _, depth in self.samples:
                 if depth is None:
                     continue
                 w, h = stored_size(depth.shape[1], depth.shape[0], s.depth_size)
-                sizes.append(len(encode_depth(resize_depth(depth, w, h), s.depth_bits)))
+                small = resize_depth(depth, w, h)
+                sizes.append(len(encode_depth(small, s.depth_bits, stored_depth_range(small, s.depth_range))))
             self._depth[key] = sum(sizes) / len(sizes) if sizes else 0.0
         return self._depth[key]
 

@@ -34,18 +34,44 @@ def test_depth_codes_invalid_and_clipped():
     assert back[1, 0] == pytest.approx(0.25) and back[1, 3] == pytest.approx(128.0)
 
 
-@pytest.mark.parametrize("bits", [8, 7])
-def test_depth_blob_round_trip_is_lossless_on_codes(bits):
+@pytest.mark.parametrize("bits", [8, 7, 16])
+@pytest.mark.parametrize("own_range", [False, True])
+def test_depth_blob_round_trip_is_lossless_on_codes(bits, own_range):
     rng = np.random.default_rng(1)
     d = np.exp(rng.uniform(np.log(0.3), np.log(100), (37, 53))).astype(np.float32)
     d[rng.random(d.shape) < 0.2] = 0
-    blob = codecs.encode_depth(d, bits)
-    back = codecs.decode_depth(blob, 53, 37, bits)
-    expected = codecs.dequantize_depth(codecs.quantize_depth(d, bits), bits)
+    r = codecs.depth_range_of(d) if own_range else codecs.LEGACY_DEPTH_RANGE
+    blob = codecs.encode_depth(d, bits, r)
+    back = codecs.decode_depth(blob, 53, 37, bits, r)
+    expected = codecs.dequantize_depth(codecs.quantize_depth(d, bits, r), bits, r)
     assert np.array_equal(back, expected)
     assert np.array_equal(back == 0, d == 0)
     with pytest.raises(MapFormatError):
         codecs.decode_depth(blob, 52, 37, bits)  # size from the TOC disagrees with the blob
+
+
+@pytest.mark.parametrize("scale", [1e-3, 0.01, 1.0, 1e3, 1e5])
+def test_own_depth_range_never_clips_and_bounds_the_error(scale):
+    """Scenes nearer than 0.25 m, farther than 128 m or in arbitrary units: no clipping, and the error is half a
+    log step over the image's own range (far below the fixed range's 1.24 % for a shallow scene)."""
+    rng = np.random.default_rng(2)
+    d = (scale * np.exp(rng.uniform(np.log(0.5), np.log(0.7), (40, 60)))).astype(np.float32)
+    lo, hi = codecs.depth_range_of(d)
+    assert lo == d.min() and hi == d.max()
+    for bits in (8, 16):
+        back = codecs.dequantize_depth(codecs.quantize_depth(d, bits, (lo, hi)), bits, (lo, hi))
+        rel = np.abs(back - d) / d
+        bound = np.exp(np.log(hi / lo) / ((1 << bits) - 2) / 2) - 1
+        assert rel.max() <= bound * 1.001 + 1e-6 and bound < 0.001
+
+
+def test_depth_range_validated():
+    assert codecs.depth_range_of(np.zeros((3, 3))) == codecs.LEGACY_DEPTH_RANGE
+    lo, hi = codecs.depth_range_of(np.full((3, 3), 2.0))  # flat depth still gets a positive step
+    assert lo == 2.0 and hi > lo
+    for bad in [(0.0, 1.0), (2.0, 1.0), (1.0, np.inf)]:
+        with pytest.raises(InputError, match="depth range"):
+            codecs.quantize_depth(np.ones((2, 2)), 8, bad)
 
 
 def test_depth_bits_validated():

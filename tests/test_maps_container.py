@@ -48,7 +48,8 @@ def test_round_trip(small_map, frames):
             depth = m.depth(f.name)
             assert np.array_equal(depth > 0, small > 0) and (depth > 0).mean() > 0.3
             rel = np.abs(depth[small > 0] - small[small > 0]) / small[small > 0]
-            assert rel.max() <= 0.014
+            lo, hi = m.images[i].depth_range
+            assert rel.max() <= (np.exp(np.log(hi / lo) / 254 / 2) - 1) * 1.001 < 0.014
             assert m.rgb_camera(i) == f.camera.scaled(32, 24)
             assert m.depth_camera(f.name) == f.camera.scaled(16, 12)
         m.verify(decode=True)
@@ -64,8 +65,61 @@ def test_seven_bit_depth(tmp_path, frames):
         small = codecs.resize_depth(f.depth, 16, 12)
         depth = m.depth(0)
         assert m.images[0].depth_bits == 7
+        lo, hi = m.images[0].depth_range
+        assert (lo, hi) == codecs.depth_range_of(small)  # the image's own range, stored in its record
         rel = np.abs(depth[small > 0] - small[small > 0]) / small[small > 0]
-        assert 0.014 < rel.max() <= 0.026  # coarser than 8 bits, within the 7-bit bound
+        half_step = np.exp(np.log(hi / lo) / 126 / 2) - 1  # 7 bits: 127 codes over the image's range
+        assert 0.5 * half_step < rel.max() <= half_step * 1.001
+        assert half_step < 0.5 * (np.exp(np.log(128 / 0.25) / 254 / 2) - 1)  # finer than 8 bits over 0.25-128 m
+
+
+def test_fixed_depth_range_reproduces_version_1_codes(tmp_path, frames):
+    path = tmp_path / "fixed.imloc"
+    builder.pack(frames, path, MapSettings(32, 80, 16, depth_range="fixed"), workers=1, progress=False)
+    with C.open_map(path) as m:
+        f = next(f for f in frames if f.name == m.names[0])
+        small = codecs.resize_depth(f.depth, 16, 12)
+        assert m.images[0].depth_range == codecs.LEGACY_DEPTH_RANGE
+        assert np.array_equal(m.depth(0), codecs.dequantize_depth(codecs.quantize_depth(small, 8), 8))
+
+
+def test_reads_format_version_1(tmp_path, frames):
+    """A version 1 file (no depth range in the records, codes over 0.25-128 m) opens and decodes as before."""
+    v2 = tmp_path / "v2.imloc"
+    builder.pack(frames, v2, MapSettings(32, 80, 16, depth_range="fixed"), workers=1, progress=False)
+    v1 = tmp_path / "v1.imloc"
+    write_version_1(v2, v1)
+    with C.open_map(v1) as old, C.open_map(v2) as new:
+        assert old.version == 1 and new.version == 2
+        old.verify(decode=True)
+        for i in range(len(new)):
+            assert np.array_equal(old.depth(i), new.depth(i)) and np.array_equal(old.rgb(i), new.rgb(i))
+            assert old.images[i].depth_range == codecs.LEGACY_DEPTH_RANGE
+        # editing a version 1 map writes version 2 with the legacy range: same depths
+        C.add_descriptor_set(v1, "d", np.ones((len(old), 4)))
+    with C.open_map(v1) as edited, C.open_map(v2) as new:
+        assert edited.version == 2 and np.array_equal(edited.depth(0), new.depth(0))
+
+
+def write_version_1(src, dst):
+    """Rewrite a version 2 map as version 1: drop the records' depth range, fix sizes and checksums."""
+    import struct
+    import zlib
+    from pathlib import Path
+
+    data = bytearray(Path(src).read_bytes())
+    fields = list(C.HEADER.unpack(bytes(data[: C.HEADER.size])))
+    n, toc_offset, records_size = fields[3], fields[4], fields[5]
+    records = np.frombuffer(bytes(data[toc_offset : toc_offset + records_size]), C.RECORD)
+    old = np.zeros(n, C.RECORD_V1)
+    for name in C.RECORD_V1.names:
+        old[name] = records[name]
+    rest = bytes(data[toc_offset + records_size :])
+    toc = old.tobytes() + rest
+    fields[1], fields[5], fields[8], fields[10] = 1, old.nbytes, C.RECORD_V1.itemsize, C.digest(toc)
+    head = C.HEADER.pack(*fields)
+    head = head[:-4] + struct.pack("<I", zlib.crc32(head[:-4]))
+    Path(dst).write_bytes(head + bytes(data[C.HEADER.size : toc_offset]) + toc)
 
 
 def test_images_without_depth(tmp_path):
