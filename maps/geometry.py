@@ -125,3 +125,31 @@ def pose_errors(R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np
     dt = float(np.linalg.norm(camera_center(R_est, t_est) - camera_center(R_gt, t_gt)))
     cos = (np.trace(np.asarray(R_est) @ np.asarray(R_gt).T) - 1.0) / 2.0
     return dt, float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def scene_depth_from_poses(Rs: np.ndarray, ts: np.ndarray, min_angle_deg: float = 5.0, max_cameras: int = 256
+                           ) -> float | None:
+    """Typical distance from the cameras to what they look at, from poses alone: the median, over camera pairs
+    whose optical axes differ by `min_angle_deg`..120 deg, of where the two axes pass closest (distance along
+    each axis, both in front). None when no pair converges (e.g. all axes parallel).
+
+    Rs [N, 3, 3], ts [N, 3] world-to-camera; at most `max_cameras` evenly spaced cameras are used (O(n^2)).
+    Sets the scale of everything that must not assume metres or a room: covisibility's depth sampling,
+    scene-relative error thresholds.
+    """
+    Rs, ts = np.asarray(Rs, np.float64).reshape(-1, 3, 3), np.asarray(ts, np.float64).reshape(-1, 3)
+    keep = np.unique(np.linspace(0, len(Rs) - 1, min(len(Rs), max_cameras)).round().astype(int)) if len(Rs) else []
+    Rs, ts = Rs[keep], ts[keep]
+    c = -np.einsum("nji,nj->ni", Rs, ts)  # centres
+    a = Rs[:, 2, :]  # unit optical axes
+    # closest points c_i + s a_i, c_j + u a_j: solve [1 -b; b -1] [s u] = [a_i.w, a_j.w], w = c_j - c_i
+    b = a @ a.T
+    w = c[None, :, :] - c[:, None, :]
+    d, e = np.einsum("ik,ijk->ij", a, w), np.einsum("jk,ijk->ij", a, w)
+    den = 1.0 - b**2
+    ok = (b < np.cos(np.radians(min_angle_deg))) & (b > np.cos(np.radians(120.0)))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (d - b * e) / den
+        u = (b * d - e) / den
+    ok &= (s > 0) & (u > 0)
+    return float(np.median(s[ok])) if ok.any() else None

@@ -221,6 +221,7 @@ def summarize_run(name: str, run: dict, dataset, queries: list) -> tuple[dict, o
 
 
 def run(args: argparse.Namespace) -> int:
+    from imloc.maps.geometry import scene_depth_from_poses
     from imloc.maps.readers import read_dataset
     from imloc.maps.results import write_results
     from imloc.tools.jsonout import emit_json
@@ -260,6 +261,7 @@ def run(args: argparse.Namespace) -> int:
                 runs[f"{method}/{matcher}"] = {"error": str(e)}
 
     rows, curves = [], {}
+    depth = scene_depth_from_poses(np.array([f.R for f in dataset.mapping]), np.array([f.t for f in dataset.mapping]))
     options = "".join(f"-{k}{v}" for k, v in matching_options(args).items())  # keep runs with other options apart
     results_dir = args.work / "results" / _safe(f"{dataset.name}-{args.split or 'all'}{options}")
     for method, matcher in plan:
@@ -271,6 +273,8 @@ def run(args: argparse.Namespace) -> int:
             rows.append({"name": name, "error": r["error"]})
             continue
         row, errors = summarize_run(name, r, dataset, queries)
+        if depth and row["median_trans_m"] is not None:
+            row["median_trans_rel"] = row["median_trans_m"] / depth
         path = results_dir / f"{_safe(name)}.txt"
         path.parent.mkdir(parents=True, exist_ok=True)
         write_results(path, r["poses"])
@@ -285,6 +289,7 @@ def run(args: argparse.Namespace) -> int:
         "num_queries": len(queries),
         "num_map_images": len(dataset.mapping),
         "thresholds": [list(t) for t in dataset.recall_thresholds],
+        "scene_depth": depth,  # from the map poses; median_trans_rel = median_trans_m / this
         "topk": args.topk,
         "matchers": args.matchers,
         "max_keypoints": args.max_keypoints,
@@ -312,7 +317,7 @@ def _safe(name: str) -> str:
 
 def print_table(rows: list[dict], file=sys.stdout) -> None:
     keys = next((list(r["recall"]) for r in rows if "recall" in r), [])
-    head = f"{'method':<28} {'med dt':>9} {'med dR':>8} " + " ".join(f"{k:>12}" for k in keys) + \
+    head = f"{'method':<28} {'med dt':>9} {'rel':>7} {'med dR':>8} " + " ".join(f"{k:>12}" for k in keys) + \
         f" {'map':>10} {'query':>8}"
     print(head, file=file)
     for r in rows:
@@ -321,8 +326,10 @@ def print_table(rows: list[dict], file=sys.stdout) -> None:
             continue
         dt = "-" if r["median_trans_m"] is None else f"{100 * r['median_trans_m']:.2f}cm"
         dr = "-" if r["median_rot_deg"] is None else f"{r['median_rot_deg']:.2f}°"
+        rel = f"{100 * r['median_trans_rel']:.2f}%" if r.get("median_trans_rel") is not None else "-"
         rec = " ".join(f"{r['recall'][k]:>12.3f}" for k in keys)
-        print(f"{r['name']:<28} {dt:>9} {dr:>8} {rec} {r['map_bytes'] / 1e6:>8.3f}MB {r['query_s']:>7.2f}s", file=file)
+        size = f"{r['map_bytes'] / 1e6:>8.3f}MB"
+        print(f"{r['name']:<28} {dt:>9} {rel:>7} {dr:>8} {rec} {size} {r['query_s']:>7.2f}s", file=file)
 
 
 def plot_cdf(curves: dict, dataset, split: str | None, path: Path) -> None:

@@ -29,7 +29,7 @@ from pathlib import Path
 
 from imloc.maps.errors import DatasetError, ImlocError
 from imloc.maps.geometry import CAMERA_MODELS, Camera
-from imloc.maps.metrics import GENERIC_THRESHOLDS
+from imloc.maps.metrics import scene_thresholds
 
 from .base import Dataset, Frame, read_depth_file, rigid_from_qt, sort_frames
 
@@ -94,11 +94,7 @@ def read_list(path: Path, split: str | None = None) -> Dataset:
         frames[role].append(frame)
     if not seen:
         raise DatasetError(f"{path} lists no images")
-    return Dataset(
-        path.stem,
-        "list",
-        path.parent,
-        sort_frames(frames["mapping"]),
-        sort_frames(frames["query"]),
-        list(GENERIC_THRESHOLDS),
-    )
+    mapping = sort_frames(frames["mapping"])
+    # `imloc.list` is the conventional file name: the folder names the dataset (results and caches are keyed by it)
+    name = path.parent.name if path.stem == "imloc" else path.stem
+    return Dataset(name, "list", path.parent, mapping, sort_frames(frames["query"]), scene_thresholds(mapping))

@@ -1,7 +1,9 @@
 """Which map images to match each map image with: by pose (shared view volume, viewing angle, parallax)
 and, where global descriptors exist, by retrieval similarity.
 
-Shared view volume: a grid of the image's pixel rays is sampled at log-spaced depths over `depth_range`;
+Shared view volume: a grid of the image's pixel rays is sampled at log-spaced depths over `depth_range`
+(default: `DEPTH_RANGE_FACTOR` around the scene depth the poses imply, `geometry.scene_depth_from_poses`, so a
+room, an object at arm's length, a courtyard and a scene without metric scale are all sampled where they are);
 the overlap with another view is the fraction of those points it sees (in front, inside its image). A view
 must see at least `min_overlap` of them, look within `max_view_angle_deg` of the same direction, and see the
 shared points under a median parallax of at least `min_parallax_deg` (a too short baseline fixes no depth).
@@ -15,17 +17,30 @@ import warnings
 
 import numpy as np
 from imloc.maps.errors import InputError
-from imloc.maps.geometry import Camera, camera_center
+from imloc.maps.geometry import Camera, camera_center, scene_depth_from_poses
 
 default_conf = {
     "max_covisible": 20,  # matched views per image (the method uses up to 50); 6 or 10 localize worse on s25
-    "depth_range": (0.5, 8.0),  # metres: where scene points may be (indoor default; scale it for outdoor maps)
+    "depth_range": None,  # (near, far) in the poses' unit; None: from the poses (see module doc)
     "samples": (8, 6, 6),  # pixel grid columns, rows, depths
     "min_overlap": 0.1,
     "max_view_angle_deg": 70.0,
     "min_parallax_deg": 1.0,
     "good_parallax_deg": 8.0,  # ranking: overlap x min(1, parallax / this); depth error falls with parallax
 }
+# Sampled depths span scene depth / 4 .. x 4: on 7-Scenes (1.27 m from the poses) that is 0.32-5.1 m, the room
+FALLBACK_DEPTH_RANGE = (0.5, 8.0)  # no converging camera pair: the indoor range this module used to assume
+DEPTH_RANGE_FACTOR = 4.0
+
+
+def depth_range_from_poses(Rs: np.ndarray, ts: np.ndarray) -> tuple[float, float]:
+    """(near, far) to sample view volumes at: DEPTH_RANGE_FACTOR around the poses' scene depth."""
+    d = scene_depth_from_poses(Rs, ts)
+    if d is None:
+        warnings.warn("covisibility: no two cameras' axes converge, so the scene depth is unknown; sampling "
+                      f"{FALLBACK_DEPTH_RANGE} (set covisibility.depth_range)", stacklevel=3)
+        return FALLBACK_DEPTH_RANGE
+    return d / DEPTH_RANGE_FACTOR, d * DEPTH_RANGE_FACTOR
 
 
 def view_points(camera: Camera, R: np.ndarray, t: np.ndarray, conf: dict) -> np.ndarray:
@@ -58,6 +73,11 @@ def covisible_images(cameras: list[Camera], poses: list[tuple[np.ndarray, np.nda
     Rs = np.array([np.asarray(R, np.float64) for R, _ in poses]).reshape(n, 3, 3)
     ts = np.array([np.asarray(t, np.float64) for _, t in poses]).reshape(n, 3)
     centers = np.array([camera_center(R, t) for R, t in zip(Rs, ts)]).reshape(n, 3)
+    if conf["depth_range"] is None:
+        conf["depth_range"] = depth_range_from_poses(Rs, ts)
+    near, far = (float(v) for v in conf["depth_range"])
+    if not (np.isfinite(near) and np.isfinite(far) and 0 < near < far):
+        raise InputError(f"covisibility depth_range must be 0 < near < far, got {conf['depth_range']}")
     axes = Rs[:, 2, :]  # optical axes in the world
     cos_view = np.cos(np.radians(conf["max_view_angle_deg"]))
     min_par = np.radians(conf["min_parallax_deg"])
