@@ -5,10 +5,12 @@ Each query is matched once per matching setting (the Localizer's own retrieval a
 `--depth-base` map of the preset, from `imloc bench accuracy`'s WORK/maps); every variant then re-runs lifting
 and LO-RANSAC with its own depth source and options over `--seeds` seeds. Variants: `NAME=JSON`, where JSON
 is a Localizer config (`{"ransac": {"max_reproj_error": 6.0}}`) plus an optional `"depth"`: `sensor`,
-`triangulate` or `fused` (the preset's map with that depth, which must exist; the maps share their RGB, so the
-cached matches hold for all). The first variant is the reference: for each other one the paired per-query
-difference of seed-averaged errors is reported (median, and how many queries it improves). Medians of a few
-dozen queries move by ~0.1 cm with the seed alone (docs/RESULTS.md), hence the seeds and the pairing.
+`triangulate` or `fused` (the preset's map with that depth, which must exist), or `"map": FILE`, any map packed
+from the same frames at the same RGB settings (e.g. `imloc pack --depth-range fixed` or `--depth-bits 16`): the
+maps share their RGB, so the cached matches hold for all. The first variant is the reference: for each other one
+the paired per-query difference of seed-averaged errors is reported (median, and how many queries it improves).
+Medians of a few dozen queries move by ~0.1 cm with the seed alone (docs/RESULTS.md), hence the seeds and the
+pairing.
 """
 
 from __future__ import annotations
@@ -55,6 +57,8 @@ def parse_variants(items: list[str]) -> list[tuple[str, dict]]:
             raise InputError(f"variant {name}: not JSON ({e.msg})") from None
         if not isinstance(conf, dict):
             raise InputError(f"variant {name}: JSON must be an object, got {text!r}")
+        if not isinstance(conf.get("map", ""), str):
+            raise InputError(f"variant {name}: map must be a file path")
         if conf.get("depth", "sensor") not in DEPTHS:
             raise InputError(f"variant {name}: depth must be one of {', '.join(DEPTHS)}, got {conf['depth']!r}")
         out.append((name, conf))
@@ -120,6 +124,9 @@ def run(args: argparse.Namespace) -> int:
     for name, conf in tqdm(variants, desc="variants", unit="variant"):
         conf = dict(conf)
         depth = conf.pop("depth", "sensor")
+        variant_map = Path(conf.pop("map")) if "map" in conf else map_path(depth)
+        if not variant_map.is_file():
+            raise InputError(f"variant {name}: map {variant_map} does not exist")
         base = {"device": "cpu", "retrieval": {"topk": args.topk}}
         key = json.dumps(conf.get("matching", {}), sort_keys=True)
         if key not in cached:
@@ -129,13 +136,13 @@ def run(args: argparse.Namespace) -> int:
             print(f"matched {len(queries)} queries ({key}) in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
         per_seed = []
         for seed in range(args.seeds):
-            loc = Localizer(map_path(depth), models, {**base, **conf, "seed": seed})
+            loc = Localizer(variant_map, models, {**base, **conf, "seed": seed})
             errors = compute_errors(localize_cached(loc, cached[key], queries), gt)
             per_seed.append((errors, summarize(errors, dataset.recall_thresholds or [(0.05, 5.0)])))
         trans = np.mean([np.minimum(e.trans_m, 1.0) for e, _ in per_seed], axis=0)  # a miss counts as 1 m
         rot = np.mean([np.minimum(e.rot_deg, 180.0) for e, _ in per_seed], axis=0)
         medians = [s["median_trans_m"] if s["median_trans_m"] is not None else np.inf for _, s in per_seed]
-        row = {"name": name, "depth": depth, "config": conf,
+        row = {"name": name, "depth": depth, "map": str(variant_map), "config": conf,
                "median_trans_m": float(np.mean(medians)), "median_trans_m_sd": float(np.std(medians)),
                "median_rot_deg": float(np.mean([s["median_rot_deg"] or np.inf for _, s in per_seed])),
                "recall": float(np.mean([next(iter(s["recall"].values())) for _, s in per_seed])),

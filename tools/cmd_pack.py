@@ -8,6 +8,7 @@ import importlib
 from dataclasses import replace
 from pathlib import Path
 
+from imloc.maps.codecs import DEPTH_BITS_ALLOWED
 from imloc.maps.errors import DatasetError, InputError
 from imloc.maps.presets import PRESETS, format_size, parse_size, preset
 
@@ -30,7 +31,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="depth source (default sensor): sensor, triangulate (from the map images; needs --models) or fused "
         "(triangulated where estimated, sensor elsewhere; needs --models)",
     )
-    p.add_argument("--depth-bits", type=int, default=8, metavar="7|8", help="log-depth quantisation bits (default 8)")
+    p.add_argument("--depth-bits", type=int, default=8, metavar="7|8|16",
+                   help="log-depth quantisation bits (default 8)")
+    p.add_argument("--depth-range", default="image", metavar="image|fixed",
+                   help="what the depth codes span: each image's own depth range (default) or the fixed 0.25-128 m "
+                        "of format version 1 (presets only)")
+    p.add_argument("--covisible-depths", type=float, nargs=2, default=None, metavar=("NEAR", "FAR"),
+                   help="--depth triangulate/fused: scene depths to pick covisible views at (default: from the poses)")
     p.add_argument("--out", required=True, help="output map file (.imloc)")
     p.add_argument("--workers", type=int, default=None, help="encoding processes (default: by frame count)")
     p.add_argument("--models", default=None, help="models folder (retrieval descriptors, depth by triangulation)")
@@ -77,9 +84,17 @@ def run(args: argparse.Namespace) -> int:
     if out.is_dir():
         raise InputError(f"--out {out} is a folder; give a file name such as {out / 'scene.imloc'}")
     budget = parse_size(args.budget) if args.budget else None
-    if args.depth_bits not in (7, 8):
-        raise InputError(f"--depth-bits must be 7 or 8, got {args.depth_bits}")
-    settings = replace(preset(args.preset), depth_bits=args.depth_bits) if args.preset else None
+    if args.depth_bits not in DEPTH_BITS_ALLOWED:
+        raise InputError(f"--depth-bits must be one of {DEPTH_BITS_ALLOWED}, got {args.depth_bits}")
+    if args.depth_range != "image" and not args.preset:
+        raise InputError("--depth-range fixed needs --preset (the budget ladder stores each image's own range)")
+    settings = replace(preset(args.preset), depth_bits=args.depth_bits, depth_range=args.depth_range) \
+        if args.preset else None
+    mapping_conf = {}
+    if args.covisible_depths is not None:
+        if args.depth == "sensor":
+            raise InputError("--covisible-depths applies to --depth triangulate or fused")
+        mapping_conf["covisibility"] = {"depth_range": tuple(args.covisible_depths)}
     frames = load_map_frames(args.path, args.format, args.split)
 
     if args.depth in ("triangulate", "fused"):
@@ -93,6 +108,7 @@ def run(args: argparse.Namespace) -> int:
             stride=settings.stride if settings else 1,
             work_dir=out.parent / f"{out.name}.depth-work",
             workers=args.workers,
+            conf=mapping_conf,
         )
         if args.depth == "fused":  # imloc.maps.depth_fusion: why and what it measured
             from imloc.maps.depth_fusion import fused_frames
