@@ -58,3 +58,41 @@ def test_bad_options_and_sizes():
         covisible_images([CAM], _line(1), {"nope": 1})
     with pytest.raises(InputError, match="2 poses"):
         covisible_images([CAM], _line(2))
+
+
+def _orbit(n=12, radius=0.5, height=0.2):
+    """Cameras on a ring around the origin, all looking at it (an object capture)."""
+    out = []
+    for a in np.linspace(0, 2 * np.pi, n, endpoint=False):
+        c = np.array([radius * np.cos(a), radius * np.sin(a), height])
+        out.append(_pose(c, -c))
+    return out
+
+
+def test_scene_depth_from_poses():
+    from imloc.maps.geometry import scene_depth_from_poses
+
+    poses = _orbit()
+    Rs, ts = np.array([R for R, _ in poses]), np.array([t for _, t in poses])
+    assert scene_depth_from_poses(Rs, ts) == pytest.approx(np.hypot(0.5, 0.2), rel=1e-6)
+    assert scene_depth_from_poses(Rs, 100 * ts) == pytest.approx(100 * np.hypot(0.5, 0.2), rel=1e-6)
+    parallel = _line()  # all axes parallel: nothing converges
+    assert scene_depth_from_poses(np.array([R for R, _ in parallel]), np.array([t for _, t in parallel])) is None
+
+
+@pytest.mark.parametrize("scale", [1e-3, 1.0, 1e3])
+def test_default_depth_range_follows_the_scene_scale(scale):
+    """The same capture in millimetres, metres or kilometres selects the same covisible views; the fixed indoor
+    range it replaced (0.5-8 m) finds nothing at arm's length x 1e-3."""
+    poses = [(R, t * scale) for R, t in _orbit()]
+    ref = covisible_images([CAM] * len(poses), _orbit(), {"min_overlap": 0.3})
+    assert covisible_images([CAM] * len(poses), poses, {"min_overlap": 0.3}) == ref
+    assert all(len(v) >= 2 for v in ref.values())
+    if scale == 1e-3:
+        fixed = covisible_images([CAM] * len(poses), poses, {"min_overlap": 0.3, "depth_range": (0.5, 8.0)})
+        assert sum(map(len, fixed.values())) < sum(map(len, ref.values()))
+
+
+def test_depth_range_validated():
+    with pytest.raises(InputError, match="depth_range"):
+        covisible_images([CAM] * 3, _line(3), {"depth_range": (4.0, 2.0)})
