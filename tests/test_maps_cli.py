@@ -75,6 +75,10 @@ def test_pack_errors(seven_scenes, tmp_path, capsys):
         (["--format", "7scenes", "--budget", "1KB"], "cannot fit"),
         (["--format", "7scenes", "--preset", "micro", "--depth", "lidar"], "unknown depth source"),
         (["--format", "7scenes", "--preset", "micro", "--retrieval", "megaloc"], "needs --models"),
+        (["--format", "7scenes", "--preset", "micro", "--depth-bits", "12"], "--depth-bits"),
+        (["--format", "7scenes", "--budget", "2MB", "--depth-range", "fixed"], "needs --preset"),
+        (["--format", "7scenes", "--preset", "micro", "--depth-range", "wide"], "depth range"),
+        (["--format", "7scenes", "--preset", "micro", "--covisible-depths", "1", "4"], "--covisible-depths"),
     ]
     for extra, words in cases:
         rc, _, err = run_cli(capsys, *base, *extra)
