@@ -6,11 +6,11 @@ Each query is matched once per matching setting (the Localizer's own retrieval a
 and LO-RANSAC with its own depth source and options over `--seeds` seeds. Variants: `NAME=JSON`, where JSON
 is a Localizer config (`{"ransac": {"max_reproj_error": 6.0}}`) plus an optional `"depth"`: `sensor`,
 `triangulate` or `fused` (the preset's map with that depth, which must exist), or `"map": FILE`, any map packed
-from the same frames at the same RGB settings (e.g. `imloc pack --depth-range fixed` or `--depth-bits 16`): the
-maps share their RGB, so the cached matches hold for all. The first variant is the reference: for each other one
-the paired per-query difference of seed-averaged errors is reported (median, and how many queries it improves).
-Medians of a few dozen queries move by ~0.1 cm with the seed alone (docs/RESULTS.md), hence the seeds and the
-pairing.
+from the same frames (e.g. `imloc pack --depth-range fixed` or `--depth-bits 16`). Matches are cached per stored
+RGB setting: maps that share their RGB share them; a variant map with other RGB settings is matched anew.
+The first variant is the reference: for each other one the paired per-query difference of seed-averaged errors
+is reported (median, and how many queries it improves). Medians of a few dozen queries move by ~0.1 cm with the
+seed alone (docs/RESULTS.md), hence the seeds and the pairing.
 """
 
 from __future__ import annotations
@@ -65,6 +65,15 @@ def parse_variants(items: list[str]) -> list[tuple[str, dict]]:
     if len({n for n, _ in out}) != len(out):
         raise InputError("variant names must be unique")
     return out
+
+
+def rgb_settings(path: Path) -> list:
+    """What a map's stored RGB depends on (matches computed on one map hold for another with the same)."""
+    from imloc.maps.container import open_map
+
+    with open_map(path) as m:
+        st = m.settings
+        return [st.get("rgb_size"), st.get("quality"), st.get("stride"), m.num_images]
 
 
 def match_queries(loc, queries: list) -> dict:
@@ -128,10 +137,14 @@ def run(args: argparse.Namespace) -> int:
         if not variant_map.is_file():
             raise InputError(f"variant {name}: map {variant_map} does not exist")
         base = {"device": "cpu", "retrieval": {"topk": args.topk}}
-        key = json.dumps(conf.get("matching", {}), sort_keys=True)
+        # matches hold for every map with the same stored RGB: a variant map with other RGB settings is matched anew
+        rgb = rgb_settings(variant_map)
+        base_map = map_path(args.depth_base)
+        key = json.dumps([conf.get("matching", {}), rgb], sort_keys=True)
         if key not in cached:
             t0 = time.perf_counter()
-            loc = Localizer(map_path(args.depth_base), models, {**base, "matching": conf.get("matching", {})})
+            source = base_map if rgb_settings(base_map) == rgb else variant_map
+            loc = Localizer(source, models, {**base, "matching": conf.get("matching", {})})
             cached[key] = match_queries(loc, queries)
             print(f"matched {len(queries)} queries ({key}) in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
         per_seed = []
