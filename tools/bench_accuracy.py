@@ -47,6 +47,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--min-cossim", type=float, default=None, metavar="C",
                    help="mutual-NN matchers: minimum descriptor cosine similarity (all methods; default the matcher's)")
     p.add_argument("--topk", type=int, default=5, help="retrieved map images per query (default 5)")
+    p.add_argument("--baseline-max-error", type=float, default=None, metavar="PX",
+                   help="hloc baseline: query pose RANSAC threshold (default its 12 px)")
     p.add_argument("--max-queries", type=int, default=None, metavar="N", help="N queries spread over the split")
     p.add_argument("--work", type=Path, default=Path("out/bench-accuracy"), help="cache folder: maps, models, results")
     p.add_argument("--models", type=Path, default=None, help="models folder (default WORK/models, exported if missing)")
@@ -181,6 +183,8 @@ def run_baselines(methods: list[str], matcher: str | None, args, dataset, querie
     from tqdm import tqdm
 
     conf = {"topk": args.topk, "matching": matching_options(args)}
+    if args.baseline_max_error is not None:
+        conf["structure"] = {"max_error_px": args.baseline_max_error}
     t0 = time.perf_counter()
     loc = BaselineLocalizer(dataset.mapping, models, matcher or "xfeat+mnn", tuple(methods), conf,
                             device=args.device, progress=not args.quiet)
@@ -230,6 +234,8 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--min-cossim must be in [-1, 1], got {args.min_cossim}")
     if args.min_cossim is not None and any(m != "xfeat+mnn" for m in args.matchers):
         raise InputError("--min-cossim applies to the mutual-nearest-neighbour matcher (xfeat+mnn) only")
+    if args.baseline_max_error is not None and not args.baseline_max_error > 0:
+        raise InputError(f"--baseline-max-error must be positive, got {args.baseline_max_error}")
     if args.topk < 1:
         raise InputError(f"--topk must be at least 1, got {args.topk}")
     if args.max_queries is not None and args.max_queries < 1:
@@ -263,6 +269,8 @@ def run(args: argparse.Namespace) -> int:
     rows, curves = [], {}
     depth = scene_depth_from_poses(np.array([f.R for f in dataset.mapping]), np.array([f.t for f in dataset.mapping]))
     options = "".join(f"-{k}{v}" for k, v in matching_options(args).items())  # keep runs with other options apart
+    if args.baseline_max_error is not None:
+        options += f"-baseline{args.baseline_max_error:g}px"
     results_dir = args.work / "results" / _safe(f"{dataset.name}-{args.split or 'all'}{options}")
     for method, matcher in plan:
         name = method if matcher is None else f"{method}/{matcher}"
@@ -294,6 +302,7 @@ def run(args: argparse.Namespace) -> int:
         "matchers": args.matchers,
         "max_keypoints": args.max_keypoints,
         "min_cossim": args.min_cossim,
+        "baseline_max_error_px": args.baseline_max_error,
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, device {args.device}",
         "load_average": list(os.getloadavg()),
         "methods": rows,
