@@ -2,7 +2,8 @@
 it pays), presets or a byte budget, and the atomic hand-over to `--out`. Torch-free.
 
 Frames are anything with the readers' `Frame` interface: `name`, `camera`, `R`, `t`,
-`load_image() -> uint8 HxWx3`, `load_depth() -> float32 HxW | None`.
+`load_image() -> uint8 HxWx3`, `load_depth() -> float32 HxW | None`, with pinhole cameras (distorted frames
+are undistorted first: `imloc.maps.readers.undistort`; the map's `meta["created"]["undistorted"]` says which).
 """
 
 from __future__ import annotations
@@ -55,6 +56,11 @@ def encode_arrays(
     settings: MapSettings,
 ) -> EncodedImage:
     """Resize and encode one image (and its depth, at the same field of view) for the map."""
+    if camera.has_distortion:  # readers of the map take every stored camera as a pinhole (Camera.scaled)
+        raise InputError(
+            f"{name}: camera {camera.model} has distortion; the map stores pinhole images: undistort the frame "
+            "first (imloc.maps.readers.undistort.undistort_frame; imloc pack does)"
+        )
     h, w = image.shape[:2]
     if (w, h) != (camera.width, camera.height):
         raise DatasetError(f"{name}: image is {w}x{h} but its camera is {camera.width}x{camera.height}")
@@ -145,6 +151,11 @@ def pack(
     staging = out.parent / f".{out.name}.staging-{os.getpid()}"
     meta = dict(meta or {})
     meta["settings"] = dict(meta.get("settings", {}), **settings.to_dict())
+    from .readers.undistort import undistortion_record
+
+    undistorted = undistortion_record(chosen)
+    if undistorted is not None:  # the stored frames' provenance: which lenses were undistorted to pinholes
+        meta["created"] = dict(meta.get("created") or {}, undistorted=undistorted)
     writer = MapWriter(staging, meta=meta)
     try:
         encoded = encode_frames(chosen, settings, workers, require_depth)

@@ -63,21 +63,32 @@ class Camera:
         return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
     @property
+    def distortion(self) -> tuple[float, float, float, float]:
+        """OpenCV's (k1, k2, p1, p2) of this model: SIMPLE_RADIAL (k, 0, 0, 0), RADIAL (k1, k2, 0, 0), OPENCV
+        as given, zeros for the pinhole models."""
+        p = [float(v) for v in self.params]
+        if self.model == "SIMPLE_RADIAL":
+            return (p[3], 0.0, 0.0, 0.0)
+        if self.model == "RADIAL":
+            return (p[3], p[4], 0.0, 0.0)
+        if self.model == "OPENCV":
+            return (p[4], p[5], p[6], p[7])
+        return (0.0, 0.0, 0.0, 0.0)
+
+    @property
     def has_distortion(self) -> bool:
-        return self.model in ("SIMPLE_RADIAL", "RADIAL", "OPENCV") and any(
-            abs(v) > 0 for v in self.params[len(CAMERA_MODELS[self.model]) - self._num_dist():]
-        )
+        return any(v != 0 for v in self.distortion)
 
-    def _num_dist(self) -> int:
-        return {"SIMPLE_RADIAL": 1, "RADIAL": 2, "OPENCV": 4}.get(self.model, 0)
-
-    def scaled(self, width: int, height: int) -> Camera:
-        """The pinhole camera of this image resized to `width` x `height` (pixel-centre convention)."""
+    def scaled(self, width: int, height: int, keep_distortion: bool = False) -> Camera:
+        """The pinhole camera of this image resized to `width` x `height` (pixel-centre convention); with
+        `keep_distortion`, a distorted camera stays distorted (OPENCV: the coefficients act on normalized
+        coordinates, which resizing leaves as they are)."""
         sx, sy = width / self.width, height / self.height
         fx, fy, cx, cy = self._pinhole()
-        return Camera(
-            "PINHOLE", int(width), int(height), (fx * sx, fy * sy, (cx + 0.5) * sx - 0.5, (cy + 0.5) * sy - 0.5)
-        )
+        K = (fx * sx, fy * sy, (cx + 0.5) * sx - 0.5, (cy + 0.5) * sy - 0.5)
+        if keep_distortion and self.has_distortion:
+            return Camera("OPENCV", int(width), int(height), K + self.distortion)
+        return Camera("PINHOLE", int(width), int(height), K)
 
     def to_dict(self) -> dict:
         return {"model": self.model, "width": self.width, "height": self.height, "params": list(self.params)}

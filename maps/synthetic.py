@@ -419,3 +419,113 @@ def _read_json(path: Path) -> dict:
         return json.loads(path.read_text())
     except (OSError, ValueError):
         return {}
+
+
+# ---------------------------------------------------------------- lens distortion
+
+LENS_MODELS = ("SIMPLE_RADIAL", "RADIAL", "OPENCV")
+
+
+def lens_camera(pinhole: Camera, model: str, coefficients: tuple[float, ...]) -> Camera:
+    """The `model` camera (same size and principal point) whose image lies inside `pinhole`'s field of view:
+    its focal length is the pinhole's, scaled up until no distorted pixel's ray leaves the pinhole image."""
+    if model not in LENS_MODELS:
+        raise InputError(f"lens model must be one of {', '.join(LENS_MODELS)}, got {model!r}")
+    fx, fy, cx, cy = (float(v) for v in pinhole.params) if pinhole.model == "PINHOLE" else (
+        float(pinhole.params[0]), float(pinhole.params[0]), float(pinhole.params[1]), float(pinhole.params[2]))
+    if pinhole.has_distortion or pinhole.model not in ("PINHOLE", "SIMPLE_PINHOLE"):
+        raise InputError(f"the source camera must be a pinhole, got {pinhole.model}")
+    coefficients = tuple(float(v) for v in coefficients)
+
+    def make(scale: float) -> Camera:
+        if model == "OPENCV":
+            return Camera(model, pinhole.width, pinhole.height, (fx * scale, fy * scale, cx, cy) + coefficients)
+        if fx != fy:
+            raise InputError(f"{model} has one focal length; the source camera has fx {fx} != fy {fy}")
+        return Camera(model, pinhole.width, pinhole.height, (fx * scale, cx, cy) + coefficients)
+
+    w, h = pinhole.width, pinhole.height
+    border = np.concatenate([np.stack([np.arange(w), np.zeros(w)], 1), np.stack([np.arange(w), np.full(w, h - 1)], 1),
+                             np.stack([np.zeros(h), np.arange(h)], 1), np.stack([np.full(h, w - 1), np.arange(h)], 1)])
+
+    def inside(scale: float) -> bool:
+        src = _source_pixels(border, make(scale), pinhole)
+        return bool(np.all((src >= -0.5) & (src <= [w - 0.5, h - 0.5])))
+
+    lo, hi = 1.0, 1.0
+    while not inside(hi):  # a barrel lens sees more than the pinhole at the same focal length
+        lo, hi = hi, hi * 1.25
+        if hi > 8:
+            raise InputError(f"lens {model} {coefficients} is too strong to render from a pinhole view")
+    for _ in range(30 if hi > 1 else 0):
+        mid = (lo + hi) / 2
+        lo, hi = (lo, mid) if inside(mid) else (mid, hi)
+    return make(hi)
+
+
+def _source_pixels(xy: np.ndarray, lens: Camera, pinhole: Camera) -> np.ndarray:
+    """Pixels of `pinhole` on the rays of the `lens` camera's pixels `xy [N, 2]` (converged inverse distortion)."""
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-9)
+    und = cv2.undistortPoints(np.asarray(xy, np.float64).reshape(-1, 1, 2), lens.K,
+                              np.array(lens.distortion, np.float64), None, None, pinhole.K, crit)
+    return und.reshape(-1, 2)
+
+
+def distort_views(rgb: np.ndarray, depth: np.ndarray | None, pinhole: Camera, lens: Camera):
+    """(rgb, depth) of a pinhole view resampled into the `lens` camera (same size): colour bilinear, depth at the
+    nearest pinhole pixel (z-depth does not change along a ray; off by at most half a pinhole pixel's ray)."""
+    h, w = lens.height, lens.width
+    ys, xs = np.mgrid[0:h, 0:w]
+    src = _source_pixels(np.stack([xs.ravel(), ys.ravel()], 1), lens, pinhole).reshape(h, w, 2).astype(np.float32)
+    out = cv2.remap(rgb, src[..., 0], src[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    if depth is None:
+        return out, None
+    return out, cv2.remap(depth, src[..., 0], src[..., 1], cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
+
+
+class _LensView:
+    """A pinhole frame's image and depth through a lens, resampled once for both (the writer loads each once)."""
+
+    def __init__(self, frame, lens: Camera):
+        self.frame, self.lens, self._views = frame, lens, None
+
+    def views(self) -> tuple:
+        if self._views is None:
+            self._views = distort_views(self.frame.load_image(), self.frame.load_depth(), self.frame.camera, self.lens)
+        return self._views
+
+    def image(self) -> np.ndarray:
+        return self.views()[0]
+
+    def depth(self) -> np.ndarray | None:
+        return self.views()[1]
+
+
+def make_distorted_scene(list_path: str | Path, out_dir: str | Path, model: str, coefficients: tuple[float, ...],
+                         name: str = LIST_NAME) -> Path:
+    """A `list` dataset in `out_dir`: every frame of the pinhole `list` dataset at `list_path` (e.g. from
+    `make_synthetic_scene`) seen through a `model` lens with `coefficients` (SIMPLE_RADIAL k; RADIAL k1 k2;
+    OPENCV k1 k2 p1 p2), `lens_camera` per camera; same poses; depth (if any) resampled alike."""
+    from dataclasses import replace
+
+    from .readers.base import Frame
+    from .readers.listfile import read_list, write_list
+
+    @dataclass
+    class LensFrame(Frame):
+        view: _LensView | None = None
+
+        def load_image(self) -> np.ndarray:
+            return self.view.image()
+
+    dataset = read_list(Path(list_path))
+    lenses: dict[Camera, Camera] = {}
+
+    def through_lens(f) -> Frame:
+        lens = lenses.setdefault(f.camera, lens_camera(f.camera, model, coefficients))
+        view = _LensView(f, lens)
+        return LensFrame(f.name, f.image_path, lens, f.R, f.t, view.depth if f.depth_loader else None, view=view)
+
+    distorted = replace(dataset, mapping=[through_lens(f) for f in dataset.mapping],
+                        queries=[through_lens(f) for f in dataset.queries])
+    return write_list(distorted, Path(out_dir), name)

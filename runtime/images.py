@@ -110,7 +110,7 @@ def resize_to_max_size(image: np.ndarray, camera: Camera, max_size: int | None) 
     scale = max_size / max(h, w)
     nw, nh = max(1, round(w * scale)), max(1, round(h * scale))
     small = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
-    return small, camera.scaled(nw, nh), scale
+    return small, camera.scaled(nw, nh, keep_distortion=True), scale  # distortion is undistorted at RANSAC
 
 
 def resize_image(image: np.ndarray, width: int, height: int) -> np.ndarray:

@@ -355,11 +355,15 @@ def inlier_spread(xy: np.ndarray, width: int, height: int) -> float:
     return float(min((hi[0] - lo[0]) / width, (hi[1] - lo[1]) / height))
 
 
+# OpenCV's default is a fixed 5 iterations: up to 0.4 px off in the corners at k1 = -0.25 (640x480, f 500); the map
+# side (cv2.initUndistortRectifyMap) is exact, so iterate to convergence to put both in the same pinhole.
+UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-9)
+
+
 def _undistort(xy: np.ndarray, camera: Camera) -> tuple[np.ndarray, Camera]:
-    p = camera.params
-    dist = {"SIMPLE_RADIAL": lambda: [p[3], 0, 0, 0], "RADIAL": lambda: [p[3], p[4], 0, 0],
-            "OPENCV": lambda: list(p[4:8])}[camera.model]()
+    """Query pixels of a distorted camera -> pixels of the pinhole with the same K (what the map stores)."""
     K = camera.K
-    und = cv2.undistortPoints(xy.reshape(-1, 1, 2).astype(np.float64), K, np.asarray(dist, np.float64), P=K)
+    und = cv2.undistortPoints(xy.reshape(-1, 1, 2).astype(np.float64), K, np.asarray(camera.distortion, np.float64),
+                              None, None, K, UNDISTORT_CRITERIA)
     pinhole = Camera("PINHOLE", camera.width, camera.height, (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
     return und.reshape(-1, 2), pinhole

@@ -63,7 +63,11 @@ def load_map_frames(path: str, fmt: str, split: str | None) -> list:
     dataset = readers.read_dataset(path, fmt, split)
     if not dataset.mapping:
         raise DatasetError(f"{path}: split {split!r} has no mapping frames")
-    return list(dataset.mapping)
+    from imloc.maps.readers.undistort import undistort_frame
+
+    # The one undistortion step: every depth source (sensor, triangulated, fused) and the encoder see these
+    # pinhole frames; the builder records it in the map (meta["created"]["undistorted"]).
+    return [undistort_frame(f) for f in dataset.mapping]
 
 
 def run(args: argparse.Namespace) -> int:

@@ -102,3 +102,33 @@ def read_list(path: Path, split: str | None = None) -> Dataset:
         sort_frames(frames["query"]),
         list(GENERIC_THRESHOLDS),
     )
+
+
+def write_list(dataset: Dataset, out_dir: Path, name: str = "imloc.list") -> Path:
+    """Write `dataset`'s frames as a `list` dataset in `out_dir` (images/NAME.png, depth/NAME.npy as loaded, so
+    remapping frames such as `undistort.UndistortedFrame` are stored as they load) and return the list file."""
+    import cv2
+    import numpy as np
+    from imloc.maps.geometry import rotmat_to_qvec
+
+    out_dir = Path(out_dir)
+    for sub in ("images", "depth"):
+        (out_dir / sub).mkdir(parents=True, exist_ok=True)
+    lines = ["# ROLE NAME IMAGE MODEL W H PARAMS QW QX QY QZ TX TY TZ [DEPTH]"]
+    for role, frames in (("mapping", dataset.mapping), ("query", dataset.queries)):
+        for f in frames:
+            safe = f.name.replace("/", "_")
+            image_rel = f"images/{safe}.png"
+            cv2.imwrite(str(out_dir / image_rel), cv2.cvtColor(f.load_image(), cv2.COLOR_RGB2BGR))
+            cam = f.camera
+            line = f"{role} {f.name} {image_rel} {cam.model} {cam.width} {cam.height} " + " ".join(
+                f"{v:.12g}" for v in cam.params)  # as the reader takes them: imloc's pixel-centre convention
+            line += " " + (" ".join(f"{v:.12g}" for v in [*rotmat_to_qvec(f.R), *f.t]) if f.has_pose else "-")
+            depth = f.load_depth()
+            if depth is not None:
+                np.save(out_dir / f"depth/{safe}.npy", depth.astype(np.float32))
+                line += f" depth/{safe}.npy"
+            lines.append(line)
+    path = out_dir / name
+    path.write_text("\n".join(lines) + "\n")
+    return path

@@ -5,11 +5,17 @@ COLMAP's SIMPLE_RADIAL / RADIAL / OPENCV models are OpenCV's distortion polynomi
 principal-point shift both use the same pixel-centre convention, so `cv2.remap` undistorts exactly.
 The pinhole camera keeps the focal lengths and principal point (pixels that map outside the source
 are black / depth 0).
+
+`imloc pack` undistorts the mapping frames once, right after reading the dataset, so sensor,
+triangulated and fused depth all see (and the builder encodes) the same pinhole frames; the builder
+records what was undistorted in the map's `meta["created"]["undistorted"]` (`undistortion_record`).
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -17,16 +23,12 @@ from imloc.maps.geometry import Camera
 
 from .base import Dataset, Frame
 
+MAX_RECORDED_CAMERAS = 16  # distinct source cameras listed in the map's record (COLMAP may give one per image)
+
 
 def distortion_coefficients(camera: Camera) -> np.ndarray:
-    p = camera.params
-    if camera.model == "SIMPLE_RADIAL":
-        return np.array([p[3], 0, 0, 0], dtype=np.float64)
-    if camera.model == "RADIAL":
-        return np.array([p[3], p[4], 0, 0], dtype=np.float64)
-    if camera.model == "OPENCV":
-        return np.array(p[4:8], dtype=np.float64)
-    return np.zeros(4)
+    """OpenCV's (k1, k2, p1, p2) of `camera` as float64 (zeros for the pinhole models)."""
+    return np.array(camera.distortion, dtype=np.float64)
 
 
 def pinhole(camera: Camera) -> Camera:
@@ -35,35 +37,46 @@ def pinhole(camera: Camera) -> Camera:
     return Camera("PINHOLE", camera.width, camera.height, (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
 
 
-@dataclass
-class UndistortedFrame(Frame):
-    """A pinhole view of `source` (a frame with a distorted camera); pixels are remapped on load."""
+@lru_cache(maxsize=8)
+def _remap_tables(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+    # Per camera, not per frame: a dataset has few cameras and the triangulation loads each image many times.
+    return cv2.initUndistortRectifyMap(
+        camera.K, distortion_coefficients(camera), None, camera.K, (camera.width, camera.height), cv2.CV_32FC1
+    )
 
-    source: Frame | None = field(default=None, repr=False, compare=False)
 
-    def _maps(self) -> tuple[np.ndarray, np.ndarray]:
-        cam = self.source.camera
-        return cv2.initUndistortRectifyMap(
-            cam.K, distortion_coefficients(cam), None, cam.K, (cam.width, cam.height), cv2.CV_32FC1
-        )
+class _UndistortedDepth:
+    """Depth loader of an undistorted frame: the source frame's depth, remapped (picklable)."""
 
-    def load_image(self) -> np.ndarray:
-        return cv2.remap(self.source.load_image(), *self._maps(), interpolation=cv2.INTER_LINEAR)
+    def __init__(self, source: Frame):
+        self.source = source
 
-    def load_depth(self) -> np.ndarray | None:
+    def __call__(self) -> np.ndarray | None:
         depth = self.source.load_depth()
         if depth is None:
             return None
-        return cv2.remap(depth, *self._maps(), interpolation=cv2.INTER_NEAREST)  # never blend across depth edges
+        # nearest: never blend across depth edges
+        return cv2.remap(depth, *_remap_tables(self.source.camera), interpolation=cv2.INTER_NEAREST)
+
+
+@dataclass
+class UndistortedFrame(Frame):
+    """A pinhole view of `source` (a frame with a distorted camera); pixels are remapped on load. The depth
+    comes from `depth_loader` like any frame's (the source's depth remapped, until a depth estimate
+    replaces it), so `dataclasses.replace(frame, depth_loader=...)` keeps working."""
+
+    source: Frame | None = field(default=None, repr=False, compare=False)
+
+    def load_image(self) -> np.ndarray:
+        return cv2.remap(self.source.load_image(), *_remap_tables(self.source.camera), interpolation=cv2.INTER_LINEAR)
 
 
 def undistort_frame(frame: Frame) -> Frame:
     """`frame` itself if its camera has no distortion, else its pinhole `UndistortedFrame`."""
     if not frame.camera.has_distortion:
         return frame
-    return UndistortedFrame(
-        frame.name, frame.image_path, pinhole(frame.camera), frame.R, frame.t, frame.depth_loader, source=frame
-    )
+    depth = _UndistortedDepth(frame) if frame.depth_loader is not None else None
+    return UndistortedFrame(frame.name, frame.image_path, pinhole(frame.camera), frame.R, frame.t, depth, source=frame)
 
 
 def undistort_dataset(dataset: Dataset) -> Dataset:
@@ -73,3 +86,24 @@ def undistort_dataset(dataset: Dataset) -> Dataset:
         mapping=[undistort_frame(f) for f in dataset.mapping],
         queries=[undistort_frame(f) for f in dataset.queries],
     )
+
+
+def undistortion_record(frames: Sequence) -> dict | None:
+    """What was undistorted among `frames` (the ones a map stores), as JSON for the map's metadata; None if
+    nothing was: {"frames", "to", "from": {model: count}, "cameras": [{"camera", "frames"}], "cameras_not_listed"}."""
+    sources = [f.source.camera for f in frames if isinstance(f, UndistortedFrame) and f.source is not None]
+    if not sources:
+        return None
+    models: dict[str, int] = {}
+    cameras: dict[Camera, int] = {}
+    for cam in sources:
+        models[cam.model] = models.get(cam.model, 0) + 1
+        cameras[cam] = cameras.get(cam, 0) + 1
+    listed = list(cameras.items())[:MAX_RECORDED_CAMERAS]
+    return {
+        "frames": len(sources),
+        "to": "PINHOLE, same size, focal lengths and principal point (cv2 remap: RGB bilinear, depth nearest)",
+        "from": dict(sorted(models.items())),
+        "cameras": [{"camera": cam.to_dict(), "frames": n} for cam, n in listed],
+        "cameras_not_listed": len(cameras) - len(listed),
+    }

@@ -293,8 +293,8 @@ def estimate_depths(frames, models_dir, depth_size: int = 560, conf: dict | None
         if f.R is None or f.t is None:
             raise InputError(f"map frame {f.name} has no pose: depth by triangulation needs posed images")
         if f.camera.has_distortion:
-            raise InputError(f"map frame {f.name}: camera {f.camera.model} has distortion; undistort the dataset "
-                             "first (imloc.maps.readers.undistort)")
+            raise InputError(f"map frame {f.name}: camera {f.camera.model} has distortion; undistort the frames "
+                             "first (imloc.maps.readers.undistort.undistort_frame; imloc pack does)")
     targets = list(range(len(frames))) if targets is None else list(targets)
     covisible = covis_mod.covisible_images([f.camera for f in frames], [(f.R, f.t) for f in frames],
                                            conf["covisibility"], descriptors, targets)
