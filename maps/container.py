@@ -8,7 +8,8 @@ Layout (all integers little-endian), version 1:
       records   num_images x RECORD (fixed binary layout, one per image, read zero-copy)
       names     UTF-8 image names, concatenated (records hold offset + size)
       meta      UTF-8 JSON object: {"preset", "settings", "created", "descriptor_sets": {name:
-                {"dim", "dtype": "float16", "offset", "nbytes", "blake2b", "info"}}}
+                {"dim", "dtype": "float16", "offset", "nbytes", "blake2b", "info"}}}; "created" may hold
+                "undistorted" (imloc.maps.readers.undistort.undistortion_record)
 
 The header stores the TOC's blake2b-128 digest; every blob has its own blake2b-128 digest in the
 TOC, checked whenever the blob is read (and by `MapReader.verify()` for all). Opening reads only the

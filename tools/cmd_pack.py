@@ -1,5 +1,7 @@
 """`imloc pack DATASET`: build a `.imloc` map from a dataset's mapping frames, at a preset
-(full, micro, nano) or within a byte budget. The file at --out is replaced only on success."""
+(full, micro, nano) or within a byte budget. The file at --out is replaced only on success.
+Distorted cameras (SIMPLE_RADIAL, RADIAL, OPENCV) are undistorted once to the pinhole the map stores, for every
+--depth source; the map's metadata records it (created.undistorted)."""
 
 from __future__ import annotations
 
