@@ -431,10 +431,10 @@ def lens_camera(pinhole: Camera, model: str, coefficients: tuple[float, ...]) ->
     its focal length is the pinhole's, scaled up until no distorted pixel's ray leaves the pinhole image."""
     if model not in LENS_MODELS:
         raise InputError(f"lens model must be one of {', '.join(LENS_MODELS)}, got {model!r}")
-    fx, fy, cx, cy = (float(v) for v in pinhole.params) if pinhole.model == "PINHOLE" else (
-        float(pinhole.params[0]), float(pinhole.params[0]), float(pinhole.params[1]), float(pinhole.params[2]))
-    if pinhole.has_distortion or pinhole.model not in ("PINHOLE", "SIMPLE_PINHOLE"):
+    if pinhole.model not in ("PINHOLE", "SIMPLE_PINHOLE"):
         raise InputError(f"the source camera must be a pinhole, got {pinhole.model}")
+    K = pinhole.K
+    fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
     coefficients = tuple(float(v) for v in coefficients)
 
     def make(scale: float) -> Camera:
@@ -498,7 +498,9 @@ class _LensView:
         return self.views()[0]
 
     def depth(self) -> np.ndarray | None:
-        return self.views()[1]
+        depth = self.views()[1]
+        self._views = None  # the writer reads the depth last: do not hold every frame's pixels
+        return depth
 
 
 def make_distorted_scene(list_path: str | Path, out_dir: str | Path, model: str, coefficients: tuple[float, ...],
@@ -522,7 +524,9 @@ def make_distorted_scene(list_path: str | Path, out_dir: str | Path, model: str,
     lenses: dict[Camera, Camera] = {}
 
     def through_lens(f) -> Frame:
-        lens = lenses.setdefault(f.camera, lens_camera(f.camera, model, coefficients))
+        if f.camera not in lenses:
+            lenses[f.camera] = lens_camera(f.camera, model, coefficients)
+        lens = lenses[f.camera]
         view = _LensView(f, lens)
         return LensFrame(f.name, f.image_path, lens, f.R, f.t, view.depth if f.depth_loader else None, view=view)
 
