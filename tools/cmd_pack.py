@@ -1,5 +1,7 @@
 """`imloc pack DATASET`: build a `.imloc` map from a dataset's mapping frames, at a preset
-(full, micro, nano) or within a byte budget. The file at --out is replaced only on success."""
+(full, micro, nano) or within a byte budget. The file at --out is replaced only on success.
+Distorted cameras (SIMPLE_RADIAL, RADIAL, OPENCV) are undistorted once to the pinhole the map stores, for every
+--depth source; the map's metadata records it (created.undistorted)."""
 
 from __future__ import annotations
 
@@ -70,7 +72,11 @@ def load_map_frames(path: str, fmt: str, split: str | None) -> list:
     dataset = readers.read_dataset(path, fmt, split)
     if not dataset.mapping:
         raise DatasetError(f"{path}: split {split!r} has no mapping frames")
-    return list(dataset.mapping)
+    from imloc.maps.readers.undistort import undistort_frame
+
+    # The one undistortion step: every depth source (sensor, triangulated, fused) and the encoder see these
+    # pinhole frames; the builder records it in the map (meta["created"]["undistorted"]).
+    return [undistort_frame(f) for f in dataset.mapping]
 
 
 def run(args: argparse.Namespace) -> int:
