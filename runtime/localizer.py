@@ -43,7 +43,7 @@ default_conf = {
     "lifting": dict(lifting_mod.default_conf),
     "ransac": {
         "backend": "numpy",  # numpy | opencl | poselib
-        "max_reproj_error": 8.0,  # px, in the query image as given
+        "max_reproj_error": None,  # px, in the query image as given; None: by the map's depth (REPROJ_ERROR_BY_DEPTH)
         "options": {},  # passed to imloc.runtime.pose.estimate_absolute_pose
     },
     "min_correspondences": 12,  # fewer lifted matches: too_few_matches
@@ -56,6 +56,13 @@ default_conf = {
     "seed": 0,
     "keep_correspondences": False,  # Result.correspondences = the 2D-3D set given to RANSAC (benchmarks)
 }
+
+# Inlier threshold by the map's depth source (meta created.depth): triangulated depth agrees with the map poses
+# by construction, so a tight 4 px wins on every exact-pose set (templeRing 0.23 -> 0.15 cm, castle 3.0 -> 1.9 cm,
+# mic 2.3 -> 1.5 cm) and ties on 7-Scenes; registered sensor depth disagrees with the colour poses by 3-5 % and
+# keeps the 8 px it was tuned at (4 px: s25 full 1.32 -> 1.58 cm). docs/RESULTS.md, "RANSAC threshold".
+REPROJ_ERROR_BY_DEPTH = {"triangulate": 4.0, "sensor": 8.0, "fused": 8.0}
+DEFAULT_REPROJ_ERROR = 8.0  # a map that does not say where its depth came from
 
 STATUSES = ("ok", "no_retrieval_match", "too_few_matches", "degenerate", "no_consensus", "low_inlier_support")
 STAGES = ("retrieval", "decode", "matching", "lifting", "ransac", "total")
@@ -165,6 +172,9 @@ class Localizer:
         from imloc.runtime.pose import RansacOptions
 
         rconf = self.conf["ransac"]  # validated now: a typo must fail at start-up, not on every query
+        if rconf["max_reproj_error"] is None:  # the effective value is kept in the conf (benchmarks report it)
+            source = (self.reader.meta.get("created") or {}).get("depth")
+            rconf["max_reproj_error"] = REPROJ_ERROR_BY_DEPTH.get(source, DEFAULT_REPROJ_ERROR)
         self.ransac_options = RansacOptions.from_dict(
             {"max_reproj_error": rconf["max_reproj_error"], "seed": self.conf["seed"], **rconf["options"]})
         self._init_retrieval()
