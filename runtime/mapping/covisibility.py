@@ -37,8 +37,10 @@ def depth_range_from_poses(Rs: np.ndarray, ts: np.ndarray) -> tuple[float, float
     """(near, far) to sample view volumes at: DEPTH_RANGE_FACTOR around the poses' scene depth."""
     d = scene_depth_from_poses(Rs, ts)
     if d is None:
-        warnings.warn("covisibility: no two cameras' axes converge, so the scene depth is unknown; sampling "
-                      f"{FALLBACK_DEPTH_RANGE} (set covisibility.depth_range)", stacklevel=3)
+        # e.g. a walk looking out at the walls: the poses alone do not tell how far the walls are
+        warnings.warn("covisibility: no two cameras' axes converge, so the poses give no scene depth; sampling "
+                      f"{FALLBACK_DEPTH_RANGE[0]}-{FALLBACK_DEPTH_RANGE[1]} (metres of a room; set it with "
+                      "`imloc pack --covisible-depths NEAR FAR` or covisibility.depth_range)", stacklevel=3)
         return FALLBACK_DEPTH_RANGE
     return d / DEPTH_RANGE_FACTOR, d * DEPTH_RANGE_FACTOR
 
