@@ -428,3 +428,25 @@ def test_undistort_distorted_frames(tmp_path):
     raw_cols = np.array([np.argmax(image[r] > 127) for r in rows])
     assert np.abs(raw_cols - edge_col).max() >= 4  # the distorted edge was far off and bent
     assert frame.load_depth() is None
+
+
+@pytest.mark.parametrize("scale", [0.01, 1.0, 100.0])
+def test_list_datasets_named_by_folder_with_scene_relative_thresholds(tmp_path, scale):
+    """`imloc.list` files are named by their folder (caches and results are keyed by the name), and their recall
+    thresholds follow the scene depth of the poses, whatever the unit."""
+    from imloc.maps.metrics import SCENE_RELATIVE_THRESHOLDS
+    from imloc.maps.synthetic import look_rotation
+
+    folder = tmp_path / "my-object"
+    _write_image(folder / "img.png")
+    lines = []
+    for k, a in enumerate(np.linspace(0, 2 * np.pi, 8, endpoint=False)):
+        c = scale * np.array([np.cos(a), np.sin(a), 0.3])  # a ring looking at the origin: scene depth |c|
+        R = look_rotation(-c)
+        lines.append(" ".join(["mapping", f"m{k}", "img.png", "PINHOLE", str(W), str(H), "30 30 15.5 11.5",
+                               *map(str, _qt(R, -R @ c))]))
+    (folder / "imloc.list").write_text("\n".join(lines) + "\n")
+    ds = read_dataset(folder / "imloc.list", "list")
+    assert ds.name == "my-object"
+    depth = scale * np.hypot(1, 0.3)
+    assert ds.recall_thresholds == [(pytest.approx(f * depth, rel=1e-2), deg) for f, deg in SCENE_RELATIVE_THRESHOLDS]
