@@ -1,11 +1,20 @@
-"""`imloc bench depth`: map depth estimated from RGB alone (matching + 1-DoF triangulation) on 7-Scenes.
+"""`imloc bench depth`: map depth estimated from RGB alone (matching + 1-DoF triangulation) against exact or
+sensor depth, and (7-Scenes) localization with it.
 
-1. Depth quality on the first split's map images: the estimate against the Kinect depth (registered to the
-   colour camera by the reader, downsized to the same grid by the builder's rule): median relative error
-   where both are valid, completeness (share of the sensor-valid grid cells that got an estimate), and the
-   same error at the triangulated keypoints before the grid fill. Time per image and per stage.
-2. Localization per split with two maps that differ only in their depth (sensor vs triangulated), both
-   through the runtime `Localizer` (same preset, matcher, retrieval): median errors and recalls.
+Datasets: `--data DIR --format 7scenes|list|colmap|...` (the map images' depth is the reference: Kinect depth
+on 7-Scenes, a list file's DEPTH column), or `--synthetic --scales 0.1,1,10` (the synthetic room, exact
+depth; at scale s the world is s times larger: the scale-1 renders with translations and depths times s,
+which is exactly what a uniformly scaled room renders to).
+
+1. Depth quality per dataset (and scale), at each `--grids` preset's stored depth grid (the builder's
+   downsizing rule): completeness (share of the reference-valid cells with an estimate) and relative error
+   (median, p90, share under 1/2/5 %) for the cells holding a triangulated keypoint and for the fill between
+   them, for the stored 8-bit log code, and for quantization alone (reference quantized and decoded); the
+   keypoints themselves before any grid; each also per distance band (factors of the scene's median depth, or
+   `--band-metres`). The covisible views the fixed `covisibility.depth_range` selects, judged at the true
+   surface, beside those a range from the reference depth selects. `--plot`: error CDFs per band.
+2. 7-Scenes only, per split: localization with two maps that differ only in their depth (sensor vs
+   triangulated), both through the runtime `Localizer` (same preset, matcher, retrieval).
 
 Depth results are cached in WORK/depth-work (resumable); `--fresh` recomputes them so the timing is real.
 """
@@ -16,7 +25,10 @@ import argparse
 import os
 import platform
 import shutil
+import sys
 import time
+import warnings
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -26,11 +38,27 @@ from .bench_runtime import DEFAULT_DATA, RECALL_THRESHOLDS, _finite, ensure_mode
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("depth", help="depth by triangulation: quality vs Kinect, localization vs sensor depth",
-                       description=__doc__)
-    p.add_argument("--data", type=Path, default=DEFAULT_DATA, help="7-Scenes scene folder")
-    p.add_argument("--splits", default="s25,s50", help="comma-separated splits (the first one is used for quality)")
-    p.add_argument("--preset", default="micro", help="map preset: full | micro | nano")
+    p = sub.add_parser("depth", help="triangulated map depth vs exact / sensor depth (+ 7-Scenes localization)",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", type=Path, default=DEFAULT_DATA, help="dataset folder or list file (default 7-Scenes)")
+    p.add_argument("--format", default="7scenes", help="dataset format: 7scenes, list, colmap, kapture, ..., auto")
+    p.add_argument("--splits", default=None,
+                   help="comma-separated splits (7-Scenes default s25,s50; the first one is used for quality)")
+    p.add_argument("--synthetic", action="store_true", help="the synthetic room instead of --data")
+    p.add_argument("--scales", default="0.1,1,10,100", help="synthetic room scales (1: a 6 x 5 x 3 m room)")
+    p.add_argument("--synthetic-images", type=int, default=40, help="synthetic map images")
+    p.add_argument("--synthetic-loop", type=int, default=40,
+                   help="synthetic map images per loop of the room (40: 9 deg apart)")
+    p.add_argument("--synthetic-size", default="640x480", help="synthetic image size WxH")
+    p.add_argument("--seed", type=int, default=0, help="synthetic scene seed")
+    p.add_argument("--grids", default="full,micro", help="presets whose stored depth grid the quality is measured at")
+    p.add_argument("--band-factors", default="0.71,0.84,1,1.19,1.41",
+                   help="distance band edges as factors of the scene's median reference depth")
+    p.add_argument("--band-metres", default=None, help="distance band edges in metres instead (e.g. 1,2,4)")
+    p.add_argument("--max-images", type=int, default=None, help="quality on N map images (evenly spread)")
+    p.add_argument("--depth-range", default=None, metavar="MIN,MAX|scene",
+                   help="covisibility depth range for the estimation (scene: reference depth's 2-98th percentile)")
+    p.add_argument("--preset", default="micro", help="map preset of the 7-Scenes localization: full | micro | nano")
     p.add_argument("--matcher", default=None, help="mapping matcher (default: imloc.runtime.mapping's)")
     p.add_argument("--max-covisible", type=int, default=None, help="matched views per map image")
     p.add_argument("--fill", default=None, help="depth grid fill: mesh | cells")
@@ -43,11 +71,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--models", type=Path, default=None, help="models folder (default WORK/models, exported if missing)")
     p.add_argument("--workers", type=int, default=None, help="processes for depth estimation (default: cores)")
     p.add_argument("--limit", type=int, default=None, help="only N queries per split (evenly spread)")
-    p.add_argument("--no-localization", action="store_true", help="depth quality only")
+    p.add_argument("--no-localization", action="store_true", help="depth quality only (always so off 7-Scenes)")
     p.add_argument("--fresh", action="store_true", help="recompute cached depth (for honest timings)")
     p.add_argument("--json", default=None, metavar="FILE", help="also write the JSON to FILE")
+    p.add_argument("--plot", type=Path, default=None, metavar="FILE.png", help="error CDFs per distance band")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=run)
+
+
+def _floats(text: str, what: str) -> list[float]:
+    try:
+        return [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise InputError(f"{what} must be comma-separated numbers, got {text!r}") from None
 
 
 def _mapping_conf(args) -> dict:
@@ -61,48 +97,6 @@ def _mapping_conf(args) -> dict:
     if args.min_inliers:
         conf["triangulation"] = {"min_inliers": args.min_inliers}
     return conf
-
-
-def depth_quality(frames, files: dict, stats: list[dict], wall_s: float, computed: int) -> dict:
-    """Estimated vs sensor depth over the map images in `files` (index -> cached result)."""
-    from imloc.maps import codecs
-    from imloc.runtime.mapping import load_result
-
-    rel, krel, completeness = [], [], []
-    for i, path in files.items():
-        res = load_result(path)
-        est = res["depth"]
-        h, w = est.shape
-        sensor_full = frames[i].load_depth()
-        sensor = codecs.resize_depth(sensor_full, w, h)
-        both, have = (est > 0) & (sensor > 0), sensor > 0
-        rel.append(np.abs(est[both] - sensor[both]) / sensor[both])
-        completeness.append(both.sum() / max(have.sum(), 1))
-        kp, kd = res["keypoints"], res["keypoint_depth"]
-        ks = sensor_full[np.clip(np.rint(kp[:, 1]).astype(int), 0, sensor_full.shape[0] - 1),
-                         np.clip(np.rint(kp[:, 0]).astype(int), 0, sensor_full.shape[1] - 1)] if len(kp) else kd
-        ok = (kd > 0) & (ks > 0)
-        krel.append(np.abs(kd[ok] - ks[ok]) / ks[ok])
-    rel_all = np.concatenate(rel) if rel else np.zeros(0)
-    krel_all = np.concatenate(krel) if krel else np.zeros(0)
-    stage = {k: float(np.mean([s["times"][k] for s in stats])) for k in stats[0]["times"]} if stats else {}
-    return {
-        "median_rel_err": float(np.median(rel_all)) if len(rel_all) else None,
-        "p90_rel_err": float(np.percentile(rel_all, 90)) if len(rel_all) else None,
-        "within_5pct": float(np.mean(rel_all < 0.05)) if len(rel_all) else None,
-        "completeness": float(np.mean(completeness)) if completeness else None,
-        "keypoints": {"median_rel_err": float(np.median(krel_all)) if len(krel_all) else None,
-                      "p90_rel_err": float(np.percentile(krel_all, 90)) if len(krel_all) else None,
-                      "count_per_image": float(len(krel_all) / max(len(files), 1))},
-        "grid_size": list(load_result(next(iter(files.values())))["depth"].shape[::-1]) if files else None,
-        "images": len(files),
-        "computed_now": computed,
-        "s_per_image": wall_s / computed if computed else None,
-        "stages_mean_s": stage,
-        "dominant_stage": max(stage, key=stage.get) if stage else None,
-        "mean_covisible": float(np.mean([s["covisible"] for s in stats])) if stats else None,
-        "mean_matches": float(np.mean([s["matches"] for s in stats])) if stats else None,
-    }
 
 
 def _pack(frames, out: Path, preset_name: str, models: Path, quiet: bool, tag: str) -> None:
@@ -150,47 +144,124 @@ def localize_all(map_path: Path, models: Path, queries, loc_conf: dict, quiet: b
     }
 
 
-def run(args: argparse.Namespace) -> int:
-    import warnings
+class _ScaledDepth:
+    """Depth loader of a frame in a world `scale` times larger."""
 
+    def __init__(self, loader, scale: float):
+        self.loader, self.scale = loader, scale
+
+    def __call__(self) -> np.ndarray:
+        return self.loader() * np.float32(self.scale)
+
+
+def synthetic_frames(args) -> list:
+    """Map frames (sorted by name) of the synthetic room at scale 1, rendered once into WORK (cached)."""
+    from imloc.maps import synthetic
     from imloc.maps.readers import read_dataset
-    from imloc.runtime.mapping import estimate_depths, load_result, merge, triangulated_frames
+
+    try:
+        w, h = (int(v) for v in args.synthetic_size.lower().split("x"))
+    except ValueError:
+        raise InputError(f"--synthetic-size must be WxH, got {args.synthetic_size!r}") from None
+    n = int(args.synthetic_images)
+    if n < 2:
+        raise InputError(f"--synthetic-images must be at least 2, got {n}")
+    # Texels matched to the image resolution (the default 300 per metre is for 640 px wide images).
+    loop = int(args.synthetic_loop)
+    if loop < 2:
+        raise InputError(f"--synthetic-loop must be at least 2, got {loop}")
+    # Every 4th trajectory frame is a map image; texels matched to the resolution (300 per metre at 640 px).
+    conf = {"frames_per_loop": 4 * loop, "texels_per_metre": round(300 * w / 640)}
+    folder = args.work / f"synthetic-seed{args.seed}-{n}of{loop}-{w}x{h}"
+    path = synthetic.make_synthetic_scene(folder, seed=args.seed, num_frames=4 * n, size=(w, h), conf=conf,
+                                          progress=not args.quiet)
+    return sorted(read_dataset(path, "list").mapping, key=lambda f: f.name)
+
+
+def scaled(frames: list, scale: float) -> list:
+    """The same views of a world `scale` times larger: translations and depths times scale, images as they are."""
+    return [replace(f, t=np.asarray(f.t, np.float64) * scale, depth_loader=_ScaledDepth(f.depth_loader, scale))
+            for f in frames]
+
+
+def _datasets(args) -> list[tuple[str, list, dict]]:
+    """[(name, map frames sorted by name, facts)] the quality is measured on."""
+    if args.synthetic:
+        scales = _floats(args.scales, "--scales")
+        if not scales or min(scales) <= 0:
+            raise InputError(f"--scales must be positive numbers, got {args.scales!r}")
+        base = synthetic_frames(args)
+        return [(f"synthetic-room@{s:g}", scaled(base, s), {"scale": s, "reference": "exact (rendered)"})
+                for s in scales]
+    from imloc.maps.readers import read_dataset
+
+    split = _splits(args)[0]
+    ds = read_dataset(args.data, args.format, split)
+    frames = sorted(ds.mapping, key=lambda f: f.name)
+    if not frames:
+        raise DatasetError(f"dataset {args.data} has no map images")
+    if any(f.depth_loader is None for f in frames):
+        raise DatasetError(f"dataset {args.data} has map images without depth; the bench needs reference depth")
+    name = f"{ds.name}-{split}" if split else ds.name
+    return [(name, frames, {"reference": "sensor" if args.format == "7scenes" else "dataset depth"})]
+
+
+def _splits(args) -> list[str | None]:
+    if args.splits:
+        return [s for s in args.splits.split(",") if s]
+    return ["s25", "s50"] if args.format == "7scenes" else [None]
+
+
+def _depth_range(text: str | None, refs: dict[int, np.ndarray]) -> tuple[float, float] | None:
+    if text is None:
+        return None
+    if text == "scene":
+        return _scene_range(refs)
+    r = _floats(text, "--depth-range")
+    if len(r) != 2 or not 0 < r[0] < r[1]:
+        raise InputError(f"--depth-range must be MIN,MAX with 0 < MIN < MAX, or 'scene'; got {text!r}")
+    return r[0], r[1]
+
+
+def _scene_range(refs: dict[int, np.ndarray]) -> tuple[float, float]:
+    """2nd-98th percentile of the valid reference depths (every 4th pixel)."""
+    d = np.concatenate([r[::4, ::4][r[::4, ::4] > 0] for r in refs.values()])
+    return float(np.percentile(d, 2)), float(np.percentile(d, 98))
+
+
+def measure_dataset(name: str, frames: list, facts: dict, args, models: Path, conf: dict, grids: list[str],
+                    depth_work: Path) -> tuple[dict, tuple]:
+    """One dataset's quality report (JSON part) and its plot row."""
+    from imloc.maps import codecs
+    from imloc.maps.presets import preset
+    from imloc.runtime.mapping import estimate_depths, load_result, merge
     from imloc.runtime.mapping.pipeline import depth_grid_size
-    from imloc.tools.jsonout import emit_json
+    from tqdm import tqdm
 
-    if not (args.data / "frames").is_dir():
-        raise DatasetError(f"7-Scenes data not found at {args.data} (pass --data or set IMLOC_7SCENES)")
-    from imloc.maps.presets import PRESETS, preset
+    from .depth_quality import DepthQuality, band_edges, band_labels, covisibility_check
 
-    if args.preset not in PRESETS:
-        raise InputError(f"unknown preset {args.preset!r}; known: {', '.join(PRESETS)}")
-    settings = preset(args.preset)
-    splits = [s for s in args.splits.split(",") if s]
-    models = args.models or args.work / "models"
-    conf = _mapping_conf(args)
-    from imloc.runtime.localizer import default_conf as localizer_defaults
-
-    for matcher in {merge(conf)["matcher"], args.loc_matcher or localizer_defaults["matcher"]}:
-        ensure_models(models, matcher)
-    depth_work = args.work / "depth-work"
-    if args.fresh and depth_work.exists():
-        shutil.rmtree(depth_work)
-
-    out: dict = {"benchmark": "depth", "dataset": "7scenes-redkitchen", "preset": args.preset,
-                 "depth_size": settings.depth_size, "mapping_conf": merge(conf),
-                 "cpu": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores", "localization": []}
-    loc_conf: dict = {"retrieval": {"topk": args.topk}}
-    if args.loc_matcher:
-        loc_conf["matcher"] = args.loc_matcher
-    if args.loc_max_keypoints:
-        loc_conf["matching"] = {"max_keypoints": args.loc_max_keypoints}
-    out["localizer_conf"] = loc_conf
-    jobs = []
-    for k, split in enumerate(splits):
-        ds = read_dataset(args.data, "7scenes", split)
-        frames = sorted(ds.mapping, key=lambda f: f.name)
-        targets = list(range(0, len(frames), settings.stride))
-        # Results cached already (resume) are not re-timed: the wall time covers the images computed now.
+    targets = list(range(len(frames)))
+    if args.max_images and args.max_images < len(frames):
+        targets = np.unique(np.linspace(0, len(frames) - 1, args.max_images).round().astype(int)).tolist()
+    refs = {i: frames[i].load_depth() for i in tqdm(targets, desc=f"{name}: reference depth", unit="image",
+                                                     disable=args.quiet)}
+    all_ref = np.concatenate([r[r > 0] for r in refs.values()])
+    if not len(all_ref):
+        raise DatasetError(f"{name}: the reference depth of the map images is all invalid")
+    median = float(np.median(all_ref))
+    conf = dict(conf)
+    rng = _depth_range(args.depth_range, refs)
+    if rng is not None:
+        conf["covisibility"] = {**conf.get("covisibility", {}), "depth_range": rng}
+    merged = merge(conf)
+    metres = _floats(args.band_metres, "--band-metres") if args.band_metres else None
+    edges = band_edges(median, _floats(args.band_factors, "--band-factors"), metres)
+    quality = DepthQuality(edges)
+    covis = covisibility_check(frames, refs, merged["covisibility"],
+                               {"used": merged["covisibility"]["depth_range"], "scene": _scene_range(refs)})
+    timing, caught_all = {}, []
+    for k, grid in enumerate(grids):
+        settings = preset(grid)
         t0 = time.perf_counter()
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
@@ -198,15 +269,125 @@ def run(args: argparse.Namespace) -> int:
             files = estimate_depths(frames, models, settings.depth_size, conf, depth_work, targets,
                                     workers=args.workers, progress=not args.quiet)
             computed = sum(p not in before for p in files.values())
+        caught_all += [str(w.message) for w in caught]
         wall = time.perf_counter() - t0
-        stats = [load_result(p)["stats"] for p in files.values()]
-        if k == 0:
-            out["depth"] = depth_quality(frames, files, stats, wall, computed) | {
-                "split": split, "warnings": [str(w.message) for w in caught][:20]}
-            w, h = depth_grid_size(frames[0].camera, settings.depth_size)
-            out["depth"]["grid_size"] = [w, h]
-        if args.no_localization:
-            continue
+        stats = []
+        for i, path in files.items():
+            res = load_result(path)
+            stats.append(res["stats"])
+            gw, gh = depth_grid_size(frames[i].camera, settings.depth_size)
+            if res["depth"].shape != (gh, gw):
+                raise DatasetError(f"{frames[i].name}: depth grid {res['depth'].shape} is not the preset's {gh}x{gw}")
+            if k == 0:  # keypoints are the same for every grid (only the fill depends on its size)
+                quality.add_keypoints(refs[i], res["keypoints"], res["keypoint_depth"])
+            quality.add_grid(grid, res["depth"], refs[i], res["keypoints"], res["keypoint_depth"])
+        stage = {s: float(np.mean([st["times"][s] for st in stats])) for s in stats[0]["times"]} if stats else {}
+        timing[grid] = {"computed_now": computed, "s_per_image": wall / computed if computed else None,
+                        "stages_mean_s": stage}
+    report = quality.report(None if metres else median)
+    report["grids"] = {g: report["grids"][g] | {"depth_size": preset(g).depth_size, "timing": timing[g]}
+                       for g in grids}
+    first = [load_result(p)["stats"] for p in files.values()]
+    out = {"dataset": name, **facts, "images": len(targets), "median_depth_m": median,
+           "depth_p2_p98_m": list(_scene_range(refs)), "depth_bits": 8,
+           "stored_range_m": [float(codecs.DEPTH_MIN), float(codecs.DEPTH_MAX)],
+           "covisibility_depth_range_m": list(merged["covisibility"]["depth_range"]),
+           "mean_covisible": float(np.mean([s["covisible"] for s in first])) if first else None,
+           "mean_matches": float(np.mean([s["matches"] for s in first])) if first else None,
+           "covisibility_check": covis, **report, "warnings": caught_all[:20]}
+    return out, (name, quality.curves(), band_labels(edges, None if metres else median))
+
+
+def summary_table(rows: list[dict]) -> str:
+    """Markdown: one line per dataset and grid (errors are medians of |relative error|, in %)."""
+    lines = ["| dataset | grid | completeness (kp cells + fill) | keypoints: median / p90 / <1 % | "
+             "kp cells median | fill median / p90 | stored median | quantization median / p90 | views |",
+             "|---|---|---|---|---|---|---|---|---|"]
+
+    def pct(v):
+        return "-" if v is None else f"{100 * v:.2f}"
+
+    for r in rows:
+        kp = r["keypoints"]["error"]
+        for g, q in r["grids"].items():
+            lines.append(
+                f"| {r['dataset']} | {g} {q['grid_size'][0]}x{q['grid_size'][1]} | {pct(q['completeness'])} "
+                f"({pct(q['completeness_keypoint_cells'])} + {pct(q['completeness_fill_cells'])}) | "
+                f"{pct(kp['median'])} / {pct(kp['p90'])} / {pct(kp['under_1pct'])} | "
+                f"{pct(q['keypoint_cells']['median'])} | {pct(q['fill_cells']['median'])} / "
+                f"{pct(q['fill_cells']['p90'])} | {pct(q['stored']['median'])} | {pct(q['quantization']['median'])} "
+                f"/ {pct(q['quantization']['p90'])} | {r['mean_covisible'] or 0:.1f} |")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    import cv2
+    from imloc.maps.presets import PRESETS, preset
+    from imloc.runtime.mapping import merge
+    from imloc.tools.jsonout import emit_json
+
+    if not args.synthetic and args.format == "7scenes" and not (args.data / "frames").is_dir():
+        raise DatasetError(f"7-Scenes data not found at {args.data} (pass --data or set IMLOC_7SCENES)")
+    grids = [g for g in args.grids.split(",") if g]
+    for name in [args.preset, *grids]:
+        if name not in PRESETS:
+            raise InputError(f"unknown preset {name!r}; known: {', '.join(PRESETS)}")
+    if not grids:
+        raise InputError("--grids needs at least one preset")
+    models = args.models or args.work / "models"
+    conf = _mapping_conf(args)
+    localize = not (args.no_localization or args.synthetic or args.format != "7scenes")
+    # No OpenCV thread pool in this process (rendering, depth registration): the depth pool forks it, and a
+    # child that inherits a live pool hangs in cv2.setNumThreads (seen on the second estimate_depths call).
+    cv2.setNumThreads(1)
+    datasets = _datasets(args)  # read (or render) first: a dataset error comes before any model export
+    from imloc.runtime.localizer import default_conf as localizer_defaults
+
+    for matcher in {merge(conf)["matcher"], *([args.loc_matcher or localizer_defaults["matcher"]] * localize)}:
+        ensure_models(models, matcher)
+    depth_work = args.work / "depth-work"
+    if args.fresh and depth_work.exists():
+        shutil.rmtree(depth_work)
+    out: dict = {"benchmark": "depth", "data": "synthetic room" if args.synthetic else str(args.data),
+                 "format": None if args.synthetic else args.format, "grids": grids, "mapping_conf": merge(conf),
+                 "cpu": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores", "datasets": []}
+    plot_rows = []
+    for name, frames, facts in datasets:
+        row, curves = measure_dataset(name, frames, facts, args, models, conf, grids, depth_work)
+        out["datasets"].append(row)
+        plot_rows.append(curves)
+    if args.plot:
+        from .depth_quality import plot_cdfs
+
+        args.plot.parent.mkdir(parents=True, exist_ok=True)
+        plot_cdfs(plot_rows, args.plot)
+        out["plot"] = str(args.plot)
+    if localize:
+        out |= localization(args, models, conf, depth_work, preset(args.preset))
+    emit_json(_finite(out), args.json)
+    if not args.quiet:
+        print(summary_table(out["datasets"]), file=sys.stderr)
+    return 0
+
+
+def localization(args, models: Path, conf: dict, depth_work: Path, settings) -> dict:
+    """7-Scenes: per split, sensor-depth vs triangulated-depth maps through the runtime Localizer."""
+    from imloc.maps.readers import read_dataset
+    from imloc.runtime.mapping import estimate_depths, triangulated_frames
+
+    loc_conf: dict = {"retrieval": {"topk": args.topk}}
+    if args.loc_matcher:
+        loc_conf["matcher"] = args.loc_matcher
+    if args.loc_max_keypoints:
+        loc_conf["matching"] = {"max_keypoints": args.loc_max_keypoints}
+    out: dict = {"preset": args.preset, "localizer_conf": loc_conf, "localization": []}
+    jobs = []
+    for split in _splits(args):
+        ds = read_dataset(args.data, "7scenes", split)
+        frames = sorted(ds.mapping, key=lambda f: f.name)
+        targets = list(range(0, len(frames), settings.stride))
+        files = estimate_depths(frames, models, settings.depth_size, conf, depth_work, targets,
+                                workers=args.workers, progress=not args.quiet)
         queries = ds.queries
         if args.limit:
             idx = np.unique(np.linspace(0, len(queries) - 1, args.limit).round().astype(int))
@@ -225,7 +406,7 @@ def run(args: argparse.Namespace) -> int:
             row = localize_all(path, models, queries, loc_conf, args.quiet, f"{split}/{source}")
             out["localization"].append({"split": split, "depth": source} | row)
     targets_met = {}
-    for split in splits:
+    for split in _splits(args):
         rows = {r["depth"]: r for r in out["localization"] if r["split"] == split}
         if len(rows) == 2 and rows["sensor"]["median_trans_m"] is not None:
             s, t = rows["sensor"], rows["triangulate"]
@@ -236,5 +417,4 @@ def run(args: argparse.Namespace) -> int:
                                              and t["median_rot_deg"] <= s["median_rot_deg"]),
             }
     out["targets"] = targets_met
-    emit_json(_finite(out), args.json)
-    return 0
+    return out
