@@ -320,6 +320,28 @@ def summary_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def band_table(rows: list[dict], grid: str) -> str:
+    """Markdown: per dataset and distance band at one grid: completeness, median |relative error| (%) of the
+    keypoints, of the grid estimate, of quantization alone."""
+    lines = [f"| dataset | band | keypoints: triangulated / median | {grid}: completeness / median / p90 | "
+             "quantization median |", "|---|---|---|---|---|"]
+
+    def pct(v):
+        return "-" if v is None else f"{100 * v:.2f}"
+
+    for r in rows:
+        q = r["grids"].get(grid)
+        if q is None:
+            continue
+        for band, kp, g in zip(r["bands"], r["keypoints"]["bands"], q["bands"]):
+            if not g["reference_cells"]:
+                continue
+            lines.append(f"| {r['dataset']} | {band['band']} | {pct(kp['triangulated_share'])} / "
+                         f"{pct(kp['error']['median'])} | {pct(g['completeness'])} / {pct(g['estimate']['median'])} / "
+                         f"{pct(g['estimate']['p90'])} | {pct(g['quantization']['median'])} |")
+    return "\n".join(lines)
+
+
 def run(args: argparse.Namespace) -> int:
     import cv2
     from imloc.maps.presets import PRESETS, preset
@@ -367,6 +389,7 @@ def run(args: argparse.Namespace) -> int:
     emit_json(_finite(out), args.json)
     if not args.quiet:
         print(summary_table(out["datasets"]), file=sys.stderr)
+        print(band_table(out["datasets"], grids[-1]), file=sys.stderr)
     return 0
 
 
