@@ -225,7 +225,7 @@ def plot_cdfs(rows: list[tuple[str, dict, list[str]]], path) -> None:
             if ax.get_legend_handles_labels()[0]:
                 ax.legend(fontsize=6, loc="upper left")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=80)
     plt.close(fig)
 
 
