@@ -238,7 +238,7 @@ def measure_dataset(name: str, frames: list, facts: dict, args, models: Path, co
     from imloc.runtime.mapping.pipeline import depth_grid_size
     from tqdm import tqdm
 
-    from .depth_quality import DepthQuality, band_edges, band_labels, covisibility_check
+    from .depth_quality import DepthQuality, _range_json, band_edges, band_labels, covisibility_check
 
     targets = list(range(len(frames)))
     if args.max_images and args.max_images < len(frames):
@@ -291,7 +291,7 @@ def measure_dataset(name: str, frames: list, facts: dict, args, models: Path, co
     out = {"dataset": name, **facts, "images": len(targets), "median_depth_m": median,
            "depth_p2_p98_m": list(_scene_range(refs)), "depth_bits": 8,
            "stored_range_m": [float(codecs.DEPTH_MIN), float(codecs.DEPTH_MAX)],
-           "covisibility_depth_range_m": list(merged["covisibility"]["depth_range"]),
+           "covisibility_depth_range_m": _range_json(merged["covisibility"]["depth_range"]),
            "mean_covisible": float(np.mean([s["covisible"] for s in first])) if first else None,
            "mean_matches": float(np.mean([s["matches"] for s in first])) if first else None,
            "covisibility_check": covis, **report, "warnings": caught_all[:20]}

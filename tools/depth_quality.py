@@ -185,6 +185,14 @@ class DepthQuality:
         return {k: (np.abs(s), b) for k, (s, b) in out.items()}
 
 
+def _range_json(rng):
+    """A depth range conf value for JSON: [min, max] in metres, or as it is (a non-numeric setting)."""
+    try:
+        return [float(rng[0]), float(rng[1])]
+    except (TypeError, ValueError, IndexError):
+        return rng if rng is None or isinstance(rng, (str, int, float)) else str(rng)
+
+
 def _share(part, whole) -> float | None:
     return float(part / whole) if whole else None
 
@@ -253,7 +261,7 @@ def covisibility_check(frames, refs: dict[int, np.ndarray], conf: dict, ranges: 
         points[i] = (cam - t) @ R
     out, first = {}, None
     for name, rng in ranges.items():
-        sets = covisible_images(cams, poses, {**conf, "depth_range": tuple(rng)}, targets=list(refs))
+        sets = covisible_images(cams, poses, {**conf, "depth_range": rng}, targets=list(refs))
         overlap, parallax = [], []
         for i, views in sets.items():
             X = points[i]
@@ -272,7 +280,7 @@ def covisibility_check(frames, refs: dict[int, np.ndarray], conf: dict, ranges: 
                 rj /= np.linalg.norm(rj, axis=1, keepdims=True) + 1e-300
                 cos = np.clip(np.einsum("ij,ij->i", ri[vis], rj), -1, 1)
                 parallax.append(float(np.degrees(np.median(np.arccos(cos)))) if vis.any() else 0.0)
-        row = {"depth_range_m": [float(rng[0]), float(rng[1])],
+        row = {"depth_range_m": _range_json(rng),
                "views_per_image": float(np.mean([len(v) for v in sets.values()])) if sets else 0.0,
                "images_without_views": int(sum(not v for v in sets.values())),
                "true_overlap_median": float(np.median(overlap)) if overlap else None,
