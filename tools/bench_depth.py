@@ -166,7 +166,6 @@ def synthetic_frames(args) -> list:
     n = int(args.synthetic_images)
     if n < 2:
         raise InputError(f"--synthetic-images must be at least 2, got {n}")
-    # Texels matched to the image resolution (the default 300 per metre is for 640 px wide images).
     loop = int(args.synthetic_loop)
     if loop < 2:
         raise InputError(f"--synthetic-loop must be at least 2, got {loop}")
