@@ -49,14 +49,16 @@ def test_bench_depth_synthetic_fields_and_errors(bench):
         assert sum(b["reference_cells"] for b in grid["bands"]) == grid["reference_cells"]
         for key in ("n", "median", "p90", "bias", "under_1pct", "under_2pct", "under_5pct"):
             assert key in grid["estimate"]
-    # At scale 0.1 the room is 0.1-0.45 m deep: the code clips below 0.25 m, and the indoor covisibility
-    # range (0.5-8 m) misses the right views, which a range from the scene finds again.
-    assert tenth["grids"]["full"]["quantization"]["median"] > 0.1
-    check = tenth["covisibility_check"]
-    assert check["used"]["depth_range_m"] == [0.5, 8.0]
-    assert check["scene"]["views_per_image"] > check["used"]["views_per_image"]
-    assert check["scene"]["jaccard_to_first"] < 0.5
-    assert one["covisibility_check"]["scene"]["views_per_image"] == pytest.approx(check["scene"]["views_per_image"])
+    # At scale 0.1 the room is 0.1-0.45 m deep. Each image's codes span its own range, so nothing clips and the
+    # quantization error is the scale-1 one; the room's cameras look out at the walls (their axes never converge),
+    # so map building finds the covisibility range by a probe triangulation, which scales with the room.
+    assert tenth["grids"]["full"]["quantization"]["median"] == pytest.approx(
+        one["grids"]["full"]["quantization"]["median"], rel=0.02)
+    check, check1 = tenth["covisibility_check"], one["covisibility_check"]
+    np.testing.assert_allclose(check["used"]["depth_range_m"], np.multiply(0.1, check1["used"]["depth_range_m"]),
+                               rtol=0.05)
+    assert check["used"]["views_per_image"] == pytest.approx(check1["used"]["views_per_image"])
+    assert check["used"]["views_per_image"] >= 0.8 * check["scene"]["views_per_image"]
 
 
 def test_bench_depth_list_without_depth_is_one_line_error(tmp_path, capsys):
@@ -84,7 +86,7 @@ def test_quality_helpers():
                                [12.25, 11.0, 0.0])  # bilinear; nearest next to an invalid pixel; outside: 0
     cells = keypoint_cells(np.array([[0.0, 0.0], [7.0, 5.0], [3.0, 3.0]]), np.array([1.0, 1.0, 0.0]), 8, 6, 4, 3)
     assert cells[0, 0] and cells[2, 3] and cells.sum() == 2
-    # Grid parts: a perfect estimate on half the cells, quantization of an in-range reference under 1.24 %.
+    # Grid parts: a perfect estimate on half the cells.
     q = DepthQuality(band_edges(4.5, (1.0,)))
     full = np.full((6, 8), 4.5, np.float32)
     est = codecs.resize_depth(full, 4, 3)
@@ -92,4 +94,4 @@ def test_quality_helpers():
     q.add_grid("g", est, full, np.array([[0.0, 0.0]]), np.array([4.5]))
     g = q.report()["grids"]["g"]
     assert g["completeness"] == 0.5 and g["estimate"]["median"] == 0 and g["completeness_keypoint_cells"] == 1 / 12
-    assert 0 < g["quantization"]["median"] < 0.0124
+    assert g["quantization"]["median"] == 0  # a flat depth is its own range's endpoint: stored exactly

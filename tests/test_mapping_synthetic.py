@@ -201,3 +201,15 @@ def test_exact_matches_give_exact_depth(room):
     np.testing.assert_allclose(kd[ok], truth[ok], rtol=2e-4)  # float32 pixel positions
     rel, completeness = _errors(res["depth"], depths[3])
     assert np.median(rel) < 1e-3 and completeness > 0.5
+
+
+def test_scene_depth_range_probes_where_the_poses_do_not_converge(room, models_dir, work):
+    """The room's cameras look out at the walls, so no two axes converge: the range comes from a probe triangulation
+    and brackets the true depths (the old fixed 0.5-8 m was only right for rooms in metres)."""
+    from imloc.maps.geometry import scene_depth_from_poses
+
+    _, frames, depths = room
+    assert scene_depth_from_poses(np.array([f.R for f in frames]), np.array([f.t for f in frames])) is None
+    near, far = pipeline_mod.scene_depth_range(frames, models_dir, pipeline_mod.merge(CONF), 80, work, 1, False)
+    true = np.median(np.concatenate([d[d > 0] for d in depths]))
+    assert far / near == pytest.approx(16.0) and np.sqrt(near * far) == pytest.approx(true, rel=0.25)

@@ -231,10 +231,9 @@ def _scene_range(refs: dict[int, np.ndarray]) -> tuple[float, float]:
 def measure_dataset(name: str, frames: list, facts: dict, args, models: Path, conf: dict, grids: list[str],
                     depth_work: Path) -> tuple[dict, tuple]:
     """One dataset's quality report (JSON part) and its plot row."""
-    from imloc.maps import codecs
     from imloc.maps.presets import preset
     from imloc.runtime.mapping import estimate_depths, load_result, merge
-    from imloc.runtime.mapping.pipeline import depth_grid_size
+    from imloc.runtime.mapping.pipeline import depth_grid_size, scene_depth_range
     from tqdm import tqdm
 
     from .depth_quality import DepthQuality, _range_json, band_edges, band_labels, covisibility_check
@@ -250,8 +249,10 @@ def measure_dataset(name: str, frames: list, facts: dict, args, models: Path, co
     median = float(np.median(all_ref))
     conf = dict(conf)
     rng = _depth_range(args.depth_range, refs)
-    if rng is not None:
-        conf["covisibility"] = {**conf.get("covisibility", {}), "depth_range": rng}
+    if rng is None:  # what map building would use (poses, else a probe triangulation), resolved once for all grids
+        rng = scene_depth_range(frames, models, merge(conf), preset(grids[0]).depth_size, depth_work, args.workers,
+                                not args.quiet)
+    conf["covisibility"] = {**conf.get("covisibility", {}), "depth_range": rng}
     merged = merge(conf)
     metres = _floats(args.band_metres, "--band-metres") if args.band_metres else None
     edges = band_edges(median, _floats(args.band_factors, "--band-factors"), metres)
@@ -289,7 +290,7 @@ def measure_dataset(name: str, frames: list, facts: dict, args, models: Path, co
     first = [load_result(p)["stats"] for p in files.values()]
     out = {"dataset": name, **facts, "images": len(targets), "median_depth_m": median,
            "depth_p2_p98_m": list(_scene_range(refs)), "depth_bits": 8,
-           "stored_range_m": [float(codecs.DEPTH_MIN), float(codecs.DEPTH_MAX)],
+           "stored_range": "per image: min..max of its valid depth (codecs.stored_depth_range)",
            "covisibility_depth_range_m": _range_json(merged["covisibility"]["depth_range"]),
            "mean_covisible": float(np.mean([s["covisible"] for s in first])) if first else None,
            "mean_matches": float(np.mean([s["matches"] for s in first])) if first else None,

@@ -147,9 +147,9 @@ class DepthQuality:
         g["estimate"].add(est[both], ref[both], band[both])
         g["keypoint_cells"].add(est[both & kcell], ref[both & kcell], band[both & kcell])
         g["fill_cells"].add(est[both & ~kcell], ref[both & ~kcell], band[both & ~kcell])
-        stored = codecs.dequantize_depth(codecs.quantize_depth(est))
+        stored = _stored(est)  # what the builder stores: 8-bit codes over the image's own range
         g["stored"].add(stored[both], ref[both], band[both])
-        quant = codecs.dequantize_depth(codecs.quantize_depth(ref))
+        quant = _stored(ref)
         g["quantization"].add(quant[valid], ref[valid], band[valid])
 
     def report(self, median_depth: float | None = None) -> dict:
@@ -294,3 +294,9 @@ def covisibility_check(frames, refs: dict[int, np.ndarray], conf: dict, ranges: 
             row["jaccard_to_first"] = float(np.mean(jac)) if jac else None
         out[name] = row
     return out
+
+
+def _stored(depth: np.ndarray) -> np.ndarray:
+    """`depth` after the map's 8-bit log codes over its own range (`codecs.stored_depth_range`, as the builder)."""
+    r = codecs.stored_depth_range(depth, "image")
+    return codecs.dequantize_depth(codecs.quantize_depth(depth, 8, r), 8, r)

@@ -3,7 +3,8 @@ and, where global descriptors exist, by retrieval similarity.
 
 Shared view volume: a grid of the image's pixel rays is sampled at log-spaced depths over `depth_range`
 (default: `DEPTH_RANGE_FACTOR` around the scene depth the poses imply, `geometry.scene_depth_from_poses`, so a
-room, an object at arm's length, a courtyard and a scene without metric scale are all sampled where they are);
+room, an object at arm's length, a courtyard and a scene without metric scale are all sampled where they are;
+map building probes it by triangulation where the poses do not tell it, `pipeline.scene_depth_range`);
 the overlap with another view is the fraction of those points it sees (in front, inside its image). A view
 must see at least `min_overlap` of them, look within `max_view_angle_deg` of the same direction, and see the
 shared points under a median parallax of at least `min_parallax_deg` (a too short baseline fixes no depth).
@@ -33,16 +34,18 @@ FALLBACK_DEPTH_RANGE = (0.5, 8.0)  # no converging camera pair: the indoor range
 DEPTH_RANGE_FACTOR = 4.0
 
 
-def depth_range_from_poses(Rs: np.ndarray, ts: np.ndarray) -> tuple[float, float]:
-    """(near, far) to sample view volumes at: DEPTH_RANGE_FACTOR around the poses' scene depth."""
+def depth_range_from_poses(Rs: np.ndarray, ts: np.ndarray) -> tuple[float, float] | None:
+    """(near, far) to sample view volumes at: DEPTH_RANGE_FACTOR around the poses' scene depth; None when the
+    poses do not tell it (no two optical axes converge, e.g. a walk looking out at the walls)."""
     d = scene_depth_from_poses(Rs, ts)
-    if d is None:
-        # e.g. a walk looking out at the walls: the poses alone do not tell how far the walls are
-        warnings.warn("covisibility: no two cameras' axes converge, so the poses give no scene depth; sampling "
-                      f"{FALLBACK_DEPTH_RANGE[0]}-{FALLBACK_DEPTH_RANGE[1]} (metres of a room; set it with "
-                      "`imloc pack --covisible-depths NEAR FAR` or covisibility.depth_range)", stacklevel=3)
-        return FALLBACK_DEPTH_RANGE
-    return d / DEPTH_RANGE_FACTOR, d * DEPTH_RANGE_FACTOR
+    return None if d is None else (d / DEPTH_RANGE_FACTOR, d * DEPTH_RANGE_FACTOR)
+
+
+def fallback_depth_range() -> tuple[float, float]:
+    warnings.warn("covisibility: neither the poses nor a probe triangulation give the scene depth; sampling "
+                  f"{FALLBACK_DEPTH_RANGE[0]}-{FALLBACK_DEPTH_RANGE[1]} (metres of a room; set it with "
+                  "`imloc pack --covisible-depths NEAR FAR` or covisibility.depth_range)", stacklevel=3)
+    return FALLBACK_DEPTH_RANGE
 
 
 def view_points(camera: Camera, R: np.ndarray, t: np.ndarray, conf: dict) -> np.ndarray:
@@ -75,8 +78,8 @@ def covisible_images(cameras: list[Camera], poses: list[tuple[np.ndarray, np.nda
     Rs = np.array([np.asarray(R, np.float64) for R, _ in poses]).reshape(n, 3, 3)
     ts = np.array([np.asarray(t, np.float64) for _, t in poses]).reshape(n, 3)
     centers = np.array([camera_center(R, t) for R, t in zip(Rs, ts)]).reshape(n, 3)
-    if conf["depth_range"] is None:
-        conf["depth_range"] = depth_range_from_poses(Rs, ts)
+    if conf["depth_range"] is None:  # map building resolves it first (mapping.pipeline.scene_depth_range)
+        conf["depth_range"] = depth_range_from_poses(Rs, ts) or fallback_depth_range()
     near, far = (float(v) for v in conf["depth_range"])
     if not (np.isfinite(near) and np.isfinite(far) and 0 < near < far):
         raise InputError(f"covisibility depth_range must be 0 < near < far, got {conf['depth_range']}")

@@ -296,6 +296,9 @@ def estimate_depths(frames, models_dir, depth_size: int = 560, conf: dict | None
             raise InputError(f"map frame {f.name}: camera {f.camera.model} has distortion; undistort the frames "
                              "first (imloc.maps.readers.undistort.undistort_frame; imloc pack does)")
     targets = list(range(len(frames))) if targets is None else list(targets)
+    if conf["covisibility"]["depth_range"] is None:  # resolved once, so the cache keys hold the range used
+        conf["covisibility"]["depth_range"] = scene_depth_range(frames, models_dir, conf, depth_size, work_dir,
+                                                                workers, progress)
     covisible = covis_mod.covisible_images([f.camera for f in frames], [(f.R, f.t) for f in frames],
                                            conf["covisibility"], descriptors, targets)
     root = Path(work_dir) if work_dir is not None else models_dir.parent / "depth-cache"
@@ -338,6 +341,43 @@ def estimate_depths(frames, models_dir, depth_size: int = 560, conf: dict | None
             pool.shutdown(cancel_futures=True)
         _JOB.clear()
     return files
+
+
+PROBE_IMAGES = 4  # images triangulated to find the scene depth when the poses do not tell it
+# their covisibility sampling range in median camera spacings (scale-free: walls of a room walked in 9 deg steps are
+# 12-20 spacings away, a handheld sequence's scene 20-60), with no parallax floor, which far samples would fail
+PROBE_RANGE_SPACINGS = (1.0, 100.0)
+
+
+def scene_depth_range(frames, models_dir, conf: dict, depth_size: int, work_dir, workers, progress) -> tuple:
+    """The covisibility sampling range: around the scene depth the poses imply where the cameras' axes converge,
+    else around the median triangulated depth of PROBE_IMAGES images matched with a wide, baseline-scaled range
+    (a walk looking out at the walls), else covisibility's room fallback with a warning."""
+    Rs = np.array([f.R for f in frames], np.float64)
+    ts = np.array([f.t for f in frames], np.float64)
+    near_far = covis_mod.depth_range_from_poses(Rs, ts)
+    if near_far is not None or len(frames) < 2:
+        return near_far or covis_mod.fallback_depth_range()
+    centers = -np.einsum("nji,nj->ni", Rs, ts)
+    gaps = np.linalg.norm(centers[:, None] - centers[None], axis=2) + np.diag(np.full(len(frames), np.inf))
+    spacing = float(np.median(gaps.min(axis=1)))
+    if not spacing > 0:
+        return covis_mod.fallback_depth_range()
+    # only the matching settings shape the probe (triangulation and fill options at their defaults), so changing
+    # those re-uses the probe and the matches keyed by the range it gives
+    probe_conf = merge({k: conf[k] for k in ("matcher", "matching", "min_confidence", "device", "threads")}
+                       | {"covisibility": {**conf["covisibility"], "min_parallax_deg": 0.0,
+                                           "depth_range": tuple(spacing * b for b in PROBE_RANGE_SPACINGS)}})
+    probes = sorted({int(round(k)) for k in np.linspace(0, len(frames) - 1, min(PROBE_IMAGES, len(frames)))})
+    probe_dir = Path(work_dir) / "probe" if work_dir is not None else None  # apart from the map's own results
+    files = estimate_depths(frames, models_dir, depth_size, probe_conf, probe_dir, probes, workers=workers,
+                            progress=progress)
+    depths = np.concatenate([load_result(f)["keypoint_depth"] for f in files.values()])
+    depths = depths[depths > 0]
+    if len(depths) < 100:
+        return covis_mod.fallback_depth_range()
+    d = float(f"{np.median(depths):.3g}")  # rounded: the range is part of the cache keys
+    return d / covis_mod.DEPTH_RANGE_FACTOR, d * covis_mod.DEPTH_RANGE_FACTOR
 
 
 class _CachedDepth:
