@@ -36,7 +36,9 @@ default_conf = {
     "image": dict(images_mod.default_conf),
     "retrieval": {
         "model": None,  # descriptor set / model name; None = the only (or first) one map and models share
-        "topk": 10,
+        # 10 loses to 5 on 7-Scenes s25 (full +0.10 cm, micro +0.15 cm paired) and templeRing, ties castle and mic
+        # (docs/RESULTS.md, "Retrieval top-K"): past 5 the extra images add more wrong matches than support
+        "topk": 5,
     },
     "matcher": "xfeat+mnn",  # most accurate and fastest on 7-Scenes s25 micro (docs/ARCHITECTURE.md, Runtime)
     "matching": {},  # options of the matcher class (SparseMatcher / DenseMatcher default_conf)
