@@ -8,10 +8,10 @@ from imloc.runtime.localizer import Prior, Result, _undistort, default_conf, mer
 
 
 def test_merge_is_deep_and_strict():
-    conf = merge_conf(default_conf, {"retrieval": {"topk": 5}, "ransac": {"max_reproj_error": 6}})
-    assert conf["retrieval"] == {"model": None, "topk": 5}
+    conf = merge_conf(default_conf, {"retrieval": {"topk": 7}, "ransac": {"max_reproj_error": 6}})
+    assert conf["retrieval"] == {"model": None, "topk": 7}
     assert conf["ransac"]["max_reproj_error"] == 6 and conf["ransac"]["backend"] == "numpy"
-    assert default_conf["retrieval"]["topk"] == 10  # defaults untouched
+    assert default_conf["retrieval"]["topk"] == 5 and default_conf["ransac"]["max_reproj_error"] is None  # untouched
     with pytest.raises(InputError, match=r"config\.retrieval\.top_k"):
         merge_conf(default_conf, {"retrieval": {"top_k": 5}})
     with pytest.raises(InputError, match=r"config\.min_inliers must be int"):

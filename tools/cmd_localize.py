@@ -32,7 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--split", default=None, help="dataset split (e.g. s25 for 7-Scenes)")
     p.add_argument("--queries", type=Path, default=None, help="hloc query list 'name MODEL w h params...'")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda | tensorrt | openvino | coreml | directml")
-    p.add_argument("--topk", type=int, default=None, help="map images retrieved per query (default: the Localizer's, 5)")
+    p.add_argument("--topk", type=int, default=None, help="map images retrieved per query (default 5)")
     p.add_argument("--matcher", default=None, help="matching pipeline (default xfeat+mnn)")
     p.add_argument("--threads", type=int, default=0, help="ONNX Runtime threads per session (0: its default)")
     p.add_argument("--workers", type=int, default=1, help="queries localized concurrently (one shared Localizer)")
