@@ -151,6 +151,29 @@ def test_pack_depth_triangulate_end_to_end(room, models_dir, work):
         rel, completeness = _errors(est, truth)
         assert est.shape == (53, 70) or est.shape == (52, 70)
         assert completeness > 0.3 and np.median(rel) < 0.03
+    _check_threshold_by_depth_source(out, models_dir)
+
+
+def _check_threshold_by_depth_source(path, models_dir):
+    """The Localizer's RANSAC threshold follows the map's depth source unless the config sets one."""
+    import shutil
+
+    from imloc.maps.container import MapWriter
+    from imloc.runtime.localizer import DEFAULT_REPROJ_ERROR, REPROJ_ERROR_BY_DEPTH, Localizer
+    from imloc.tools.cli import main
+
+    assert main(["describe", str(path), "--models", str(models_dir)]) == 0
+    assert Localizer(path, models_dir).conf["ransac"]["max_reproj_error"] == REPROJ_ERROR_BY_DEPTH["triangulate"] == 4
+    assert Localizer(path, models_dir, {"ransac": {"max_reproj_error": 6.0}}).conf["ransac"]["max_reproj_error"] == 6
+    for source, expected in (("sensor", 8.0), (None, DEFAULT_REPROJ_ERROR)):
+        other = path.with_name(f"as-{source}.imloc")
+        shutil.copy(path, other)
+        writer = MapWriter.edit(other)
+        writer.meta["created"] = {k: v for k, v in writer.meta["created"].items() if k != "depth"}
+        if source:
+            writer.meta["created"]["depth"] = source
+        writer.commit()
+        assert Localizer(other, models_dir).conf["ransac"]["max_reproj_error"] == expected
 
 
 class _ExactMatcher:
