@@ -6,10 +6,10 @@ from __future__ import annotations
 import fcntl
 import json
 import os
-import tempfile
 from contextlib import contextmanager
 from pathlib import Path
 
+from imloc.maps.atomic import atomic_open
 from imloc.runtime.manifest import FORMAT, MANIFEST_NAME, VERSION, load_manifest, sha256_file, validate_manifest
 
 __all__ = ["load_manifest", "sha256_file", "update_manifest", "empty_manifest"]
@@ -21,13 +21,17 @@ def empty_manifest() -> dict:
 
 @contextmanager
 def _locked(models_dir: Path):
-    """Serialise concurrent `imloc export` runs into the same folder."""
-    with open(models_dir / ".manifest.lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
+    """Serialise concurrent `imloc export` runs into the same folder. The lock is taken on the folder
+    itself, so no lock file is left behind."""
+    fd = os.open(models_dir, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
         try:
             yield
         finally:
-            fcntl.flock(lock, fcntl.LOCK_UN)
+            fcntl.flock(fd, fcntl.LOCK_UN)
+    finally:
+        os.close(fd)
 
 
 def update_manifest(models_dir: str | os.PathLike, entries: dict[str, dict]) -> dict:
@@ -40,9 +44,7 @@ def update_manifest(models_dir: str | os.PathLike, entries: dict[str, dict]) -> 
         manifest = load_manifest(models_dir, verify=False) if path.exists() else empty_manifest()
         manifest["models"].update(entries)
         validate_manifest(manifest, str(path))
-        fd, tmp = tempfile.mkstemp(dir=models_dir, prefix=MANIFEST_NAME, suffix=".tmp")
-        with os.fdopen(fd, "w") as f:
+        with atomic_open(path) as f:
             json.dump(manifest, f, indent=2)
             f.write("\n")
-        os.replace(tmp, path)
     return manifest

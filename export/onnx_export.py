@@ -4,7 +4,6 @@ check the graph, pad convolution channels, optionally convert to float16, and de
 from __future__ import annotations
 
 import os
-import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -15,6 +14,7 @@ import torch
 from imloc.export.manifest import sha256_file, update_manifest
 from imloc.export.registry import get_spec
 from imloc.export.spec import ExportSpec
+from imloc.maps.atomic import atomic_path
 from imloc.maps.errors import ModelError
 
 OPSET = 17
@@ -131,10 +131,8 @@ def export_model(
     module = spec.build(conf, str(weights_path))
     inputs = spec.example_inputs(conf, resolution)
 
-    fd, tmp = tempfile.mkstemp(dir=out_dir, prefix=f".{entry_name}.", suffix=".onnx")
-    os.close(fd)
-    tmp = Path(tmp)
-    try:
+    final = out_dir / f"{entry_name}.onnx"
+    with atomic_path(final, suffix=".onnx") as tmp:
         log(f"[{entry_name}] tracing at {resolution[0]}x{resolution[1]}, opset {opset}")
         trace_to_onnx(module, inputs, spec, tmp, opset)
         model = onnx.load(str(tmp))
@@ -149,10 +147,6 @@ def export_model(
             model = to_float16(model)
         onnx.checker.check_model(model)
         onnx.save(model, str(tmp))
-        final = out_dir / f"{entry_name}.onnx"
-        os.replace(tmp, final)
-    finally:
-        tmp.unlink(missing_ok=True)
 
     entry = {
         "kind": spec.kind,

@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from . import codecs
-from .container import HEADER, RECORD, EncodedImage, MapWriter, _fsync_dir, open_map
+from .atomic import fsync_dir
+from .container import HEADER, RECORD, EncodedImage, MapWriter, open_map
 from .errors import DatasetError, ImlocError, InputError
 from .geometry import Camera
 from .parallel import fork_pool_is_safe
@@ -160,7 +161,7 @@ def pack(
             reader.verify()
             n = reader.num_images
         os.replace(staging, out)
-        _fsync_dir(out.parent)
+        fsync_dir(out.parent)
     finally:
         if staging.exists():
             staging.unlink()

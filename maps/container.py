@@ -25,7 +25,6 @@ import json
 import mmap
 import os
 import struct
-import tempfile
 import time
 import zlib
 from collections.abc import Iterable, Iterator, Sequence
@@ -35,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from . import codecs
+from .atomic import atomic_open, fsync_dir
 from .errors import ImlocError, InputError, MapFormatError
 from .geometry import CAMERA_MODELS, Camera, qvec_to_rotmat, rotmat_to_qvec
 
@@ -636,22 +636,11 @@ class MapWriter:
         """Write everything atomically; returns the path."""
         hook = _WriteHook.from_env()
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                self._write(f, hook)
-                f.flush()
-                os.fsync(f.fileno())
+        with atomic_open(self.path, "wb", fsync=True) as f:
+            self._write(f, hook)
             if self._owns_base:
                 self.base.close()
-            os.replace(tmp, self.path)
-        except BaseException:
-            try:
-                os.unlink(tmp)
-            except FileNotFoundError:
-                pass
-            raise
-        _fsync_dir(self.path.parent)
+        fsync_dir(self.path.parent)
         return self.path
 
     def _write(self, f, hook: _WriteHook) -> None:
@@ -733,15 +722,6 @@ def _json_default(o):
     raise InputError(f"map metadata holds a value JSON cannot store: {type(o).__name__}")
 
 
-def _fsync_dir(folder: Path) -> None:
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:  # some platforms cannot open folders; the rename is still atomic
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 class _WriteHook:

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import atomic_open
 from .errors import ImlocError, InputError
 from .geometry import CAMERA_MODELS, Camera, qvec_to_rotmat, rotmat_to_qvec
 from .readers.base import camera_from_colmap, shift_principal_point
@@ -68,13 +69,15 @@ def read_results(path: str | os.PathLike) -> Results:
 
 def write_results(path: str | os.PathLike, poses: Mapping[str, tuple[np.ndarray, np.ndarray]]) -> None:
     """{name: (R, t)} -> results file (names in the mapping's order)."""
-    lines = []
-    for name, (R, t) in poses.items():
-        if any(c.isspace() for c in name):
-            raise InputError(f"query name {name!r} contains whitespace; results files are space-separated")
-        q = rotmat_to_qvec(R)
-        lines.append(" ".join([name, *(repr(float(x)) for x in (*q, *np.asarray(t, dtype=np.float64)))]))
-    _write_text(Path(path), lines)
+    _write_text(Path(path), [format_result_line(name, R, t) for name, (R, t) in poses.items()])
+
+
+def format_result_line(name: str, R: np.ndarray, t: np.ndarray) -> str:
+    """One results line `name qw qx qy qz tx ty tz` (world-to-camera)."""
+    if any(c.isspace() for c in name):
+        raise InputError(f"query name {name!r} contains whitespace; results files are space-separated")
+    q = rotmat_to_qvec(R)
+    return " ".join([name, *(repr(float(x)) for x in (*q, *np.asarray(t, dtype=np.float64)))])
 
 
 def read_query_list(path: str | os.PathLike) -> list[tuple[str, Camera]]:
@@ -125,6 +128,5 @@ def write_query_list(path: str | os.PathLike, queries: Iterable[tuple[str, Camer
 
 def _write_text(path: Path, lines: list[str]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("".join(line + "\n" for line in lines))
-    os.replace(tmp, path)
+    with atomic_open(path) as f:
+        f.write("".join(line + "\n" for line in lines))

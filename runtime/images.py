@@ -1,5 +1,6 @@
 """Query images: loading, validation and resizing, with a clear `InputError` for anything unusable.
 
+Images are used as displayed (EXIF orientation applied, as for map frames: `imloc.maps.exif`).
 Accepted: 8- or 16-bit, grayscale, RGB or RGBA images (converted to uint8 RGB). Refused: unreadable or
 empty files, images smaller than `min_size` pixels on a side, images whose header announces more than
 `max_pixels` pixels (refused before decoding, so a huge file cannot exhaust memory), float images.
@@ -13,6 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 from imloc.maps.errors import InputError
+from imloc.maps.exif import apply_orientation, camera_from_exif, exif_orientation
 from imloc.maps.geometry import Camera
 
 default_conf = {
@@ -36,7 +38,17 @@ def read_image(path: str | os.PathLike, max_pixels: int = default_conf["max_pixe
         raise InputError(f"cannot decode query image (not an image, truncated or unsupported format): {path}")
     if image.ndim == 3 and image.shape[2] in (3, 4):  # OpenCV decodes to BGR(A)
         image = cv2.cvtColor(image, cv2.COLOR_BGRA2RGBA if image.shape[2] == 4 else cv2.COLOR_BGR2RGB)
-    return to_rgb8(image, name=str(path))
+    # as displayed, the rule map frames follow (imloc.maps.exif): a portrait phone photo goes in upright
+    return to_rgb8(apply_orientation(image, exif_orientation(path)), name=str(path))
+
+
+def read_query(path: str | os.PathLike, camera: Camera | None = None,
+               max_pixels: int = default_conf["max_pixels"]) -> tuple[np.ndarray, Camera]:
+    """(image, camera) of a query file; without `camera`, intrinsics from its EXIF (InputError when it has none)."""
+    image = read_image(path, max_pixels)
+    if camera is None:
+        camera = camera_from_exif(path, image.shape[1], image.shape[0])
+    return image, camera
 
 
 def _check_header_size(path: Path, max_pixels: int) -> None:

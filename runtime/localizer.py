@@ -191,6 +191,9 @@ class Localizer:
                 name = default_retrieval_name(self._manifest)
             except ModelError:
                 name = None
+            if not sets:  # packed without --models
+                raise MapFormatError(f"map {self.map_path} has no retrieval descriptors; add them with "
+                                     f"`imloc describe {self.map_path} --models {self.models_dir}`")
             if name not in sets:  # the models' default is not in this map: take one they share
                 shared = [n for n in sets if n in models]
                 if not shared:
@@ -201,7 +204,8 @@ class Localizer:
                 name = shared[0]
         if name not in sets:
             raise MapFormatError(f"map {self.map_path} has no descriptors for retrieval model {name!r}; "
-                                 f"it has: {', '.join(sets) or 'none'}")
+                                 f"it has: {', '.join(sets) or 'none'} (`imloc describe {self.map_path} --models "
+                                 f"{self.models_dir} --retrieval {name}` adds them)")
         self.retriever = Retriever(self.models_dir, name, providers=self.conf["device"], threads=self.conf["threads"])
         self.retrieval_model = name
         self.map_descriptors = np.asarray(self.reader.descriptors(name), dtype=np.float32)

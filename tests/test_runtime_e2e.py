@@ -127,7 +127,7 @@ def test_bad_maps_and_models(micro_map, models_dir, tmp_path):
         Localizer(micro_map, models_dir, {"matcher": "sift"})
 
 
-def test_cli_localize_and_eval(micro_map, models_dir, seven_scenes, tmp_path):
+def test_cli_localize_and_eval(micro_map, models_dir, seven_scenes, tmp_path, capsys):
     import json
 
     from imloc.maps.results import read_results, write_query_list
@@ -147,8 +147,9 @@ def test_cli_localize_and_eval(micro_map, models_dir, seven_scenes, tmp_path):
                                ("frames/missing.jpg", Camera("PINHOLE", 640, 480, (525, 525, 319.5, 239.5)))])
     rc = main(["localize", str(seven_scenes), "--queries", str(listing), "--map", str(micro_map),
                "--models", str(models_dir), "--out", str(tmp_path / "r2.txt"), "--topk", "3", "--quiet"])
-    assert rc == 0
+    assert rc == 1  # a query image that cannot be read is bad input: non-zero, the others still localized
     status = json.loads((tmp_path / "r2.txt.json").read_text())
     assert status["queries"]["frames/missing.jpg"]["status"] == "invalid_input"
+    assert status["summary"]["num_invalid_input"] == 1 and "missing.jpg" in capsys.readouterr().err
     assert main(["localize", str(seven_scenes), "--queries", str(listing), "--map", str(micro_map),
                  "--models", str(models_dir), "--out", str(tmp_path / "r3.txt"), "--topk", "0"]) == 2

@@ -23,8 +23,16 @@ COMMAND_MODULES = [
 ]
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """Bad arguments end with one line (`imloc eval: error: ...`) and status 2, like every other bad input,
+    not argparse's usage block. Subcommand parsers inherit the class (add_subparsers uses type(parser))."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="imloc", description="imloc-edge: visual localization against small image+depth maps."
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")

@@ -1,16 +1,23 @@
-"""`imloc localize --map MAP --models DIR PATH --out results.txt`: localize a dataset's queries (or an
-hloc-style query list, `--queries list.txt`, images relative to PATH) against a map.
+"""`imloc localize --map MAP --models DIR PATH... [--out results.txt]`: localize query images against a map.
 
-Writes hloc results (`name qw qx qy qz tx ty tz`, world-to-camera) for the localized queries only;
-per-query status, inliers, retrieved images and stage times go to a JSON sidecar (`results.txt.json`
-or `--status-json`). A query that is not localized (or whose image is unusable) is absent from the
-results file, which `imloc eval` counts as a failure.
+PATH is one of: a dataset folder (its queries: `--format`, `--split`); a folder the images of an hloc query
+list are relative to (`--queries list.txt`, lines `name MODEL width height params...`, COLMAP convention);
+or image files (one's own photos), whose intrinsics come from their EXIF (focal length with the focal-plane
+resolution, or the 35 mm equivalent focal length).
+
+Writes hloc results (`name qw qx qy qz tx ty tz`, world-to-camera) for the localized queries only, to --out
+(default: stdout); per-query status, inliers, retrieved images and stage times go to a JSON sidecar
+(`OUT.json` or `--status-json`). Exit status: 0 when every query image was read, localized or not (the
+summary line counts them); 1 when some query image is missing, empty, too large, undecodable or has no
+intrinsics (each reported on stderr; the other queries are still localized and written); 2 for an error
+that stops the run (bad map, models, options).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 import threading
 from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
@@ -24,10 +31,11 @@ FORMATS = ("7scenes", "colmap", "kapture", "cambridge", "list", "auto")
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("localize", help="localize query images against a map", description=__doc__)
-    p.add_argument("path", type=Path, help="dataset folder (or the folder the --queries images are relative to)")
+    p.add_argument("path", type=Path, nargs="+", metavar="PATH",
+                   help="dataset folder, the folder --queries images are relative to, or image files (EXIF intrinsics)")
     p.add_argument("--map", required=True, type=Path, help="map file (.imloc)")
     p.add_argument("--models", required=True, type=Path, help="models folder (manifest.json + ONNX graphs)")
-    p.add_argument("--out", required=True, type=Path, help="results file to write")
+    p.add_argument("--out", type=Path, default=None, help="results file to write (default: print the results)")
     p.add_argument("--format", default="auto", metavar="|".join(FORMATS), help="dataset format (default auto)")
     p.add_argument("--split", default=None, help="dataset split (e.g. s25 for 7-Scenes)")
     p.add_argument("--queries", type=Path, default=None, help="hloc query list 'name MODEL w h params...'")
@@ -39,6 +47,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", default=None, help="Localizer config as JSON text or a .json file (merged strictly)")
     p.add_argument("--status-json", type=Path, default=None, help="sidecar JSON (default: OUT.json)")
     p.add_argument("--limit", type=int, default=None, help="localize only the first N queries")
+    p.add_argument("--warm-up", action="store_true",
+                   help="extract every map image's features before the first query (time reported in the sidecar)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -71,23 +81,36 @@ def config_from_args(args: argparse.Namespace) -> dict:
 
 
 def query_jobs(args: argparse.Namespace) -> list[tuple[str, Path, object]]:
-    """[(name, image path, Camera)] from a query list or a dataset's query side."""
+    """[(name, image path, Camera or None for EXIF intrinsics)] from a query list, a dataset or image files."""
+    paths = list(args.path)
+    if len(paths) == 1 and paths[0].is_dir():
+        folder = paths[0]
+        if args.queries is not None:
+            from imloc.maps.results import read_query_list
+
+            return [(name, folder / name, cam) for name, cam in read_query_list(args.queries)]
+        from imloc.maps.readers import read_dataset
+
+        dataset = read_dataset(folder, args.format, args.split)
+        if not dataset.queries:
+            raise DatasetError(f"dataset {folder} has no queries" + ("" if args.split else " (pass --split?)"))
+        return [(q.name, q.image_path, q.camera) for q in dataset.queries]
     if args.queries is not None:
-        from imloc.maps.results import read_query_list
-
-        if not args.path.is_dir():
-            raise DatasetError(f"{args.path} is not a folder (query list images are relative to it)")
-        return [(name, args.path / name, cam) for name, cam in read_query_list(args.queries)]
-    from imloc.maps.readers import read_dataset
-
-    dataset = read_dataset(args.path, args.format, args.split)
-    if not dataset.queries:
-        raise DatasetError(f"dataset {args.path} has no queries" + ("" if args.split else " (pass --split?)"))
-    return [(q.name, q.image_path, q.camera) for q in dataset.queries]
+        raise DatasetError(f"{paths[0]} is not a folder (query list images are relative to it)")
+    folders = [p for p in paths if p.is_dir()]
+    if folders:
+        raise InputError(f"{folders[0]} is a folder: give one dataset folder, or image files only")
+    if args.split is not None or args.format != "auto":
+        raise InputError("--format and --split apply to a dataset folder, not to image files")
+    # a missing file is a bad query (reported, exit status 1), not an error that stops the others
+    return [(str(p), p, None) for p in paths]
 
 
 def run(args: argparse.Namespace) -> int:
-    from imloc.maps.results import write_results
+    import time
+
+    from imloc.maps.results import format_result_line, write_results
+    from imloc.runtime.images import read_query
     from imloc.runtime.localizer import STAGES, Localizer
     from imloc.tools.jsonout import emit_json
     from tqdm import tqdm
@@ -96,20 +119,28 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--workers must be at least 1, got {args.workers}")
     jobs = query_jobs(args)[: args.limit]
     localizer = Localizer(args.map, args.models, config_from_args(args))
-    sidecar = args.status_json or args.out.with_name(args.out.name + ".json")
+    warm_s = None
+    if args.warm_up:
+        t0 = time.perf_counter()
+        localizer.warm_up()
+        warm_s = time.perf_counter() - t0
+    sidecar = args.status_json or (args.out.with_name(args.out.name + ".json") if args.out else None)
+    max_pixels = localizer.conf["image"]["max_pixels"]
 
     results: dict[str, dict] = {}
     counts: Counter = Counter()
     lock = threading.Lock()
-    bar = tqdm(total=len(jobs), desc="localize", unit="query", disable=args.quiet)
+    bar = tqdm(total=len(jobs), desc="localize", unit="query", disable=args.quiet, file=sys.stderr)
 
     def one(job):
         name, path, camera = job
         try:
-            res = localizer.localize(path, camera).to_dict()
-        except InputError as e:  # one bad image must not abort a whole run
+            image, camera = read_query(path, camera, max_pixels)
+            res = localizer.localize(image, camera).to_dict()
+        except InputError as e:  # one bad image must not abort a whole run; bad input goes to stderr
             res = {"status": "invalid_input", "message": str(e), "R": None, "t": None}
-            bar.write(f"{name}: {e}")
+            with lock:
+                bar.write(f"imloc localize: {name}: {e}", file=sys.stderr)
         with lock:
             results[name] = res
             counts[res["status"]] += 1
@@ -122,37 +153,45 @@ def run(args: argparse.Namespace) -> int:
 
     ordered = {name: results[name] for name, _, _ in jobs}
     poses = {n: (np.array(r["R"]), np.array(r["t"])) for n, r in ordered.items() if r["status"] == "ok"}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    write_results(args.out, poses)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        write_results(args.out, poses)
+    else:  # results alone on stdout (pipeable), the summary on stderr
+        for name, (R, t) in poses.items():
+            print(format_result_line(name, R, t))
     timed = [r["times"] for r in ordered.values() if "times" in r]
+    invalid = counts["invalid_input"]
     summary = {
         "num_queries": len(jobs),
         "num_localized": len(poses),
+        "num_invalid_input": invalid,
         "statuses": dict(counts),
+        "warm_up_s": warm_s,
         "stages_median_s": {s: float(np.median([t[s] for t in timed])) if timed else None for s in STAGES},
     }
-    report = {"map": str(args.map), "models": str(args.models), "results": str(args.out), "config": localizer.conf,
-              "retrieval_model": localizer.retrieval_model, "summary": summary, "queries": ordered}
-    try:
-        emit_json_quiet(report, sidecar)
-    except OSError as e:
-        raise ImlocError(f"cannot write {sidecar}: {e}") from None
-    print(f"localized {len(poses)}/{len(jobs)} queries -> {args.out} (status: {sidecar})")
-    if not args.quiet:
+    report = {"map": str(args.map), "models": str(args.models), "results": str(args.out or "-"),
+              "config": localizer.conf, "retrieval_model": localizer.retrieval_model, "summary": summary,
+              "queries": ordered}
+    if sidecar is not None:
+        try:
+            emit_json_quiet(report, sidecar)
+        except OSError as e:
+            raise ImlocError(f"cannot write {sidecar}: {e}") from None
+    not_localized = len(jobs) - len(poses) - invalid
+    line = (f"localized {len(poses)}/{len(jobs)} queries ({not_localized} read but not localized, {invalid} invalid "
+            f"input) -> {args.out or 'stdout'}" + (f" (status: {sidecar})" if sidecar else ""))
+    print(line, file=sys.stdout if args.out else sys.stderr)
+    if not args.quiet and args.out is not None:
         emit_json(summary)
-    return 0
+    return 1 if invalid else 0
 
 
 def emit_json_quiet(obj: dict, path: Path) -> None:
     """Write JSON to `path` only (the per-query sidecar is too long for the terminal)."""
-    import os
-    import tempfile
-
+    from imloc.maps.atomic import atomic_open
     from imloc.tools.jsonout import _default
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
+    with atomic_open(path) as f:
         json.dump(obj, f, indent=1, default=_default)
         f.write("\n")
-    os.replace(tmp, path)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -126,6 +127,10 @@ def run(args: argparse.Namespace) -> int:
         f"wrote {result.path}: {result.num_images} images, {format_size(result.num_bytes)} "
         f"({format_size(int(per))} per image); {result.settings.describe()}"
     )
+    if finalize is None:  # localize needs global descriptors: say so now, not at the first query
+        print(f"imloc pack: warning: {result.path} has no retrieval descriptors (no --models, or --retrieval none); "
+              f"`imloc localize` refuses it until `imloc describe {result.path} --models DIR` adds them",
+              file=sys.stderr)
     return 0
 
 

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from pathlib import Path
+
+from imloc.maps.atomic import atomic_open
 
 
 def emit_json(obj: dict, path: str | os.PathLike | None = None) -> None:
@@ -13,10 +14,8 @@ def emit_json(obj: dict, path: str | os.PathLike | None = None) -> None:
     if path:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-        with os.fdopen(fd, "w") as f:
+        with atomic_open(path) as f:
             f.write(text + "\n")
-        os.replace(tmp, path)
     print(text)
 
 

@@ -9,6 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 from imloc.maps.errors import DatasetError
+from imloc.maps.exif import apply_orientation, displayed_size, exif_orientation
 from imloc.maps.geometry import Camera, qvec_to_rotmat
 
 
@@ -78,14 +79,15 @@ def read_rgb(path: Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"image {path} is missing")
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    # orientation applied by imloc.maps.exif, the rule query images follow too (not OpenCV's own)
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
     if bgr is None:
         raise DatasetError(f"image {path} cannot be decoded")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    return apply_orientation(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), exif_orientation(path))
 
 
 def image_size(path: Path) -> tuple[int, int]:
-    """(width, height) of an image file from its header only."""
+    """(width, height) of an image file as displayed (EXIF orientation applied), from its header only."""
     from PIL import Image, UnidentifiedImageError
 
     path = Path(path)
@@ -93,9 +95,10 @@ def image_size(path: Path) -> tuple[int, int]:
         raise DatasetError(f"image {path} is missing")
     try:
         with Image.open(path) as im:
-            return im.size
+            size = im.size
     except (UnidentifiedImageError, OSError) as e:
         raise DatasetError(f"image {path} cannot be decoded: {e}") from None
+    return displayed_size(size, exif_orientation(path))
 
 
 def rigid_from_matrix(M: np.ndarray, what: str, tol: float = 1e-2) -> tuple[np.ndarray, np.ndarray]:
