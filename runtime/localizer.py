@@ -226,10 +226,9 @@ class Localizer:
         """Decode and extract map-side features now (all images by default) instead of at first use."""
         if not isinstance(self.matcher, SparseMatcher):
             return
-        size = self.conf["matching"].get("max_size")
         for i in range(len(self.names)) if indices is None else indices:
             self.maps.depth(i)
-            self.matcher.map_features(i, size or max(self.maps.original_size(i)))
+            self.matcher.map_features(i, self.matcher.working_max_size)  # the key every query uses
 
     def cache_bytes(self) -> dict[str, int]:
         return {"map_features": self.matcher.cache_bytes(), "depth": self.maps.depth_cache_bytes()}
@@ -250,7 +249,7 @@ class Localizer:
         indices = [i for i, _ in retrieved]
 
         t0 = time.perf_counter()
-        query_max = self.conf["matching"].get("max_size") or max(image.shape[:2])
+        query_max = self.matcher.working_max_size if isinstance(self.matcher, SparseMatcher) else None
         rgbs = {i: self.maps.rgb(i) for i in indices if not self.matcher.is_cached(i, query_max)}
         depths = {i: self.maps.depth(i) for i in indices}
         times["decode"] = time.perf_counter() - t0

@@ -5,8 +5,9 @@ Every pipeline returns `Matches`: query pixels `[M, 2]` (in the query image as g
 the map position is a pixel of the map grid: dense map->query matches, which read depth directly).
 
 - `SparseMatcher`: extractor (XFeat, DISK) + matcher graph (LighterGlue, LightGlue) or mutual nearest
-  neighbours in numpy. Both images go to the extractor at the same working size; a map image stored
-  smaller than that is upsampled first. Map-side features are cached per map image (thread-safe).
+  neighbours in numpy. Both images go to the extractor at the same working size (`max_size`, by default the
+  map images' longest original side, whatever the query's size); a map image stored smaller than that is
+  upsampled first. Map-side features are cached per map image (thread-safe), so one warm-up serves all queries.
 - `DenseMatcher`: RoMa-style warp + certainty for the query against a batch of map images; matches with
   certainty >= `min_certainty`, both directions when the graph has `warp_rev`.
 """
@@ -123,7 +124,9 @@ class SparseMatcher:
     """Extractor + matcher. `match(query, index)` with `query = self.extract_query(image)`."""
 
     default_conf = {
-        "max_size": None,  # working size (longest side) of both images; None: the query's own size
+        # working size (longest side) of both images; None: the map images' longest side, so that map features are
+        # extracted once whatever size the queries have (warm-up then covers every query)
+        "max_size": None,
         "size_multiple": None,  # sides divisible by this; None: the extractor's manifest config (XFeat 32, DISK 16)
         "min_score": 0.1,  # matcher confidence threshold (LightGlue's filter_threshold)
         # mutual-nearest-neighbour matcher only: XFeat's default threshold, and a stricter one used for a pair when
@@ -145,6 +148,16 @@ class SparseMatcher:
         self._multiple = int(self.conf["size_multiple"] or extractor.spec.get("config", {}).get("size_multiple", 32))
         self._cache: dict[int, dict] = {}
         self._cache_lock = threading.Lock()
+        self._map_max_size: int | None = None
+
+    @property
+    def working_max_size(self) -> int:
+        """Longest side both images are extracted at: `max_size`, or the largest original side over the map images."""
+        if self.conf["max_size"]:
+            return int(self.conf["max_size"])
+        if self._map_max_size is None:  # a benign race: every thread computes the same value
+            self._map_max_size = max(max(self.maps.original_size(i)) for i in range(len(self.maps)))
+        return self._map_max_size
 
     # -- features --------------------------------------------------------------------------------------
     def _target_size(self, width: int, height: int, max_size: int | None) -> tuple[int, int]:
@@ -171,7 +184,7 @@ class SparseMatcher:
 
     def extract_query(self, image: np.ndarray) -> dict:
         h, w = image.shape[:2]
-        max_size = self.conf["max_size"] or max(w, h)
+        max_size = self.working_max_size
         return self._extract(image, self._target_size(w, h, max_size)) | {"max_size": max_size}
 
     def map_features(self, index: int, max_size: int, image: np.ndarray | None = None) -> dict:

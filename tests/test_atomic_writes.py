@@ -58,7 +58,9 @@ def test_exported_models_and_localize_sidecar_modes(models_dir, tmp_path):
     from imloc.tools.cmd_localize import emit_json_quiet
 
     expected = 0o666 & ~_umask()
-    assert all(mode(p) == expected for p in models_dir.glob("*.onnx")) and mode(models_dir / "manifest.json") == expected
+    # (a folder reused through IMLOC_TEST_MODELS keeps the modes of whichever run exported into it)
+    assert all(mode(p) == expected for p in models_dir.glob("*.onnx"))
+    assert mode(models_dir / "manifest.json") == expected
     assert not (models_dir / ".manifest.lock").exists()
     emit_json_quiet({"a": 1}, tmp_path / "r.txt.json")
     assert mode(tmp_path / "r.txt.json") == expected

@@ -58,6 +58,9 @@ class FakeMaps:
     def __init__(self):
         self.reads = 0
 
+    def __len__(self):
+        return 3
+
     def size(self, i):
         return 140, 105
 
@@ -90,7 +93,10 @@ def test_sparse_matches_in_query_and_stored_map_grids(glue):
     assert m.confidence.shape == (len(keep),) and not m.on_map_grid.any()
     matcher.match(query, 0)
     assert maps.reads == 1 and ext.calls == 2  # map features cached: one map read, query + map extraction
-    assert matcher.is_cached(0, 560) and matcher.cache_bytes() > 0
+    # both sides at the map images' working size (280), whatever the query's: one cache entry serves any query
+    assert matcher.is_cached(0, 280) and matcher.cache_bytes() > 0
+    matcher.match(matcher.extract_query(np.zeros((150, 200, 3), np.uint8)), 0)
+    assert maps.reads == 1 and ext.calls == 3
 
 
 def test_sparse_cache_is_thread_safe():
@@ -206,7 +212,8 @@ def test_xfeat_star_uses_refined_query_keypoints():
 
     matcher = XFeatStarMatcher(FakeDense(), FakeStarMatch(), FakeMaps(), {"size_multiple": 1})
     m = matcher.match(matcher.extract_query(np.zeros((420, 560, 3), np.uint8)), 0)
-    np.testing.assert_allclose(m.query_xy, FRACTIONS[:3] * [560, 420] - 0.5 + 1.0, atol=1e-4)
+    # +1 px in the working image (the map's 280 x 210) is +2 px in the 560 x 420 query
+    np.testing.assert_allclose(m.query_xy, FRACTIONS[:3] * [560, 420] - 0.5 + 2.0, atol=1e-4)
     np.testing.assert_allclose(m.map_xy, FRACTIONS[:3] * [140, 105] - 0.5, atol=1e-4)
 
 

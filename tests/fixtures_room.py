@@ -1,0 +1,23 @@
+"""A small map of the synthetic room (owner: the runtime stage), for tests that localize without real data.
+
+`room`: (list dataset file, packed micro map with descriptors, models folder). 32 trajectory frames at
+320x240 (8 mapping images, 8 queries), packed once per test session with the `models_dir` models.
+"""
+
+from pathlib import Path
+
+import pytest
+
+
+@pytest.fixture(scope="session")
+def room(tmp_path_factory, models_dir) -> tuple[Path, Path, Path]:
+    from imloc.maps.synthetic import make_synthetic_scene
+    from imloc.tools.cli import main
+
+    work = tmp_path_factory.mktemp("room")
+    listing = make_synthetic_scene(work / "scene", seed=0, num_frames=32, size=(320, 240), progress=False)
+    out = work / "room-micro.imloc"
+    rc = main(["pack", str(listing), "--format", "list", "--preset", "micro", "--models", str(models_dir),
+               "--out", str(out), "--quiet"])
+    assert rc == 0
+    return listing, out, models_dir

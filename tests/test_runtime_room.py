@@ -1,0 +1,139 @@
+"""The runtime on the synthetic room's small map (no real data): warm-up serves queries of any size, one's own
+photo (EXIF intrinsics and orientation) localizes, the localize CLI's exit status, pack's missing-descriptor warning."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+from imloc.maps.errors import InputError, MapFormatError
+from imloc.maps.exif import apply_orientation, camera_from_exif, exif_orientation
+from imloc.maps.geometry import pose_errors
+from imloc.maps.readers import read_dataset
+from imloc.runtime.images import read_image, read_query
+from imloc.runtime.localizer import Localizer
+from imloc.tools.cli import main
+from photo_testdata import write_photo
+
+
+@pytest.fixture(scope="module")
+def dataset(room):
+    return read_dataset(room[0], "list")
+
+
+class CountingExtractor:
+    """Wraps the matcher's extractor, counting the images it extracts features from."""
+
+    def __init__(self, model):
+        self.model, self.calls = model, 0
+
+    def __call__(self, **feeds):
+        self.calls += 1
+        return self.model(**feeds)
+
+
+def test_after_warm_up_no_query_extracts_map_features(room, dataset):
+    _, map_path, models = room
+    loc = Localizer(map_path, models, {"retrieval": {"topk": 3}})
+    counter = CountingExtractor(loc.matcher.extractor)
+    loc.matcher.extractor = counter
+    loc.warm_up()
+    assert counter.calls == len(loc.names)
+    q = dataset.queries[0]
+    image = q.load_image()
+    assert image.shape[:2] == (240, 320)
+    for w, h in ((400, 300), (320, 240), (240, 180)):  # other sizes than the map images' 320x240
+        res = loc.localize(cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA), q.camera.scaled(w, h))
+        assert res.success, (w, h, res.status, res.message)
+        assert pose_errors(res.R, res.t, q.R, q.t)[0] < 0.05
+    assert counter.calls == len(loc.names) + 3  # one extraction per query: its own
+
+
+@pytest.mark.parametrize("orientation", [1, 3, 6, 8])
+def test_orientation_is_applied_to_queries_and_map_frames(tmp_path, orientation):
+    from imloc.maps.readers.base import image_size, read_rgb
+
+    rgb = np.random.default_rng(0).integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    rgb = cv2.GaussianBlur(rgb, (7, 7), 2)  # JPEG-friendly
+    path = write_photo(tmp_path / "photo.jpg", rgb, focal_px=60.0, orientation=orientation)
+    assert exif_orientation(path) == orientation
+    query, mapped = read_image(path), read_rgb(path)
+    assert query.shape == mapped.shape == rgb.shape and image_size(path) == (64, 48)  # as displayed
+    assert np.array_equal(query, mapped)  # one rule on both sides
+    assert np.abs(query.astype(int) - rgb).mean() < 4  # upright: JPEG noise only
+
+
+def test_apply_orientation_matches_pillow(tmp_path):
+    from PIL import Image, ImageOps
+
+    raw = np.arange(6 * 4 * 3, dtype=np.uint8).reshape(6, 4, 3)
+    for orientation in range(1, 9):
+        im = Image.fromarray(raw)
+        im.getexif()[0x0112] = orientation
+        ref = np.asarray(ImageOps.exif_transpose(im))
+        assert np.array_equal(apply_orientation(raw, orientation), ref), orientation
+
+
+def test_exif_intrinsics(tmp_path):
+    rgb = np.full((48, 64, 3), 128, np.uint8)
+    cam = camera_from_exif(write_photo(tmp_path / "a.jpg", rgb, focal_px=70.0, orientation=6), 48, 64)
+    assert cam.width == 48 and cam.height == 64
+    np.testing.assert_allclose(cam.params, (70.0, 70.0, 23.5, 31.5))
+    # 35 mm equivalent: compares diagonals (43.27 mm full frame)
+    cam = camera_from_exif(write_photo(tmp_path / "b.jpg", rgb, None, 1, focal_35mm=28), 64, 48)
+    np.testing.assert_allclose(cam.params[0], 28 * 80 / np.hypot(36, 24))
+    with pytest.raises(InputError, match=r"no intrinsics.*FocalLengthIn35mmFilm.*--queries"):
+        read_query(write_photo(tmp_path / "c.jpg", rgb, None, 1))
+
+
+def test_own_rotated_photo_localizes_from_the_cli(room, dataset, tmp_path, capsys):
+    """A query frame as a phone would store it (rotated pixels + orientation tag, EXIF focal length): upright
+    and with the right intrinsics, it localizes; a photo without focal tags is bad input (exit status 1)."""
+    _, map_path, models = room
+    q = dataset.queries[1]
+    photo = write_photo(tmp_path / "own.jpg", q.load_image(), q.camera.params[0], orientation=6)
+    no_focal = write_photo(tmp_path / "nofocal.jpg", q.load_image(), None)
+    base = ["localize", "--map", str(map_path), "--models", str(models), "--quiet"]
+    out = tmp_path / "r.txt"
+    assert main([*base, str(photo), "--out", str(out)]) == 0
+    status = json.loads((tmp_path / "r.txt.json").read_text())
+    res = status["queries"][str(photo)]
+    assert res["status"] == "ok" and status["summary"]["num_invalid_input"] == 0
+    assert pose_errors(np.array(res["R"]), np.array(res["t"]), q.R, q.t)[0] < 0.05
+    capsys.readouterr()
+    # without --out the results go to stdout alone; the missing and focal-less photos are reported on stderr
+    rc = main([*base, str(photo), str(no_focal), str(tmp_path / "missing.jpg"), "--warm-up"])
+    captured = capsys.readouterr()
+    assert rc == 1
+    assert captured.out.split()[0] == str(photo) and len(captured.out.splitlines()) == 1
+    assert "nofocal.jpg: no intrinsics" in captured.err and "not found" in captured.err
+    assert "localized 1/3 queries (0 read but not localized, 2 invalid input)" in captured.err
+
+
+def test_not_localized_is_a_normal_outcome(room, tmp_path, capsys):
+    """Read but not localized (here: an image of nothing) is counted, not an error: exit status 0."""
+    _, map_path, models = room
+    blank = write_photo(tmp_path / "blank.jpg", np.full((240, 320, 3), 90, np.uint8), 250.0, orientation=1)
+    rc = main(["localize", "--map", str(map_path), "--models", str(models), str(blank), "--out",
+               str(tmp_path / "r.txt"), "--quiet"])
+    assert rc == 0
+    assert "localized 0/1 queries (1 read but not localized, 0 invalid input)" in capsys.readouterr().out
+
+
+def test_image_files_refuse_dataset_options(room, tmp_path):
+    _, map_path, models = room
+    base = ["localize", "--map", str(map_path), "--models", str(models), str(tmp_path / "a.jpg")]
+    assert main([*base, "--split", "s25"]) == 2
+    assert main([*base, str(tmp_path)]) == 2  # a folder among image files
+
+
+def test_pack_without_models_warns_and_localize_names_describe(room, tmp_path, capsys):
+    listing, _, models = room
+    out = tmp_path / "bare.imloc"
+    assert main(["pack", str(listing), "--format", "list", "--preset", "nano", "--out", str(out), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "no retrieval descriptors" in err and f"imloc describe {out} --models" in err
+    with pytest.raises(MapFormatError, match=r"no retrieval descriptors; add them with `imloc describe"):
+        Localizer(out, models)
+    assert main(["describe", str(out), "--models", str(models)]) == 0
+    Localizer(out, models)
