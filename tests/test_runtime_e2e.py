@@ -153,3 +153,23 @@ def test_cli_localize_and_eval(micro_map, models_dir, seven_scenes, tmp_path, ca
     assert status["summary"]["num_invalid_input"] == 1 and "missing.jpg" in capsys.readouterr().err
     assert main(["localize", str(seven_scenes), "--queries", str(listing), "--map", str(micro_map),
                  "--models", str(models_dir), "--out", str(tmp_path / "r3.txt"), "--topk", "0"]) == 2
+
+
+def test_own_jpeg_with_exif_localizes_against_a_7scenes_map(micro_map, models_dir, s25, tmp_path):
+    """A 7-Scenes query written as a phone would: pixels stored rotated with an EXIF orientation tag, focal
+    length in EXIF, no intrinsics file. Given as an image path, it localizes like the dataset query."""
+    import json
+
+    from imloc.tools.cli import main
+    from photo_testdata import write_photo
+
+    q = s25.queries[QUERY_INDICES[1]]
+    photo = write_photo(tmp_path / "IMG_0001.jpg", q.load_image(), q.camera.params[0], orientation=6)
+    out = tmp_path / "photo.txt"
+    rc = main(["localize", "--map", str(micro_map), "--models", str(models_dir), str(photo), "--out", str(out),
+               "--topk", "5", "--quiet"])
+    assert rc == 0
+    res = json.loads((tmp_path / "photo.txt.json").read_text())["queries"][str(photo)]
+    assert res["status"] == "ok", res["message"]
+    dt, dr = pose_errors(np.array(res["R"]), np.array(res["t"]), q.R, q.t)
+    assert dt < 0.05 and dr < 2.0
