@@ -2,6 +2,7 @@
 synthetic room, with accuracy bounds against its exact ground truth."""
 
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -67,6 +68,23 @@ def test_demo_second_run_reuses_the_cache(demo, capsys):
     assert (work / "scene" / "synthetic.json").stat().st_mtime_ns == stamp
     assert {p: (work / "maps" / f"{p}.imloc").stat().st_mtime_ns for p in ("micro", "nano")} == maps
     assert "micro" in out and "nano" in out and "median dt" in out
+    # the shipped defaults, named in the table, and the failed queries shown beside it
+    from imloc.runtime.localizer import default_conf
+
+    assert first["matcher"] == default_conf["matcher"] == "xfeat+mnn"
+    assert f"matcher {default_conf['matcher']}, top-{default_conf['retrieval']['topk']}" in out
+    assert "localized" in out and all("failed" in r for r in first["maps"].values())
+    second = json.loads((work / "summary.json").read_text())
+    for r in second["maps"].values():
+        for name, status in r["failed"].items():
+            assert f"{name} ({status})" in out
+
+
+def test_demo_default_workdir_is_the_user_cache(monkeypatch, tmp_path):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert cmd_demo.default_workdir() == tmp_path / "imloc" / "demo"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    assert cmd_demo.default_workdir() == Path.home() / ".cache" / "imloc" / "demo"
 
 
 def test_missing_stage_is_named():

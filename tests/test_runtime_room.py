@@ -137,3 +137,40 @@ def test_pack_without_models_warns_and_localize_names_describe(room, tmp_path, c
         Localizer(out, models)
     assert main(["describe", str(out), "--models", str(models)]) == 0
     Localizer(out, models)
+
+
+def test_export_without_names_is_what_the_defaults_use(room, dataset, tmp_path):
+    """`imloc export` with no MODEL exports the default set; a folder holding only it packs and localizes."""
+    import shutil
+
+    from imloc.export.manifest import update_manifest
+    from imloc.runtime.models import read_manifest
+    from imloc.tools.cmd_export import default_models
+
+    listing, _, models = room
+    names = default_models()
+    assert names == ["xfeat", "xfeat_gem_pyr"]
+    full = read_manifest(models)["models"]
+    subset = tmp_path / "models"
+    subset.mkdir()
+    for name in names:
+        shutil.copy(models / full[name]["file"], subset / full[name]["file"])
+    update_manifest(subset, {n: full[n] for n in names})
+    out = tmp_path / "m.imloc"
+    assert main(["pack", str(listing), "--format", "list", "--preset", "micro", "--models", str(subset),
+                 "--out", str(out), "--quiet"]) == 0
+    loc = Localizer(out, subset)
+    q = dataset.queries[2]
+    assert loc.localize(q.load_image(), q.camera).success
+    assert sorted([loc.retrieval_model, loc.matcher.extractor.name]) == sorted(names)
+
+
+def test_cold_start_is_timed_in_a_fresh_process(room, dataset):
+    from imloc.tools.bench_runtime import measure_cold_start
+
+    _, map_path, models = room
+    q = dataset.queries[0]
+    cold = measure_cold_start(map_path, models, {"retrieval": {"topk": 3}}, q.image_path, q.camera)
+    assert cold["first_status"] == "ok"
+    assert all(cold[k] > 0 for k in ("import_s", "sessions_s", "first_pose_s"))
+    assert cold["process_s"] >= cold["total_s"] >= cold["import_s"] + cold["sessions_s"] + cold["first_pose_s"] - 1e-6

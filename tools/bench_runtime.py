@@ -4,6 +4,8 @@
 Packs the map (sensor depth, the models' default retrieval descriptors) and exports the models into
 the work folder when they are missing. Map-side features are extracted for every map image before
 timing (`--no-warm-up` times a cold cache instead); the warm-up time and cache size are reported.
+Cold start (`cold_start`): a fresh Python process imports the runtime, creates the Localizer's sessions and
+localizes the first query without warm-up (its map-side features extracted on the way), each step timed.
 With PoseLib installed, its RANSAC runs on the very same 2D-3D sets for a time/accuracy ratio.
 """
 
@@ -40,6 +42,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--limit", type=int, default=None, help="only the first N queries (evenly spread)")
     p.add_argument("--no-warm-up", action="store_true", help="time with a cold map-feature cache")
     p.add_argument("--no-poselib", action="store_true", help="skip the PoseLib comparison")
+    p.add_argument("--no-cold-start", action="store_true", help="skip the cold-start run (a fresh process)")
     p.add_argument("--json", default=None, metavar="FILE", help="also write the JSON to FILE")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=run)
@@ -108,6 +111,39 @@ def poselib_ransac(corr: dict, max_error: float) -> tuple[np.ndarray, np.ndarray
     return pose.R, pose.t, dt, int(info["num_inliers"])
 
 
+# Run in a fresh interpreter, so that the import time is the one a device pays at start-up.
+_COLD_START = """
+import json, sys, time
+t0 = time.perf_counter()
+from imloc.maps.geometry import Camera
+from imloc.runtime.localizer import Localizer
+t1 = time.perf_counter()
+map_path, models, conf, image, camera = json.loads(sys.argv[1])
+loc = Localizer(map_path, models, conf)
+t2 = time.perf_counter()
+res = loc.localize(image, Camera.from_dict(camera))
+t3 = time.perf_counter()
+print(json.dumps({"import_s": t1 - t0, "sessions_s": t2 - t1, "first_pose_s": t3 - t2, "total_s": t3 - t0,
+                  "first_status": res.status, "first_times": res.times}))
+"""
+
+
+def measure_cold_start(map_path: Path, models: Path, conf: dict, image: Path, camera) -> dict:
+    """Seconds a fresh process spends importing the runtime, creating the sessions and localizing one query
+    (`image` with `camera`), plus the process start itself (`process_s`: interpreter start-up included)."""
+    import subprocess
+    import sys
+
+    payload = json.dumps([str(map_path), str(models), conf, str(image), camera.to_dict()])
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-c", _COLD_START, payload], capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        last = (proc.stderr.strip().splitlines() or ["no output"])[-1]
+        raise InputError(f"cold-start run failed: {last}")
+    return json.loads(proc.stdout.strip().splitlines()[-1]) | {"process_s": wall}
+
+
 def run(args: argparse.Namespace) -> int:
     from imloc.maps.geometry import pose_errors
     from imloc.maps.metrics import threshold_key
@@ -136,6 +172,10 @@ def run(args: argparse.Namespace) -> int:
     if args.limit:
         queries = [queries[i] for i in np.unique(np.linspace(0, len(queries) - 1, args.limit).round().astype(int))]
 
+    cold = None
+    if not args.no_cold_start and queries:  # before this process warms any cache: nothing shared but the disk's
+        cold = measure_cold_start(map_path, models, {k: v for k, v in conf.items() if k != "keep_correspondences"},
+                                  queries[0].image_path, queries[0].camera)
     t0 = time.perf_counter()
     localizer = Localizer(map_path, models, conf)
     load_s = time.perf_counter() - t0
@@ -190,6 +230,7 @@ def run(args: argparse.Namespace) -> int:
         "total_p90_s": float(np.percentile([r["times"]["total"] for r in rows], 90)) if rows else None,
         "load_s": load_s,
         "warm_up_s": warm_s,
+        "cold_start": cold,
         "cache_bytes": localizer.cache_bytes(),
         "median_inliers": _median([r["inliers"] for r in rows]),
         "median_correspondences": _median([r["correspondences"] for r in rows]),

@@ -32,8 +32,7 @@ default_conf = {
     "size": (640, 480),
     "seed": 0,
     "presets": ("micro", "nano"),
-    "matcher": "xfeat+lighterglue",
-    "topk": 3,  # map images matched per query
+    "matcher": None,  # None: the Localizer's default (what `imloc localize` runs), like every other option
     "export_keypoints": 1024,  # keypoints of an extractor the demo exports itself (enough for 280 px map images)
     "recall": (0.05, 5.0),  # metres, degrees
 }
@@ -45,8 +44,9 @@ DEMO_RETRIEVAL = "xfeat_gem_pyr"  # the retrieval model with shipped weights (po
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="run the whole pipeline on a synthetic scene and print its accuracy",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--workdir", default="imloc-demo", help="work folder, all cached there (default %(default)s)")
-    p.add_argument("--matcher", default=default_conf["matcher"], help="matcher pipeline (default %(default)s)")
+    p.add_argument("--workdir", default=None,
+                   help=f"work folder, all cached there (default {default_workdir()})")
+    p.add_argument("--matcher", default=None, help="matcher pipeline (default: the localizer's, xfeat+mnn)")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="ONNX Runtime device (default %(default)s)")
     p.add_argument("--models", default=None, help="models folder to use (default: WORKDIR/models, exported if missing)")
     p.add_argument("--frames", type=int, default=default_conf["frames"], help="rendered frames (default %(default)s)")
@@ -57,6 +57,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=default_conf["seed"], help="scene seed (default %(default)s)")
     p.add_argument("--json", default=None, help="also write the summary to this JSON file")
     p.set_defaults(func=run)
+
+
+def default_workdir() -> Path:
+    """The user's cache folder ($XDG_CACHE_HOME or ~/.cache, /imloc/demo): the demo writes about 140 MB,
+    which belongs neither in the current folder nor in a checkout."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "imloc" / "demo"
 
 
 def _need(module: str, stage: str):
@@ -84,15 +91,18 @@ def _step(title: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    localizer_defaults = _need("imloc.runtime.localizer", "runtime localizer").default_conf
     conf = {**default_conf, "frames": args.frames, "queries": args.queries, "size": _parse_size(args.size),
-            "seed": args.seed, "matcher": args.matcher, "export_keypoints": args.keypoints}
+            "seed": args.seed, "matcher": args.matcher or localizer_defaults["matcher"],
+            "topk": localizer_defaults["retrieval"]["topk"], "export_keypoints": args.keypoints}
     if conf["export_keypoints"] < 64:
         raise InputError(f"--keypoints must be at least 64, got {conf['export_keypoints']}")
     if conf["frames"] < 8 or conf["queries"] < 1:
         raise InputError(f"--frames must be at least 8 and --queries at least 1, "
                          f"got {conf['frames']} and {conf['queries']}")
     _need("imloc.runtime.models", "runtime models").select_providers(args.device)  # an unusable device fails now
-    work = Path(args.workdir)
+    work = Path(args.workdir) if args.workdir else default_workdir()
+    print(f"[demo] work folder {work}, matcher {conf['matcher']}, top-{conf['topk']} retrieval", flush=True)
     work.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
 
@@ -241,8 +251,7 @@ def localize_all(map_path: Path, models_dir: Path, queries: list, conf: dict, de
     from tqdm import tqdm
 
     localizer = _need("imloc.runtime.localizer", "runtime localizer")
-    loc = localizer.Localizer(map_path, models_dir, {"device": device, "matcher": conf["matcher"],
-                                                     "retrieval": {"topk": conf["topk"]}})
+    loc = localizer.Localizer(map_path, models_dir, {"device": device, "matcher": conf["matcher"]})
     loc.warm_up()  # map-side features once, so per-query times are those of a running device
     results = []
     for frame in tqdm(queries, desc=f"localize on {label}", unit="query"):
@@ -282,8 +291,9 @@ def evaluate(runs: dict, result_files: dict, queries, maps: dict, conf: dict) ->
             "trans_m": errors.trans_m.tolist(),
             "rot_deg": errors.rot_deg.tolist(),
             "results": str(result_files[preset]),
+            "failed": {f.name: r.status for f, r in results if not r.success},
         }
-    return {"recall_threshold": list(threshold), "matcher": conf["matcher"], "maps": rows}
+    return {"recall_threshold": list(threshold), "matcher": conf["matcher"], "topk": conf["topk"], "maps": rows}
 
 
 def _num_images(path: Path) -> int:
@@ -296,16 +306,21 @@ def _num_images(path: Path) -> int:
 def print_table(summary: dict) -> None:
     max_dt, max_dr = summary["recall_threshold"]
     recall_head = f"recall {max_dt * 100:g}cm/{max_dr:g}deg"
-    head = (f"{'map':<6} {'images':>6} {'size KB':>9} {'median dt':>10} {'median dR':>10} {recall_head:>17} "
-            f"{'time/query':>10}")
+    print(f"matcher {summary['matcher']}, top-{summary['topk']} retrieval (the localizer's defaults unless given)")
+    head = (f"{'map':<6} {'images':>6} {'size KB':>9} {'localized':>9} {'median dt':>10} {'median dR':>10} "
+            f"{recall_head:>17} {'time/query':>10}")
     print(head)
     print("-" * len(head))
     for preset, r in summary["maps"].items():
         dt = "-" if r["median_trans_m"] is None else f"{r['median_trans_m'] * 100:.2f} cm"
         dr = "-" if r["median_rot_deg"] is None else f"{r['median_rot_deg']:.2f} deg"
         ms = f"{r['median_time_s'] * 1000:.0f} ms"
-        print(f"{preset:<6} {r['num_images']:>6} {r['map_kb']:>9.1f} {dt:>10} {dr:>10} "
+        done = f"{r['num_queries'] - len(r['failed'])}/{r['num_queries']}"
+        print(f"{preset:<6} {r['num_images']:>6} {r['map_kb']:>9.1f} {done:>9} {dt:>10} {dr:>10} "
               f"{r['recall_at_threshold']:>17.2f} {ms:>10}")
+    for preset, r in summary["maps"].items():
+        if r["failed"]:  # failures count as infinite errors above; say which and why
+            print(f"{preset}: not localized: " + ", ".join(f"{n} ({s})" for n, s in r["failed"].items()))
     print("(KB = 1000 bytes; '-': half or more of the queries failed (infinite median); time: median per query)")
 
 

@@ -1,4 +1,7 @@
-"""`imloc export MODEL [MODEL ...] --out models/`: torch models -> ONNX graphs + models/manifest.json."""
+"""`imloc export [MODEL ...] --out models/`: torch models -> ONNX graphs + models/manifest.json.
+
+Without MODEL: exactly what the defaults use (`imloc pack --models`, `imloc localize` and `--depth triangulate`
+at their defaults): the default matcher's graphs (xfeat for xfeat+mnn) and the default retrieval model."""
 
 from __future__ import annotations
 
@@ -20,7 +23,8 @@ def parse_resolution(text: str) -> tuple[int, int]:
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("export", help="export models to ONNX (needs torch)", description=__doc__)
-    p.add_argument("models", nargs="*", metavar="MODEL", help="model names (see --list), or 'all-shipped'")
+    p.add_argument("models", nargs="*", metavar="MODEL",
+                   help="model names (see --list), 'all-shipped', or none: what the defaults use")
     p.add_argument("--list", action="store_true", help="list exportable models and whether weights ship")
     p.add_argument("--out", default="models", help="output folder (manifest.json is updated in place)")
     p.add_argument("--weights", nargs="+", default=None, metavar="PATH",
@@ -36,6 +40,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def default_models() -> list[str]:
+    """The models the default configuration runs: the localizer's and map building's matcher, the default retrieval."""
+    from imloc.export.models.default_retrieval import DEFAULT_NAME
+    from imloc.runtime.localizer import default_conf as localizer_conf
+    from imloc.runtime.mapping.pipeline import default_conf as mapping_conf
+    from imloc.runtime.matching import PIPELINES
+
+    names = [m for matcher in (localizer_conf["matcher"], mapping_conf["matcher"]) for m in PIPELINES[matcher] if m]
+    return list(dict.fromkeys([*names, DEFAULT_NAME]))
+
+
 def run(args: argparse.Namespace) -> int:
     from imloc.export import registry
 
@@ -48,7 +63,8 @@ def run(args: argparse.Namespace) -> int:
         return 0
     names = list(args.models)
     if not names:
-        raise InputError("name at least one MODEL (or 'all-shipped'; see --list)")
+        names = default_models()
+        print(f"exporting the models the defaults use: {', '.join(names)} (see --list for others)")
     if names == ["all-shipped"]:
         names = registry.shipped()
     if args.weights is not None and len(args.weights) != len(names):
