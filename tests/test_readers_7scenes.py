@@ -177,3 +177,16 @@ def test_hole_fill_choice(seven_scenes, all_frames):
     assert stats["nearest"]["median_rel"] < 0.01
     assert stats["nearest"]["within_2pct"] >= stats["splat"]["within_2pct"]
     assert stats["splat"]["holes"] < stats["nearest"]["holes"]
+
+
+def test_official_png_frames_are_read(seven_scenes, tmp_path):
+    """The official download ships frame-NNNNNN.color.png: read when no .color.jpg is there."""
+    import cv2
+
+    root = _fake_scene(seven_scenes, tmp_path)
+    for jpg in (root / "frames").glob("*.color.jpg"):
+        cv2.imwrite(str(jpg.with_name(jpg.name.replace(".jpg", ".png"))), cv2.imread(str(jpg)))
+        jpg.unlink()
+    ds = read_dataset(root, "7scenes", "a")
+    assert ds.queries[0].image_path.name == "frame-000001.color.png"
+    assert ds.queries[0].load_image().shape == (480, 640, 3)

@@ -1,6 +1,6 @@
 """7-Scenes (one scene folder, the layout of shared/data/7scenes-redkitchen).
 
-    frames/frame-NNNNNN.color.jpg   colour 640x480
+    frames/frame-NNNNNN.color.jpg   colour 640x480 (.color.png, as the official download ships, when no .jpg exists)
     frames/frame-NNNNNN.depth.png   uint16 mm of the depth camera (0 and 65535 invalid)
     frames/frame-NNNNNN.pose.txt    4x4 camera-to-world (inverted here to world-to-camera)
     color-intrinsics.txt, depth-intrinsics.txt   3x3 K (colour 525 px, depth 585 px)
@@ -82,23 +82,26 @@ def read_7scenes(root: Path, split: str | None = None) -> Dataset:
     color_from_depth = np.eye(4)
     color_from_depth[:3, :3], color_from_depth[:3, 3] = R_cd, t_cd
 
+    # the shared copy is JPEG; the official download (seq-NN folders) is PNG
+    png_only = not any(frames_dir.glob("*.color.jpg")) and any(frames_dir.glob("*.color.png"))
+    color = ".color.png" if png_only else ".color.jpg"
     if split is None:
-        mapping_names = sorted(p.name[: -len(".color.jpg")] for p in frames_dir.glob("*.color.jpg"))
+        mapping_names = sorted(p.name[: -len(color)] for p in frames_dir.glob(f"*{color}"))
         query_names: list[str] = []
         if not mapping_names:
-            raise DatasetError(f"{root}/frames holds no *.color.jpg images")
+            raise DatasetError(f"{root}/frames holds no *.color.jpg (or *.color.png) images")
     else:
         mapping_names, query_names = _split_names(root, split)
 
     # All frames of a scene share one sensor: read the size once, load_image() checks each file.
-    first = frames_dir / f"{(mapping_names or query_names)[0]}.color.jpg"
+    first = frames_dir / f"{(mapping_names or query_names)[0]}{color}"
     if not first.is_file():
         raise DatasetError(f"frames/{first.name} is missing")
     width, height = image_size(first)
     camera = Camera("PINHOLE", width, height, tuple(float(v) for v in K_color[[0, 1, 0, 1], [0, 1, 2, 2]]))
 
     def make(name: str) -> Frame:
-        image = frames_dir / f"{name}.color.jpg"
+        image = frames_dir / f"{name}{color}"
         pose = frames_dir / f"{name}.pose.txt"
         depth = frames_dir / f"{name}.depth.png"
         if not image.is_file():
