@@ -102,12 +102,18 @@ def test_own_rotated_photo_localizes_from_the_cli(room, dataset, tmp_path, capsy
     assert pose_errors(np.array(res["R"]), np.array(res["t"]), q.R, q.t)[0] < 0.05
     capsys.readouterr()
     # without --out the results go to stdout alone; the missing and focal-less photos are reported on stderr
-    rc = main([*base, str(photo), str(no_focal), str(tmp_path / "missing.jpg"), "--warm-up"])
+    (tmp_path / "empty.jpg").write_bytes(b"")
+    rc = main([*base, str(photo), str(no_focal), str(tmp_path / "missing.jpg"), str(tmp_path / "empty.jpg"),
+               "--warm-up"])
     captured = capsys.readouterr()
     assert rc == 1
     assert captured.out.split()[0] == str(photo) and len(captured.out.splitlines()) == 1
     assert "nofocal.jpg: no intrinsics" in captured.err and "not found" in captured.err
-    assert "localized 1/3 queries (0 read but not localized, 2 invalid input)" in captured.err
+    assert "empty file" in captured.err
+    assert "localized 1/4 queries (0 read but not localized, 3 invalid input)" in captured.err
+    # too large (here: a pixel limit below the photo's 320x240) is bad input too
+    assert main([*base, str(photo), "--config", '{"image": {"max_pixels": 50000}}']) == 1
+    assert "above the limit" in capsys.readouterr().err
 
 
 def test_not_localized_is_a_normal_outcome(room, tmp_path, capsys):
@@ -120,11 +126,15 @@ def test_not_localized_is_a_normal_outcome(room, tmp_path, capsys):
     assert "localized 0/1 queries (1 read but not localized, 0 invalid input)" in capsys.readouterr().out
 
 
-def test_image_files_refuse_dataset_options(room, tmp_path):
-    _, map_path, models = room
-    base = ["localize", "--map", str(map_path), "--models", str(models), str(tmp_path / "a.jpg")]
-    assert main([*base, "--split", "s25"]) == 2
-    assert main([*base, str(tmp_path)]) == 2  # a folder among image files
+def test_paths_are_photos_or_one_dataset(room, tmp_path, capsys):
+    listing, map_path, models = room
+    base = ["localize", "--map", str(map_path), "--models", str(models), "--quiet"]
+    # a dataset given as a list file (not a folder) is still a dataset
+    assert main([*base, str(listing), "--format", "list", "--limit", "2", "--out", str(tmp_path / "r.txt")]) == 0
+    assert "localized 2/2 queries" in capsys.readouterr().out
+    assert main([*base, str(tmp_path / "a.jpg"), "--split", "s25"]) == 2  # dataset options: a.jpg is no dataset
+    assert main([*base, str(tmp_path / "a.jpg"), str(tmp_path)]) == 2  # a folder among image files
+    assert "give one dataset" in capsys.readouterr().err
 
 
 def test_pack_without_models_warns_and_localize_names_describe(room, tmp_path, capsys):

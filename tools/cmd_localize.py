@@ -1,9 +1,9 @@
 """`imloc localize --map MAP --models DIR PATH... [--out results.txt]`: localize query images against a map.
 
-PATH is one of: a dataset folder (its queries: `--format`, `--split`); a folder the images of an hloc query
-list are relative to (`--queries list.txt`, lines `name MODEL width height params...`, COLMAP convention);
-or image files (one's own photos), whose intrinsics come from their EXIF (focal length with the focal-plane
-resolution, or the 35 mm equivalent focal length).
+PATH is one of: image files (one's own photos: .jpg, .png, ...), whose intrinsics come from their EXIF (focal
+length with the focal-plane resolution, or the 35 mm equivalent focal length); a dataset (folder, or list file)
+and its queries (`--format`, `--split`); or the folder the images of an hloc query list are relative to
+(`--queries list.txt`, lines `name MODEL width height params...`, COLMAP convention).
 
 Writes hloc results (`name qw qx qy qz tx ty tz`, world-to-camera) for the localized queries only, to --out
 (default: stdout); per-query status, inliers, retrieved images and stage times go to a JSON sidecar
@@ -32,7 +32,7 @@ FORMATS = ("7scenes", "colmap", "kapture", "cambridge", "list", "auto")
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("localize", help="localize query images against a map", description=__doc__)
     p.add_argument("path", type=Path, nargs="+", metavar="PATH",
-                   help="dataset folder, the folder --queries images are relative to, or image files (EXIF intrinsics)")
+                   help="image files (EXIF intrinsics), a dataset, or the folder --queries images are relative to")
     p.add_argument("--map", required=True, type=Path, help="map file (.imloc)")
     p.add_argument("--models", required=True, type=Path, help="models folder (manifest.json + ONNX graphs)")
     p.add_argument("--out", type=Path, default=None, help="results file to write (default: print the results)")
@@ -80,30 +80,32 @@ def config_from_args(args: argparse.Namespace) -> dict:
     return conf
 
 
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp", ".jxl")
+
+
 def query_jobs(args: argparse.Namespace) -> list[tuple[str, Path, object]]:
-    """[(name, image path, Camera or None for EXIF intrinsics)] from a query list, a dataset or image files."""
+    """[(name, image path, Camera or None for EXIF intrinsics)] from image files, a query list or a dataset."""
     paths = list(args.path)
-    if len(paths) == 1 and paths[0].is_dir():
-        folder = paths[0]
-        if args.queries is not None:
-            from imloc.maps.results import read_query_list
-
-            return [(name, folder / name, cam) for name, cam in read_query_list(args.queries)]
-        from imloc.maps.readers import read_dataset
-
-        dataset = read_dataset(folder, args.format, args.split)
-        if not dataset.queries:
-            raise DatasetError(f"dataset {folder} has no queries" + ("" if args.split else " (pass --split?)"))
-        return [(q.name, q.image_path, q.camera) for q in dataset.queries]
+    dataset_options = args.queries is not None or args.format != "auto" or args.split is not None
+    if not dataset_options and all(p.suffix.lower() in IMAGE_SUFFIXES for p in paths):
+        # a missing file is a bad query (reported, exit status 1), not an error that stops the others
+        return [(str(p), p, None) for p in paths]
+    if len(paths) != 1:
+        raise InputError(f"give one dataset (folder or list file) or only image files ({', '.join(IMAGE_SUFFIXES)}); "
+                         f"got {len(paths)} paths")
+    path = paths[0]
     if args.queries is not None:
-        raise DatasetError(f"{paths[0]} is not a folder (query list images are relative to it)")
-    folders = [p for p in paths if p.is_dir()]
-    if folders:
-        raise InputError(f"{folders[0]} is a folder: give one dataset folder, or image files only")
-    if args.split is not None or args.format != "auto":
-        raise InputError("--format and --split apply to a dataset folder, not to image files")
-    # a missing file is a bad query (reported, exit status 1), not an error that stops the others
-    return [(str(p), p, None) for p in paths]
+        from imloc.maps.results import read_query_list
+
+        if not path.is_dir():
+            raise DatasetError(f"{path} is not a folder (query list images are relative to it)")
+        return [(name, path / name, cam) for name, cam in read_query_list(args.queries)]
+    from imloc.maps.readers import read_dataset
+
+    dataset = read_dataset(path, args.format, args.split)
+    if not dataset.queries:
+        raise DatasetError(f"dataset {path} has no queries" + ("" if args.split else " (pass --split?)"))
+    return [(q.name, q.image_path, q.camera) for q in dataset.queries]
 
 
 def run(args: argparse.Namespace) -> int:
