@@ -86,5 +86,14 @@ def test_exported_xfeat_has_only_aligned_convs_and_same_outputs(models_dir, seve
     cpu = ["CPUExecutionProvider"]
     sessions = [ort.InferenceSession(m.SerializeToString(), providers=cpu) for m in (plain, padded)]
     a, b = (s.run(None, {"image": image}) for s in sessions)
+    # top-K order among near-equal scores is not defined: padding changes the summation order, and on ORT 1.32
+    # two keypoints whose scores differ by 1e-8 swap slots. Compare keypoint by keypoint, in position order.
+    a, b = _by_position(a), _by_position(b)
     for u, v in zip(a, b):
         assert np.abs(u - v).max() <= 1e-5
+
+
+def _by_position(outputs: list[np.ndarray]) -> list[np.ndarray]:
+    """XFeat's (keypoints [1,K,2], scores [1,K], descriptors [1,K,D]) with keypoints sorted by (x, y)."""
+    order = np.lexsort(outputs[0][0].T[::-1])
+    return [out[:, order] for out in outputs]
