@@ -203,6 +203,9 @@ class Localizer:
                 name = default_retrieval_name(self._manifest)
             except ModelError:
                 name = None
+            if not sets:  # packed without --models
+                raise MapFormatError(f"map {self.map_path} has no retrieval descriptors; add them with "
+                                     f"`imloc describe {self.map_path} --models {self.models_dir}`")
             if name not in sets:  # the models' default is not in this map: take one they share
                 shared = [n for n in sets if n in models]
                 if not shared:
@@ -213,7 +216,8 @@ class Localizer:
                 name = shared[0]
         if name not in sets:
             raise MapFormatError(f"map {self.map_path} has no descriptors for retrieval model {name!r}; "
-                                 f"it has: {', '.join(sets) or 'none'}")
+                                 f"it has: {', '.join(sets) or 'none'} (`imloc describe {self.map_path} --models "
+                                 f"{self.models_dir} --retrieval {name}` adds them)")
         self.retriever = Retriever(self.models_dir, name, providers=self.conf["device"], threads=self.conf["threads"])
         self.retrieval_model = name
         self.map_descriptors = np.asarray(self.reader.descriptors(name), dtype=np.float32)
@@ -234,10 +238,9 @@ class Localizer:
         """Decode and extract map-side features now (all images by default) instead of at first use."""
         if not isinstance(self.matcher, SparseMatcher):
             return
-        size = self.conf["matching"].get("max_size")
         for i in range(len(self.names)) if indices is None else indices:
             self.maps.depth(i)
-            self.matcher.map_features(i, size or max(self.maps.original_size(i)))
+            self.matcher.map_features(i, self.matcher.working_max_size)  # the key every query uses
 
     def cache_bytes(self) -> dict[str, int]:
         return {"map_features": self.matcher.cache_bytes(), "depth": self.maps.depth_cache_bytes()}
@@ -258,7 +261,7 @@ class Localizer:
         indices = [i for i, _ in retrieved]
 
         t0 = time.perf_counter()
-        query_max = self.conf["matching"].get("max_size") or max(image.shape[:2])
+        query_max = self.matcher.working_max_size if isinstance(self.matcher, SparseMatcher) else None
         rgbs = {i: self.maps.rgb(i) for i in indices if not self.matcher.is_cached(i, query_max)}
         depths = {i: self.maps.depth(i) for i in indices}
         times["decode"] = time.perf_counter() - t0
