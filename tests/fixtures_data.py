@@ -1,4 +1,4 @@
-"""Real data: 7-Scenes redkitchen from ../shared (never copied into the repo).
+"""Real data from ../shared (never copied into the repo): 7-Scenes redkitchen and the exact-pose `list` sets.
 
 Without the data every test that asks for `seven_scenes` is skipped with one reason (README "Test data"),
 so a fresh clone passes; CI sets IMLOC_REQUIRE_DATA=1 (or CI=true), and then missing data is a failure.
@@ -11,6 +11,9 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 SEVEN_SCENES = Path(os.environ.get("IMLOC_7SCENES", REPO.parent / "shared" / "data" / "7scenes-redkitchen"))
+SHARED_DATA = Path(os.environ.get("IMLOC_DATA", REPO.parent / "shared" / "data"))
+# Exact-pose development sets (calibrated gantry, Blender renders, laser-scan aligned), each an `imloc.list`
+EXACT_POSE_SETS = ("middlebury-templering", "nerf-synthetic-mic", "strecha-castle-p30")
 
 
 def data_required() -> bool:
@@ -22,9 +25,22 @@ def data_required() -> bool:
 def seven_scenes() -> Path:
     """Path of the real 7-Scenes redkitchen folder (frames/, splits/, intrinsics)."""
     if not (SEVEN_SCENES / "frames").is_dir():
-        reason = (f"7-Scenes data not found at {SEVEN_SCENES}: set IMLOC_7SCENES to the redkitchen folder "
-                  "(README 'Test data')")
-        if data_required():
-            pytest.fail(reason + " [IMLOC_REQUIRE_DATA/CI set: real-data tests must run]")
-        pytest.skip(reason)
+        _missing(f"7-Scenes data not found at {SEVEN_SCENES}: set IMLOC_7SCENES to the redkitchen folder "
+                 "(README 'Test data')")
     return SEVEN_SCENES
+
+
+@pytest.fixture(scope="session", params=EXACT_POSE_SETS)
+def exact_pose_set(request) -> Path:
+    """The `imloc.list` file of one exact-pose development set (the test runs once per set)."""
+    path = SHARED_DATA / request.param / "imloc.list"
+    if not path.is_file():
+        _missing(f"exact-pose set not found at {path}: set IMLOC_DATA to the folder holding {request.param}/ "
+                 "(README 'Test data')")
+    return path
+
+
+def _missing(reason: str) -> None:
+    if data_required():
+        pytest.fail(reason + " [IMLOC_REQUIRE_DATA/CI set: real-data tests must run]")
+    pytest.skip(reason)
