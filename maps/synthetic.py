@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from .atomic import atomic_open
 from .errors import InputError
 from .geometry import Camera, camera_center, rotmat_to_qvec
 
@@ -408,9 +409,8 @@ def make_synthetic_scene(
         pose = " ".join(f"{v:.12g}" for v in [*rotmat_to_qvec(R), *t])
         lines.append(f"{roles[k]} {name} {image_rel} {cam} {pose} {depth_rel}")
     stamp.write_text(json.dumps({"params": params, "camera": camera.to_dict()}, indent=1) + "\n")
-    tmp = list_path.with_suffix(".tmp")
-    tmp.write_text("\n".join(lines) + "\n")
-    tmp.replace(list_path)  # written last: the list exists only once every file it names does
+    with atomic_open(list_path) as f:  # written last: the list exists only once every file it names does
+        f.write("\n".join(lines) + "\n")
     return list_path
 
 

@@ -169,10 +169,15 @@ def test_export_without_names_is_what_the_defaults_use(room, dataset, tmp_path):
     out = tmp_path / "m.imloc"
     assert main(["pack", str(listing), "--format", "list", "--preset", "micro", "--models", str(subset),
                  "--out", str(out), "--quiet"]) == 0
-    loc = Localizer(out, subset)
-    q = dataset.queries[2]
-    assert loc.localize(q.load_image(), q.camera).success
+    loc, ref = Localizer(out, subset), Localizer(out, models)
     assert sorted([loc.retrieval_model, loc.matcher.extractor.name]) == sorted(names)
+    # the default set alone gives exactly what the full models folder gives on the same map
+    results = [(loc.localize(q.load_image(), q.camera), ref.localize(q.load_image(), q.camera))
+               for q in dataset.queries]
+    assert sum(a.success for a, _ in results) >= len(results) // 2
+    for a, b in results:
+        assert a.status == b.status and a.num_inliers == b.num_inliers
+        assert a.R is None or (np.allclose(a.R, b.R) and np.allclose(a.t, b.t))
 
 
 def test_cold_start_is_timed_in_a_fresh_process(room, dataset):

@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 from imloc.maps import codecs
+from imloc.maps.atomic import atomic_path
 from imloc.maps.errors import InputError, ModelError
 from imloc.maps.geometry import Camera
 from imloc.maps.parallel import fork_pool_is_safe
@@ -232,9 +233,8 @@ def cache_file(folder: Path, name: str, covisible_names: list[str], pose) -> Pat
 
 def _save_npz(path: Path, arrays: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}.npz")
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, path)  # atomic: an interrupted write never looks finished
+    with atomic_path(path, suffix=".npz") as tmp:  # an interrupted write never looks finished
+        np.savez_compressed(tmp, **arrays)
 
 
 def _save(path: Path, result: dict) -> None:
