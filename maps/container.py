@@ -714,7 +714,7 @@ class MapWriter:
         f.write(b"\0" * pad)
         toc_offset = pos + pad
         meta = dict(self.meta, descriptor_sets=sets)
-        meta_bytes = json.dumps(meta, sort_keys=True, separators=(",", ":"), default=_json_default).encode("utf-8")
+        meta_bytes = json.dumps(meta, sort_keys=True, separators=(",", ":"), default=_meta_json_default).encode("utf-8")
         if len(meta_bytes) > MAX_META_BYTES:
             raise InputError(f"map metadata is {len(meta_bytes)} bytes (limit {MAX_META_BYTES})")
         toc = records.tobytes() + bytes(names) + meta_bytes
@@ -741,14 +741,22 @@ def write_map(path: str | os.PathLike, images: Iterable[EncodedImage], meta: dic
     return w.commit()
 
 
-def _json_default(o):
+def json_default(o):
+    """`json.dumps(default=...)` for what imloc writes: numpy scalars and arrays, paths; TypeError otherwise."""
     if isinstance(o, np.generic):
         return o.item()
     if isinstance(o, np.ndarray):
         return o.tolist()
     if isinstance(o, Path):
         return str(o)
-    raise InputError(f"map metadata holds a value JSON cannot store: {type(o).__name__}")
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def _meta_json_default(o):
+    try:
+        return json_default(o)
+    except TypeError:
+        raise InputError(f"map metadata holds a value JSON cannot store: {type(o).__name__}") from None
 
 
 

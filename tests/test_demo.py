@@ -7,7 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from imloc.maps.errors import ImlocError, InputError
+from imloc.maps.errors import InputError
 from imloc.tools import cmd_demo
 from imloc.tools.cli import main
 
@@ -85,11 +85,6 @@ def test_demo_default_workdir_is_the_user_cache(monkeypatch, tmp_path):
     assert cmd_demo.default_workdir() == tmp_path / "imloc" / "demo"
     monkeypatch.delenv("XDG_CACHE_HOME")
     assert cmd_demo.default_workdir() == Path.home() / ".cache" / "imloc" / "demo"
-
-
-def test_missing_stage_is_named():
-    with pytest.raises(ImlocError, match="needs the frobnicator stage"):
-        cmd_demo._need("imloc.maps.no_such_module", "frobnicator")
 
 
 def test_bad_options_exit_2(tmp_path, capsys):

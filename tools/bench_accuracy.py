@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 from imloc.maps.errors import ImlocError, InputError
+from imloc.tools.common import DATASET_FORMATS, RETRIEVAL, ensure_map, ensure_models, matcher_models
 
 BASELINES = ("top1", "interp", "hloc")
 PRODUCT = ("full", "micro", "nano", "full_tri", "micro_tri", "nano_tri", "full_fused", "micro_fused", "nano_fused")
@@ -37,7 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("accuracy", help="accuracy / map size of the product's maps vs baselines",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("dataset", type=Path, help="dataset folder (or list file)")
-    p.add_argument("--format", default="auto", help="dataset format (7scenes, colmap, kapture, cambridge, list, auto)")
+    p.add_argument("--format", default="auto", help=f"dataset format ({', '.join(DATASET_FORMATS)})")
     p.add_argument("--split", default=None)
     p.add_argument("--methods", nargs="+", default=DEFAULT_METHODS, metavar="M",
                    help=f"of {', '.join(BASELINES + PRODUCT)} (default: {' '.join(DEFAULT_METHODS)})")
@@ -77,57 +78,7 @@ def parse_methods(methods: list[str], matchers: list[str]) -> list[tuple[str, st
 
 
 def needed_models(matchers: list[str]) -> list[str]:
-    from imloc.runtime.matching import DENSE_PIPELINES, PIPELINES
-
-    names = ["xfeat_gem_pyr"]
-    for m in matchers:
-        if m in DENSE_PIPELINES:
-            names.append(DENSE_PIPELINES[m])
-        elif m in PIPELINES:
-            names.extend(n for n in PIPELINES[m] if n)
-        else:
-            raise InputError(f"unknown matcher {m!r}; known: {', '.join([*PIPELINES, *DENSE_PIPELINES])}")
-    return list(dict.fromkeys(names))
-
-
-def ensure_models(models: Path, names: list[str], explicit: bool) -> None:
-    from imloc.runtime.models import read_manifest
-
-    have = set(read_manifest(models)["models"]) if (models / "manifest.json").is_file() else set()
-    have |= {n.replace("-", "_") for n in have}
-    missing = [n for n in names if n not in have and not (n == "xfeat_gem_pyr" and _has_retrieval(models))]
-    if not missing:
-        return
-    if explicit:
-        raise InputError(f"models folder {models} lacks {', '.join(missing)} (run `imloc export` into it)")
-    from imloc.tools.cli import main
-
-    print(f"exporting {', '.join(missing)} into {models} ...", file=sys.stderr)
-    if main(["export", *missing, "--out", str(models)]) != 0:
-        raise InputError(f"`imloc export {' '.join(missing)} --out {models}` failed")
-
-
-def _has_retrieval(models: Path) -> bool:
-    from imloc.runtime.models import read_manifest
-
-    return any(e.get("kind") == "retrieval" for e in read_manifest(models)["models"].values())
-
-
-def ensure_map(path: Path, args, preset: str, depth: str, models: Path) -> Path:
-    if path.is_file():
-        return path
-    import subprocess
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    argv = ["pack", str(args.dataset), "--format", args.format, "--preset", preset, "--depth", depth,
-            "--out", str(path), "--models", str(models)] + (["--split", args.split] if args.split else [])
-    # A child process: the packer forks worker pools, which must not inherit this process's ORT threads.
-    done = subprocess.run([sys.executable, "-m", "imloc.tools.cli", *argv, *(["--quiet"] if args.quiet else [])],
-                          stdout=sys.stderr, stderr=subprocess.PIPE, text=True)
-    if done.returncode != 0:
-        last = (done.stderr.strip().splitlines() or ["no message"])[-1]
-        raise InputError(f"`imloc {' '.join(argv)}` failed: {last}")
-    return path
+    return list(dict.fromkeys([RETRIEVAL, *(n for m in matchers for n in matcher_models(m))]))
 
 
 def matching_options(args) -> dict:
@@ -159,7 +110,7 @@ def run_product(method: str, matcher: str, args, dataset, queries: list, models:
     map_path = args.work / "maps" / f"{tag}-{depth}.imloc"
     if depth == "fused":  # same triangulation as the _tri map: reuse its cached per-image estimates
         reuse_depth_work(args.work / "maps" / f"{tag}-triangulate.imloc", map_path)
-    map_path = ensure_map(map_path, args, preset, depth, models)
+    map_path = ensure_map(map_path, args.dataset, args.format, args.split, preset, depth, models, args.quiet)
     conf = {"device": args.device, "matcher": matcher, "retrieval": {"topk": args.topk}}
     if matching_options(args):
         conf["matching"] = matching_options(args)

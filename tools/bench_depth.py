@@ -34,7 +34,8 @@ from pathlib import Path
 import numpy as np
 from imloc.maps.errors import DatasetError, InputError
 
-from .bench_runtime import DEFAULT_DATA, RECALL_THRESHOLDS, _finite, ensure_models
+from .bench_runtime import RECALL_THRESHOLDS, _finite
+from .common import DEFAULT_DATA, RETRIEVAL, ensure_models, matcher_models
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -366,7 +367,7 @@ def run(args: argparse.Namespace) -> int:
     from imloc.runtime.localizer import default_conf as localizer_defaults
 
     for matcher in {merge(conf)["matcher"], *([args.loc_matcher or localizer_defaults["matcher"]] * localize)}:
-        ensure_models(models, matcher)
+        ensure_models(models, [*matcher_models(matcher), RETRIEVAL])
     depth_work = args.work / "depth-work"
     if args.fresh and depth_work.exists():
         shutil.rmtree(depth_work)

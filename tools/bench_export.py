@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 
 from imloc.maps.errors import InputError
+from imloc.tools.common import DEFAULT_DATA
 from imloc.tools.jsonout import emit_json
 from tqdm import tqdm
 
@@ -40,7 +41,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", metavar="FILE", help="also write the JSON here")
     p.add_argument("--models", default=",".join(DEFAULT_MODELS), help="comma-separated registry names")
     p.add_argument("--models-dir", help="use graphs already exported here (default: export into a temp dir)")
-    p.add_argument("--data", help="7-Scenes redkitchen folder (default: ../shared/data/7scenes-redkitchen)")
+    p.add_argument("--data", help=f"7-Scenes redkitchen folder (default: {DEFAULT_DATA})")
     p.add_argument("--repeats", type=int, default=5, help="timed calls per implementation (median reported)")
     p.add_argument("--threads", type=int, default=None, help="threads for torch and ORT (default: all cores)")
     p.add_argument("--no-unpadded", action="store_true", help="skip timing the unpadded extractor graphs")
@@ -69,13 +70,6 @@ def median_time_torch_ftz(fn, repeats: int) -> float:
         torch.set_flush_denormal(False)
 
 
-def default_data() -> Path:
-    env = os.environ.get("IMLOC_7SCENES")
-    if env:
-        return Path(env)
-    return Path(__file__).resolve().parents[2] / "shared" / "data" / "7scenes-redkitchen"
-
-
 def run(args: argparse.Namespace) -> int:
     import numpy as np
     import torch
@@ -87,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
     names = [n for n in args.models.split(",") if n]
     for n in names:
         get_spec(n)
-    data = Path(args.data) if args.data else default_data()
+    data = Path(args.data) if args.data else DEFAULT_DATA
     if not (data / "frames").is_dir():
         raise InputError(f"7-Scenes frames not found under {data} (pass --data)")
     if args.repeats < 1:

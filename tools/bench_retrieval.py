@@ -15,7 +15,6 @@ described at their original aspect, exactly as `compute_map_descriptors` does); 
 from __future__ import annotations
 
 import argparse
-import os
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -24,15 +23,13 @@ import cv2
 import numpy as np
 from imloc.maps.errors import DatasetError, ModelError
 from imloc.maps.geometry import camera_center
+from imloc.tools.common import DEFAULT_DATA
 from imloc.tools.jsonout import emit_json
 from tqdm import tqdm
 
 ROTATION_WEIGHT = 0.025  # metres per degree
 CORRECT_NEAREST = 2
 KS = (1, 5, 10)
-# The shared 7-Scenes scene beside the checkout (as tests/fixtures_data.py finds it).
-REPO = Path(__file__).resolve().parents[1]
-DEFAULT_DATA = Path(os.environ.get("IMLOC_7SCENES", REPO.parent / "shared" / "data" / "7scenes-redkitchen"))
 
 
 def pose_distances(query_poses: list, map_poses: list, rotation_weight: float = ROTATION_WEIGHT) -> np.ndarray:
@@ -60,12 +57,8 @@ def oracle_overlap(ranking: np.ndarray, distances: np.ndarray, k: int = 5) -> fl
 
 
 def _read_split(data: Path, split: str):
-    try:
-        from imloc.maps.readers import read_dataset
-    except ImportError:  # reader registry not there yet: the 7-Scenes reader itself
-        from imloc.maps.readers.seven_scenes import read_7scenes
+    from imloc.maps.readers import read_dataset
 
-        return read_7scenes(data, split)
     return read_dataset(data, "7scenes", split)
 
 

@@ -20,9 +20,8 @@ from pathlib import Path
 
 import numpy as np
 from imloc.maps.errors import DatasetError, InputError
+from imloc.tools.common import DEFAULT_DATA, RETRIEVAL, ensure_map, ensure_models, matcher_models
 
-REPO = Path(__file__).resolve().parents[1]
-DEFAULT_DATA = Path(os.environ.get("IMLOC_7SCENES", REPO.parent / "shared" / "data" / "7scenes-redkitchen"))
 RECALL_THRESHOLDS = [(0.02, 2.0), (0.05, 5.0), (0.10, 10.0)]
 
 
@@ -46,49 +45,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", default=None, metavar="FILE", help="also write the JSON to FILE")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=run)
-
-
-DEFAULT_RETRIEVAL = "xfeat_gem_pyr"
-
-
-def ensure_models(models: Path, matcher: str) -> None:
-    """Export what the matcher pipeline and the default retrieval need into `models` when missing."""
-    from imloc.runtime.matching import DENSE_PIPELINES, PIPELINES
-
-    if matcher in DENSE_PIPELINES:
-        needed = [DENSE_PIPELINES[matcher]]
-    elif matcher in PIPELINES:
-        needed = [m for m in PIPELINES[matcher] if m]
-    else:
-        raise InputError(f"unknown matcher {matcher!r}; known: {', '.join([*PIPELINES, *DENSE_PIPELINES])}")
-    have = set()
-    if (models / "manifest.json").is_file():
-        from imloc.runtime.manifest import load_manifest
-
-        manifest = load_manifest(models, verify=False)
-        have = set(manifest["models"])
-        if any(e.get("kind") == "retrieval" for e in manifest["models"].values()):
-            have.add(DEFAULT_RETRIEVAL)
-    missing = [m for m in [*needed, DEFAULT_RETRIEVAL] if m not in have]
-    if not missing:
-        return
-    from imloc.tools.cli import main
-
-    print(f"exporting {', '.join(missing)} into {models} ...")
-    if main(["export", *missing, "--out", str(models)]) != 0:
-        raise InputError(f"`imloc export {' '.join(missing)} --out {models}` failed; export the models first")
-
-
-def ensure_map(map_path: Path, data: Path, split: str, preset: str, models: Path, quiet: bool) -> None:
-    if map_path.is_file():
-        return
-    from imloc.tools.cli import main
-
-    map_path.parent.mkdir(parents=True, exist_ok=True)
-    args = ["pack", str(data), "--format", "7scenes", "--split", split, "--preset", preset, "--depth", "sensor",
-            "--out", str(map_path), "--models", str(models)] + (["--quiet"] if quiet else [])
-    if main(args) != 0:
-        raise InputError(f"`imloc {' '.join(args)}` failed")
 
 
 def _median(values) -> float | None:
@@ -159,8 +115,8 @@ def run(args: argparse.Namespace) -> int:
     map_path = args.map or args.work / f"7scenes-{args.split}-{args.preset}.imloc"
     from imloc.runtime.localizer import default_conf
 
-    ensure_models(models, args.matcher or default_conf["matcher"])
-    ensure_map(map_path, args.data, args.split, args.preset, models, args.quiet)
+    ensure_models(models, [*matcher_models(args.matcher or default_conf["matcher"]), RETRIEVAL])
+    ensure_map(map_path, args.data, "7scenes", args.split, args.preset, "sensor", models, args.quiet)
 
     conf = load_config(args.config)
     conf.update(device=args.device, threads=args.threads, keep_correspondences=True)

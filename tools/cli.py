@@ -4,23 +4,23 @@
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 
 from imloc.maps.errors import ImlocError
+from imloc.tools import (
+    cmd_bench,
+    cmd_demo,
+    cmd_describe,
+    cmd_eval,
+    cmd_export,
+    cmd_info,
+    cmd_localize,
+    cmd_pack,
+    cmd_plot,
+)
 
 # Subcommand modules, in the order `imloc --help` lists them.
-COMMAND_MODULES = [
-    "imloc.tools.cmd_export",
-    "imloc.tools.cmd_pack",
-    "imloc.tools.cmd_info",
-    "imloc.tools.cmd_describe",
-    "imloc.tools.cmd_localize",
-    "imloc.tools.cmd_eval",
-    "imloc.tools.cmd_bench",
-    "imloc.tools.cmd_demo",
-    "imloc.tools.cmd_plot",
-]
+COMMANDS = [cmd_export, cmd_pack, cmd_info, cmd_describe, cmd_localize, cmd_eval, cmd_bench, cmd_demo, cmd_plot]
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -37,13 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as e:
-            if e.name == name:  # that command is not part of this build yet
-                continue
-            raise
+    for module in COMMANDS:
         module.register(sub)
     return parser
 

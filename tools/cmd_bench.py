@@ -4,29 +4,26 @@
 from __future__ import annotations
 
 import argparse
-import importlib
 
-BENCH_MODULES = [
-    "imloc.tools.bench_ransac",
-    "imloc.tools.bench_export",
-    "imloc.tools.bench_map",
-    "imloc.tools.bench_runtime",
-    "imloc.tools.bench_depth",
-    "imloc.tools.bench_accuracy",
-    "imloc.tools.bench_ablation",
-    "imloc.tools.bench_retrieval",
-]
+from imloc.tools import (
+    bench_ablation,
+    bench_accuracy,
+    bench_depth,
+    bench_export,
+    bench_map,
+    bench_ransac,
+    bench_retrieval,
+    bench_runtime,
+)
+
+# In the order `imloc bench --help` lists them.
+BENCHMARKS = [bench_ransac, bench_export, bench_map, bench_runtime, bench_depth, bench_accuracy, bench_ablation,
+              bench_retrieval]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="benchmarks (JSON output)", description=__doc__)
     bench_sub = p.add_subparsers(dest="bench", metavar="WHAT")
     bench_sub.required = True
-    for name in BENCH_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as e:
-            if e.name == name:
-                continue
-            raise
+    for module in BENCHMARKS:
         module.register(bench_sub)

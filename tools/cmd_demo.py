@@ -17,7 +17,6 @@ the table), error_cdf.png, matches.png.
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import os
 import time
@@ -25,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 from imloc.maps.errors import ImlocError, InputError
+from imloc.tools import common
 
 default_conf = {
     "frames": 160,  # rendered frames: every 4th is a mapping image, those at offset 2 are queries
@@ -38,7 +38,6 @@ default_conf = {
 }
 
 
-DEMO_RETRIEVAL = "xfeat_gem_pyr"  # the retrieval model with shipped weights (pooled XFeat features)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -66,16 +65,6 @@ def default_workdir() -> Path:
     return Path(base) / "imloc" / "demo"
 
 
-def _need(module: str, stage: str):
-    """Import a stage's module or stop with one line naming the missing stage."""
-    try:
-        return importlib.import_module(module)
-    except ModuleNotFoundError as e:
-        if e.name == module or module.startswith(f"{e.name}."):
-            raise ImlocError(f"the demo needs the {stage} stage ({module}), which this build lacks") from None
-        raise
-
-
 def _parse_size(text: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in text.lower().split("x"))
@@ -91,7 +80,9 @@ def _step(title: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    localizer_defaults = _need("imloc.runtime.localizer", "runtime localizer").default_conf
+    from imloc.runtime.localizer import default_conf as localizer_defaults
+    from imloc.runtime.models import select_providers
+
     conf = {**default_conf, "frames": args.frames, "queries": args.queries, "size": _parse_size(args.size),
             "seed": args.seed, "matcher": args.matcher or localizer_defaults["matcher"],
             "topk": localizer_defaults["retrieval"]["topk"], "export_keypoints": args.keypoints}
@@ -100,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
     if conf["frames"] < 8 or conf["queries"] < 1:
         raise InputError(f"--frames must be at least 8 and --queries at least 1, "
                          f"got {conf['frames']} and {conf['queries']}")
-    _need("imloc.runtime.models", "runtime models").select_providers(args.device)  # an unusable device fails now
+    select_providers(args.device)  # an unusable device fails now
     work = Path(args.workdir) if args.workdir else default_workdir()
     print(f"[demo] work folder {work}, matcher {conf['matcher']}, top-{conf['topk']} retrieval", flush=True)
     work.mkdir(parents=True, exist_ok=True)
@@ -156,57 +147,21 @@ def make_scene(work: Path, conf: dict) -> Path:
 
 def missing_models(models_dir: Path, matcher: str) -> list[str]:
     """Models the demo needs that `models_dir` lacks: the matcher pipeline's graphs and a retrieval model."""
-    matching = _need("imloc.runtime.matching", "runtime matching")
-    if matcher in matching.DENSE_PIPELINES:
-        needed = [matching.DENSE_PIPELINES[matcher]]
-    elif matcher in matching.PIPELINES:
-        needed = [m for m in matching.PIPELINES[matcher] if m]
-    else:
-        known = ", ".join([*matching.PIPELINES, *matching.DENSE_PIPELINES])
-        raise InputError(f"unknown matcher {matcher!r}; known: {known}")
-    if not (models_dir / "manifest.json").is_file():
-        return [*needed, "retrieval"]
-    from imloc.runtime.models import read_manifest
-
-    models = read_manifest(models_dir)["models"]
-    missing = [m for m in needed if m not in models]
-    if not any(e.get("kind") == "retrieval" for e in models.values()):
-        missing.append("retrieval")
-    return missing
+    return common.missing_models(models_dir, [*common.matcher_models(matcher), common.RETRIEVAL])
 
 
 def ensure_models(models_dir: Path, matcher: str, explicit: bool, keypoints: int = default_conf["export_keypoints"]):
     """Export what the demo needs into `models_dir` unless it is there already (a given --models must be
     complete). Extractors get `keypoints` keypoints: the matcher's cost grows with K^2."""
-    missing = missing_models(models_dir, matcher)
-    if not missing:
-        return
-    if explicit:
-        raise InputError(f"models folder {models_dir} lacks {', '.join(missing)} for matcher {matcher} "
-                         "(run `imloc export` into it, or leave --models out to export into the work folder)")
-    try:
-        import torch  # noqa: F401  (the export stage needs it; the rest of the demo does not)
-    except ImportError:
-        raise ImlocError("exporting the models needs torch: pip install -e \".[export]\" (or pass --models DIR "
-                         "with exported models)") from None
-    onnx_export = _need("imloc.export.onnx_export", "export")
-    registry = _need("imloc.export.registry", "export registry")
-    if "retrieval" in missing:
-        missing[missing.index("retrieval")] = DEMO_RETRIEVAL
-    for i, name in enumerate(missing):
-        spec = registry.get_spec(name)
-        conf = {"num_keypoints": keypoints} if "num_keypoints" in spec.default_conf else {}
-        print(f"  exporting {name} ({i + 1}/{len(missing)}) into {models_dir}", flush=True)
-        onnx_export.export_model(name, models_dir, conf=conf, log=lambda m: None)
+    common.ensure_models(models_dir, [*common.matcher_models(matcher), common.RETRIEVAL], explicit=explicit,
+                         keypoints=keypoints, why=f" for matcher {matcher}")
 
 
 def pack_map(scene_list: Path, out: Path, preset: str) -> Path:
     """Pack the scene's mapping frames at `preset`; an existing map newer than the scene is reused."""
     if out.is_file() and out.stat().st_mtime >= scene_list.stat().st_mtime:
         return out
-    builder = _need("imloc.maps.builder", "map builder")
-    presets = _need("imloc.maps.presets", "map presets")
-    readers = _need("imloc.maps.readers", "dataset readers")
+    from imloc.maps import builder, presets, readers
     frames = readers.read_dataset(scene_list, "list").mapping
     out.parent.mkdir(parents=True, exist_ok=True)
     meta = {"preset": preset, "created": {"by": "imloc demo", "source": {"path": str(scene_list), "format": "list"}}}
@@ -216,8 +171,8 @@ def pack_map(scene_list: Path, out: Path, preset: str) -> Path:
 
 
 def ensure_descriptors(map_path: Path, models_dir: Path, device: str) -> None:
-    retrieval = _need("imloc.runtime.retrieval", "retrieval")
     from imloc.maps.container import open_map
+    from imloc.runtime import retrieval
 
     with open_map(map_path) as reader:
         have = set(reader.descriptor_sets)
@@ -229,7 +184,7 @@ def ensure_descriptors(map_path: Path, models_dir: Path, device: str) -> None:
 def select_queries(scene_list: Path, num: int, out: Path):
     """`num` query frames spread evenly over the trajectory, also written as a `list` dataset of their own
     (`out`), so that `imloc eval` and `imloc plot cdf` score exactly the queries the demo localized."""
-    readers = _need("imloc.maps.readers", "dataset readers")
+    from imloc.maps import readers
     frames = readers.read_dataset(scene_list, "list").queries
     if not frames:
         raise ImlocError(f"synthetic scene {scene_list} has no query frames")
@@ -248,9 +203,8 @@ def select_queries(scene_list: Path, num: int, out: Path):
 
 def localize_all(map_path: Path, models_dir: Path, queries: list, conf: dict, device: str, label: str):
     """(localizer, [(query frame, Result)]) for every query against one map."""
+    from imloc.runtime import localizer
     from tqdm import tqdm
-
-    localizer = _need("imloc.runtime.localizer", "runtime localizer")
     loc = localizer.Localizer(map_path, models_dir, {"device": device, "matcher": conf["matcher"]})
     loc.warm_up()  # map-side features once, so per-query times are those of a running device
     results = []
@@ -261,7 +215,7 @@ def localize_all(map_path: Path, models_dir: Path, queries: list, conf: dict, de
 
 def write_results(runs: dict, folder: Path) -> dict[str, Path]:
     """One hloc-style results file per map (localized queries only: failures are missing lines)."""
-    results_mod = _need("imloc.maps.results", "results files")
+    from imloc.maps import results as results_mod
     folder.mkdir(parents=True, exist_ok=True)
     paths = {}
     for preset, results in runs.items():
@@ -273,8 +227,8 @@ def write_results(runs: dict, folder: Path) -> dict[str, Path]:
 def evaluate(runs: dict, result_files: dict, queries, maps: dict, conf: dict) -> dict:
     """Per map: size, median errors, recall and median time per query (failures count as infinite errors),
     scored from the results files the way `imloc eval` scores them."""
-    metrics = _need("imloc.maps.metrics", "metrics")
-    cmd_eval = _need("imloc.tools.cmd_eval", "evaluation")
+    from imloc.maps import metrics
+    from imloc.tools import cmd_eval
     threshold = tuple(conf["recall"])
     rows = {}
     for preset, results in runs.items():
@@ -326,7 +280,6 @@ def print_table(summary: dict) -> None:
 
 def write_plots(work: Path, result_files: dict, queries_list: Path, loc, results: list) -> dict[str, Path]:
     """Error CDF of every map (`imloc plot cdf`), and one query's matches to its top map image."""
-    _need("imloc.tools.cmd_plot", "plots")
     from imloc.tools.cli import build_parser
 
     cdf = work / "error_cdf.png"

@@ -11,13 +11,14 @@ from pathlib import Path
 
 from imloc.maps.errors import DatasetError, InputError
 from imloc.maps.metrics import PROTOCOLS, PoseErrors, compute_errors, parse_thresholds, summarize
-from imloc.maps.readers import FORMATS, Dataset, read_dataset
+from imloc.maps.readers import Dataset, read_dataset
 from imloc.maps.results import read_results
+from imloc.tools.common import DATASET_FORMATS
 from imloc.tools.jsonout import emit_json
 
 
 def add_dataset_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--format", default="auto", choices=[*FORMATS, "auto"], help="dataset format (default: auto)")
+    p.add_argument("--format", default="auto", choices=DATASET_FORMATS, help="dataset format (default: auto)")
     p.add_argument("--split", default=None, help="split name or query-list file, as the format defines")
 
 

@@ -25,8 +25,7 @@ from pathlib import Path
 
 import numpy as np
 from imloc.maps.errors import DatasetError, ImlocError, InputError
-
-FORMATS = ("7scenes", "colmap", "kapture", "cambridge", "list", "auto")
+from imloc.tools.common import DATASET_FORMATS
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -36,7 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--map", required=True, type=Path, help="map file (.imloc)")
     p.add_argument("--models", required=True, type=Path, help="models folder (manifest.json + ONNX graphs)")
     p.add_argument("--out", type=Path, default=None, help="results file to write (default: print the results)")
-    p.add_argument("--format", default="auto", metavar="|".join(FORMATS), help="dataset format (default auto)")
+    p.add_argument("--format", default="auto", metavar="|".join(DATASET_FORMATS), help="dataset format (default auto)")
     p.add_argument("--split", default=None, help="dataset split (e.g. s25 for 7-Scenes)")
     p.add_argument("--queries", type=Path, default=None, help="hloc query list 'name MODEL w h params...'")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda | tensorrt | openvino | coreml | directml")
@@ -191,9 +190,9 @@ def run(args: argparse.Namespace) -> int:
 def emit_json_quiet(obj: dict, path: Path) -> None:
     """Write JSON to `path` only (the per-query sidecar is too long for the terminal)."""
     from imloc.maps.atomic import atomic_open
-    from imloc.tools.jsonout import _default
+    from imloc.maps.container import json_default
 
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_open(path) as f:
-        json.dump(obj, f, indent=1, default=_default)
+        json.dump(obj, f, indent=1, default=json_default)
         f.write("\n")

@@ -6,7 +6,6 @@ Distorted cameras (SIMPLE_RADIAL, RADIAL, OPENCV) are undistorted once to the pi
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -14,15 +13,16 @@ from pathlib import Path
 from imloc.maps.codecs import DEPTH_BITS_ALLOWED
 from imloc.maps.errors import DatasetError, InputError
 from imloc.maps.presets import PRESETS, format_size, parse_size, preset
+from imloc.maps.readers import read_dataset
+from imloc.tools.common import DATASET_FORMATS
 
-FORMATS = ("7scenes", "colmap", "kapture", "cambridge", "list", "auto")
 DEPTH_SOURCES = ("sensor", "triangulate", "fused")  # fused: triangulated where estimated, sensor elsewhere
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("pack", help="build a map file from a dataset", description=__doc__)
     p.add_argument("path", help="dataset folder")
-    p.add_argument("--format", required=True, metavar="|".join(FORMATS), help="dataset format")
+    p.add_argument("--format", required=True, metavar="|".join(DATASET_FORMATS), help="dataset format")
     p.add_argument("--split", default=None, help="dataset split (e.g. s25 for 7-Scenes)")
     size = p.add_mutually_exclusive_group(required=True)
     size.add_argument("--preset", metavar="|".join(PRESETS), help="storage preset")
@@ -53,24 +53,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _optional_module(name: str, why: str):
-    try:
-        return importlib.import_module(name)
-    except ModuleNotFoundError as e:
-        if e.name == name:
-            raise InputError(f"{why} needs {name}, which is not part of this build") from None
-        raise
-
-
 def load_map_frames(path: str, fmt: str, split: str | None) -> list:
-    if fmt not in FORMATS:
-        raise InputError(f"unknown dataset format {fmt!r}; known: {', '.join(FORMATS)}")
+    if fmt not in DATASET_FORMATS:
+        raise InputError(f"unknown dataset format {fmt!r}; known: {', '.join(DATASET_FORMATS)}")
     if not Path(path).exists():
         raise DatasetError(f"dataset path {path} does not exist")
-    readers = _optional_module("imloc.maps.readers", "reading datasets")
-    if not hasattr(readers, "read_dataset"):
-        raise InputError("imloc.maps.readers.read_dataset is not part of this build")
-    dataset = readers.read_dataset(path, fmt, split)
+    dataset = read_dataset(path, fmt, split)
     if not dataset.mapping:
         raise DatasetError(f"{path}: split {split!r} has no mapping frames")
     from imloc.maps.readers.undistort import undistort_frame
@@ -105,7 +93,8 @@ def run(args: argparse.Namespace) -> int:
     frames = load_map_frames(args.path, args.format, args.split)
 
     if args.depth in ("triangulate", "fused"):
-        mapping = _optional_module("imloc.runtime.mapping", f"--depth {args.depth}")
+        from imloc.runtime import mapping
+
         # Contract (see docs/ARCHITECTURE.md, "Map format"): frames whose load_depth() gives estimated depth.
         estimated = mapping.triangulated_frames(
             frames,
@@ -125,7 +114,7 @@ def run(args: argparse.Namespace) -> int:
 
     finalize = None
     if args.models and args.retrieval != "none":  # describe with --retrieval, or the manifest's default model
-        retrieval = _optional_module("imloc.runtime.retrieval", "--retrieval")
+        from imloc.runtime import retrieval
 
         def finalize(staging: Path) -> None:
             name = args.retrieval
