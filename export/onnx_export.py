@@ -8,7 +8,6 @@ import time
 import warnings
 from pathlib import Path
 
-import numpy as np
 import onnx
 import torch
 from imloc.export.manifest import sha256_file, update_manifest
@@ -169,10 +168,3 @@ def export_model(
     size_mb = final.stat().st_size / 1e6
     log(f"[{entry_name}] wrote {final} ({size_mb:.1f} MB) in {time.perf_counter() - t0:.1f} s")
     return entry
-
-
-def run_onnx(path: str | os.PathLike, feeds: dict[str, np.ndarray], threads: int | None = None) -> list[np.ndarray]:
-    """One ORT CPU run with the runtime's default session options (for parity checks)."""
-    from imloc.runtime.manifest import create_session
-
-    return create_session(path, threads).run(None, feeds)

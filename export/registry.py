@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import importlib
-import importlib.util
 
 from imloc.export.spec import ExportSpec
 from imloc.maps.errors import ModelError
@@ -40,19 +39,10 @@ def get_spec(name: str) -> ExportSpec:
     return getattr(module, attr)
 
 
-def available() -> list[str]:
-    """Names whose exporter module exists in this checkout (others may still be in progress)."""
-    names = []
-    for name, target in MODELS.items():
-        if importlib.util.find_spec(target.split(":")[0]) is not None:
-            names.append(name)
-    return names
-
-
 def shipped() -> list[str]:
     """Exporters whose weights are installed with the packages (no download, no user file)."""
     out = []
-    for name in available():
+    for name in MODELS:
         spec = get_spec(name)
         try:
             ok = spec.shipped_weights is not None and spec.shipped_weights().is_file()

@@ -15,7 +15,6 @@ the map position is a pixel of the map grid: dense map->query matches, which rea
 from __future__ import annotations
 
 import threading
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -90,10 +89,6 @@ class MapImageSource:
                 raw = self.reader.depth(index)  # None: a map image without depth (it cannot be lifted)
                 self._depth[index] = None if raw is None else np.asarray(raw, dtype=np.float32)
             return self._depth[index]
-
-    def depth_cached(self, index: int) -> bool:
-        with self._lock:
-            return index in self._depth
 
     def depth_cache_bytes(self) -> int:
         with self._lock:
@@ -387,10 +382,3 @@ def build_matcher(name: str, load, maps: MapImageSource, conf: dict | None = Non
     ext, mat = PIPELINES[name]
     cls = XFeatStarMatcher if name == "xfeat*" else SparseMatcher
     return cls(load(ext), load(mat) if mat else None, maps, conf)
-
-
-def timed(fn, *args, **kwargs):
-    """(result, seconds) of one call."""
-    t0 = time.perf_counter()
-    out = fn(*args, **kwargs)
-    return out, time.perf_counter() - t0

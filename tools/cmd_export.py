@@ -56,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.list:
         shipped = set(registry.shipped())
-        for name in registry.available():
+        for name in registry.MODELS:
             spec = registry.get_spec(name)
             weights = "shipped" if name in shipped else "needs --weights"
             print(f"{name:20s} {spec.kind:14s} {weights:16s} {spec.description}")

@@ -7,7 +7,6 @@ registry entries (`TINY_ROMA_SPEC`, `ROMA_SPEC` for `imloc export`).
 
 from __future__ import annotations
 
-import time
 import warnings
 from pathlib import Path
 
@@ -95,52 +94,6 @@ def float64_report(path: str | Path) -> list[str]:
             if (a.name == "value" and a.t.data_type == double) or (a.name == "to" and a.i == double):
                 bad.append(f"{node.op_type} {node.name}")
     return bad
-
-
-def time_torch_vs_ort(
-    matcher: nn.Module, onnx_path: str | Path, height: int, width: int, num_refs: int = 1, repeats: int = 3,
-    threads: int = 0,
-) -> dict:
-    """Median wall time of torch (eager, no grad) and ONNX Runtime (CPU) on the same random input, plus
-    their max abs differences. For `imloc bench export`."""
-    query, refs = example_inputs({}, (height, width), num_refs)
-    session = ort_session(onnx_path, threads)
-    times: dict[str, list[float]] = {"torch": [], "ort": []}
-    with torch.no_grad():
-        for _ in range(repeats + 1):  # the first run of each is warm-up
-            t0 = time.perf_counter()
-            want = matcher({"query": query, "refs": refs})
-            times["torch"].append(time.perf_counter() - t0)
-            t0 = time.perf_counter()
-            got = run_ort(session, query.numpy(), refs.numpy())
-            times["ort"].append(time.perf_counter() - t0)
-    t_torch, t_ort = float(np.median(times["torch"][1:])), float(np.median(times["ort"][1:]))
-    return {
-        "resolution": [height, width], "num_refs": num_refs, "repeats": repeats,
-        "torch_s": t_torch, "ort_s": t_ort, "ort_over_torch": t_ort / t_torch,
-        **{f"max_abs_diff_{k}": float(np.abs(got[k] - want[k].numpy()).max()) for k in OUTPUT_NAMES},
-    }
-
-
-def bench_tiny_roma(
-    weights: str | Path | None = None, resolution: tuple[int, int] = (560, 560), num_refs: int = 1, repeats: int = 3,
-    work_dir: str | Path | None = None,
-) -> dict:
-    """tiny RoMa torch vs ORT at `resolution` (random weights of the real architecture when `weights` is None:
-    timing does not depend on the values). Exports into `work_dir` (a temp folder by default)."""
-    import tempfile
-
-    from imloc.export.models.tiny_roma import build_tiny_roma, load_tiny_roma
-
-    model = load_tiny_roma(weights) if weights else build_tiny_roma()
-    with tempfile.TemporaryDirectory(dir=work_dir) as tmp:
-        path = Path(tmp) / "tiny_roma.onnx"
-        t0 = time.perf_counter()
-        padded = export_dense_matcher(model, path, *resolution)
-        export_s = time.perf_counter() - t0
-        result = time_torch_vs_ort(model, path, *resolution, num_refs=num_refs, repeats=repeats)
-    return {"model": "tiny_roma", "weights": str(weights) if weights else "random", "export_s": export_s,
-            "padded_convs": padded, **result}
 
 
 # --- registry entries -------------------------------------------------------------------------------------

@@ -115,13 +115,6 @@ def bicubic_sample(feats: torch.Tensor, kpts: torch.Tensor, h, w) -> torch.Tenso
     return (weight @ values).reshape(1, -1, c)  # [1, K, C]
 
 
-def normalised_positions(kpts: torch.Tensor, h, w) -> torch.Tensor:
-    """[1, K, 2] pixel positions -> [1, K, 1, 2] grid_sample grid (same normalisation as above)."""
-    gx = 2 * kpts[..., 0] / (w - 1) - 1
-    gy = 2 * kpts[..., 1] / (h - 1) - 1
-    return torch.stack([gx, gy], -1)[:, :, None, :]
-
-
 class XFeat(nn.Module):
     """image [1,3,H,W] RGB in [0,1] (H, W multiples of 32) ->
     keypoints [1,K,2] (x, y) pixels, scores [1,K] (0 = padding), descriptors [1,K,64] L2-normalised."""

@@ -1,4 +1,4 @@
-"""7-Scenes (one scene folder, the layout of shared/data/7scenes-redkitchen).
+"""7-Scenes: one scene folder laid out as
 
     frames/frame-NNNNNN.color.jpg   colour 640x480 (.color.png, as the official download ships, when no .jpg exists)
     frames/frame-NNNNNN.depth.png   uint16 mm of the depth camera (0 and 65535 invalid)

@@ -8,12 +8,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from imloc.maps.errors import InputError
 
-STATUSES = ("ok", "too_few_correspondences", "degenerate", "no_consensus")
-
 
 @dataclass(frozen=True)
 class RansacOptions:
-    """LO-RANSAC settings. Defaults follow PoseLib's (see /work/shared/REFERENCE.md) where it has one."""
+    """LO-RANSAC settings. Defaults follow PoseLib's `RansacOptions` where it has one."""
 
     max_reproj_error: float = 12.0  # inlier threshold, pixels
     max_iterations: int = 100_000  # minimal samples drawn at most
