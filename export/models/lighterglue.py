@@ -6,7 +6,7 @@ from __future__ import annotations
 import importlib.resources
 from pathlib import Path
 
-from imloc.export.models.lightglue import MATCHER_AXES, MATCHER_INPUTS, MATCHER_OUTPUTS, LightGlue, example_inputs
+from imloc.export.models.lightglue import MATCHER_CONTRACT, LightGlue
 from imloc.export.spec import ExportSpec
 
 default_conf = {
@@ -34,13 +34,9 @@ class LighterGlue(LightGlue):
 
 SPEC = ExportSpec(
     name="lighterglue",
-    kind="matcher",
     build=lambda conf, weights: LighterGlue(conf, weights).eval(),
     default_conf=default_conf,
-    example_inputs=example_inputs,
-    inputs=MATCHER_INPUTS,
-    outputs=MATCHER_OUTPUTS,
-    dynamic_axes=MATCHER_AXES,
+    **MATCHER_CONTRACT,
     shipped_weights=shipped_weights,
     pairs_with="xfeat",
     description="LighterGlue, the 6-layer LightGlue trained for XFeat; mutual check + threshold in the graph",

@@ -245,15 +245,15 @@ MATCHER_AXES = {
     "matches0": {1: "K0"}, "mscores0": {1: "K0"},
 }
 
+# The contract every LightGlue-style matcher graph shares (lighterglue, the adaptive variants).
+MATCHER_CONTRACT = dict(kind="matcher", example_inputs=example_inputs, inputs=MATCHER_INPUTS, outputs=MATCHER_OUTPUTS,
+                        dynamic_axes=MATCHER_AXES)
+
 SPEC = ExportSpec(
     name="lightglue",
-    kind="matcher",
     build=lambda conf, weights: LightGlue(conf, weights).eval(),
     default_conf=default_conf,
-    example_inputs=example_inputs,
-    inputs=MATCHER_INPUTS,
-    outputs=MATCHER_OUTPUTS,
-    dynamic_axes=MATCHER_AXES,
+    **MATCHER_CONTRACT,
     shipped_weights=shipped_weights,
     pairs_with="disk",
     description="LightGlue for DISK (ICCV 2023), all layers, mutual check + threshold in the graph",

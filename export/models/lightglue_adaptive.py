@@ -25,8 +25,7 @@ import torch
 import torch.nn.functional as F
 from imloc.export.models import lighterglue, lightglue
 from imloc.export.models.lightglue import (
-    MATCHER_AXES,
-    MATCHER_INPUTS,
+    MATCHER_CONTRACT,
     MATCHER_OUTPUTS,
     cross_block,
     log_assignment,
@@ -239,13 +238,9 @@ class MultiGraphSpec(ExportSpec):
 def _spec(name: str, base: type, conf: dict, pairs_with: str, description: str) -> MultiGraphSpec:
     return MultiGraphSpec(
         name=name,
-        kind="matcher",
         build=lambda c, w: base({k: v for k, v in c.items() if k not in ADAPTIVE_KEYS}, w).eval(),
         default_conf=conf,
-        example_inputs=lightglue.example_inputs,
-        inputs=MATCHER_INPUTS,
-        outputs=MATCHER_OUTPUTS,
-        dynamic_axes=MATCHER_AXES,
+        **MATCHER_CONTRACT,
         shipped_weights=base.shipped_weights,
         pairs_with=pairs_with,
         description=description,

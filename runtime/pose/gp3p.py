@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .p3p import no_solutions
+
 MAX_SOLUTIONS = 8
 _DEG = 8
 
@@ -27,9 +29,7 @@ def gp3p(origins: np.ndarray, directions: np.ndarray, X: np.ndarray) -> tuple[np
     d = np.asarray(directions, dtype=np.float64)
     X = np.asarray(X, dtype=np.float64)
     B = len(X)
-    R_out = np.full((B, MAX_SOLUTIONS, 3, 3), np.nan)
-    t_out = np.full((B, MAX_SOLUTIONS, 3), np.nan)
-    valid = np.zeros((B, MAX_SOLUTIONS), dtype=bool)
+    R_out, t_out, valid = no_solutions(B, MAX_SOLUTIONS)
     if B == 0:
         return R_out, t_out, valid
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):

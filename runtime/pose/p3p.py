@@ -14,6 +14,12 @@ MAX_SOLUTIONS = 4
 _DOUBLE_ROOT_TOL = 1e-12
 
 
+def no_solutions(batch: int, max_solutions: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A batched solver's output before it solves: R [B, S, 3, 3] and t [B, S, 3] all NaN, valid [B, S] all False."""
+    return (np.full((batch, max_solutions, 3, 3), np.nan), np.full((batch, max_solutions, 3), np.nan),
+            np.zeros((batch, max_solutions), dtype=bool))
+
+
 def p3p(x: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Batched P3P.
 
@@ -24,9 +30,7 @@ def p3p(x: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarra
     X = np.asarray(X, dtype=np.float64)
     x = x / np.linalg.norm(x, axis=-1, keepdims=True)
     B = x.shape[0]
-    R_out = np.full((B, MAX_SOLUTIONS, 3, 3), np.nan)
-    t_out = np.full((B, MAX_SOLUTIONS, 3), np.nan)
-    valid = np.zeros((B, MAX_SOLUTIONS), dtype=bool)
+    R_out, t_out, valid = no_solutions(B, MAX_SOLUTIONS)
     if B == 0:
         return R_out, t_out, valid
 
