@@ -35,6 +35,8 @@ def get_spec(name: str) -> ExportSpec:
     try:
         module = importlib.import_module(module_name)
     except ModuleNotFoundError as e:
+        if (e.name or "").split(".")[0] == "imloc":  # a misspelt module of ours, not an optional package
+            raise
         raise ModelError(f"exporter for {name!r} needs {e.name!r}, which is not installed") from None
     return getattr(module, attr)
 
