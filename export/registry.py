@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import importlib
-import importlib.util
 
 from imloc.export.spec import ExportSpec
 from imloc.maps.errors import ModelError
@@ -36,23 +35,16 @@ def get_spec(name: str) -> ExportSpec:
     try:
         module = importlib.import_module(module_name)
     except ModuleNotFoundError as e:
+        if (e.name or "").split(".")[0] == "imloc":  # a misspelt module of ours, not an optional package
+            raise
         raise ModelError(f"exporter for {name!r} needs {e.name!r}, which is not installed") from None
     return getattr(module, attr)
-
-
-def available() -> list[str]:
-    """Names whose exporter module exists in this checkout (others may still be in progress)."""
-    names = []
-    for name, target in MODELS.items():
-        if importlib.util.find_spec(target.split(":")[0]) is not None:
-            names.append(name)
-    return names
 
 
 def shipped() -> list[str]:
     """Exporters whose weights are installed with the packages (no download, no user file)."""
     out = []
-    for name in available():
+    for name in MODELS:
         spec = get_spec(name)
         try:
             ok = spec.shipped_weights is not None and spec.shipped_weights().is_file()
