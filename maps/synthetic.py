@@ -22,6 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .atomic import atomic_open
+from .config import merge_conf
 from .errors import InputError
 from .geometry import Camera, camera_center, rotmat_to_qvec
 
@@ -223,7 +224,7 @@ def _pack_atlas(faces: list[Face]) -> np.ndarray:
 
 def build_scene(seed: int = 0, conf: dict | None = None) -> Scene:
     """The room, its boxes and their textures, deterministic from `seed`."""
-    conf = {**default_conf, **(conf or {})}
+    conf = merge_conf(default_conf, conf, "synthetic", name="synthetic scene")
     rng = np.random.default_rng(seed)
     room = tuple(float(v) for v in conf["room_size"])
     boxes = _place_boxes(rng, room, int(conf["num_boxes"]))
@@ -376,7 +377,7 @@ def make_synthetic_scene(
     """Render the scene into `out_dir` as a `list` dataset and return the list file (`imloc pack LIST --format
     list` reads it). Of the `num_frames` trajectory frames, 0, 4, 8, ... are mapping images and 2, 6, 10, ...
     queries (only those are rendered). A folder completed with the same arguments is reused as is."""
-    conf = {**default_conf, **(conf or {})}
+    conf = merge_conf(default_conf, conf, "synthetic", name="synthetic scene")
     out_dir = Path(out_dir)
     width, height = int(size[0]), int(size[1])
     if num_frames < conf["map_every"] or width < 16 or height < 16:

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from imloc.maps.config import merge_conf
 from imloc.maps.errors import InputError
 from imloc.maps.exif import apply_orientation, camera_from_exif, exif_orientation
 from imloc.maps.geometry import Camera
@@ -92,7 +93,7 @@ def to_rgb8(image: np.ndarray, name: str = "query image") -> np.ndarray:
 
 def check_image(image: np.ndarray, conf: dict | None = None, name: str = "query image") -> np.ndarray:
     """`to_rgb8` plus the size limits of `conf` (keys of `default_conf`)."""
-    conf = {**default_conf, **(conf or {})}
+    conf = merge_conf(default_conf, conf, "image", name="image")
     image = to_rgb8(image, name)
     h, w = image.shape[:2]
     if min(h, w) < conf["min_size"]:

@@ -8,6 +8,7 @@ the ray of the RGB pixel is scaled by it. Depth is z-depth in metres, 0 = invali
 from __future__ import annotations
 
 import numpy as np
+from imloc.maps.config import merge_conf
 from imloc.maps.geometry import Camera
 
 default_conf = {
@@ -32,7 +33,7 @@ def sample_depth(depth: np.ndarray, xy: np.ndarray, conf: dict | None = None) ->
     those in the outer half pixel use the border value. With `require_all_neighbours`, one invalid
     neighbour drops the match: interpolating across a hole or a depth edge invents geometry.
     """
-    conf = {**default_conf, **(conf or {})}
+    conf = merge_conf(default_conf, conf, "lifting", name="lifting")
     h, w = depth.shape
     xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
     x, y = xy[:, 0], xy[:, 1]

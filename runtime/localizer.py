@@ -10,7 +10,6 @@ hold the best estimate (or None when there is none); only `status == "ok"` is a 
 
 from __future__ import annotations
 
-import copy
 import os
 import time
 from dataclasses import dataclass, field
@@ -19,6 +18,7 @@ from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
+from imloc.maps.config import merge_conf
 from imloc.maps.errors import InputError, MapFormatError, ModelError
 from imloc.maps.geometry import Camera, camera_center
 
@@ -68,34 +68,6 @@ DEFAULT_REPROJ_ERROR = 8.0  # a map that does not say where its depth came from
 
 STATUSES = ("ok", "no_retrieval_match", "too_few_matches", "degenerate", "no_consensus", "low_inlier_support")
 STAGES = ("retrieval", "decode", "matching", "lifting", "ransac", "total")
-
-
-def merge_conf(defaults: dict, user: dict | None, path: str = "config", open_keys: tuple[str, ...] = ()) -> dict:
-    """Deep-merge `user` into `defaults` (glue-factory style). Unknown keys and type changes are
-    rejected with the dotted key path; sub-dicts named in `open_keys` accept any keys."""
-    out = copy.deepcopy(defaults)
-    for key, value in (user or {}).items():
-        where = f"{path}.{key}"
-        if key not in defaults:
-            raise InputError(f"unknown option {where}; known: {', '.join(sorted(defaults))}")
-        default = defaults[key]
-        if isinstance(default, dict) and key not in open_keys:
-            if not isinstance(value, dict):
-                raise InputError(f"option {where} must be a mapping, got {value!r}")
-            out[key] = merge_conf(default, value, where) if default else dict(value)
-        elif default is not None and value is not None and not _same_kind(default, value):
-            raise InputError(f"option {where} must be {type(default).__name__}, got {value!r}")
-        else:
-            out[key] = copy.deepcopy(value)
-    return out
-
-
-def _same_kind(default, value) -> bool:
-    if isinstance(default, bool) or isinstance(value, bool):
-        return isinstance(default, bool) and isinstance(value, bool)
-    if isinstance(default, (int, float)):
-        return isinstance(value, (int, float))
-    return isinstance(value, type(default))
 
 
 @dataclass(frozen=True)
@@ -228,10 +200,7 @@ class Localizer:
     def _init_matcher(self) -> None:
         name = self.conf["matcher"]
         cls = DenseMatcher if name in DENSE_PIPELINES else SparseMatcher
-        unknown = set(self.conf["matching"]) - set(cls.default_conf)
-        if unknown:
-            raise InputError(f"unknown option(s) config.matching.{', '.join(sorted(unknown))} for matcher {name}; "
-                             f"known: {', '.join(cls.default_conf)}")
+        merge_conf(cls.default_conf, self.conf["matching"], "config.matching", name=f"{name} matcher")  # before loading
         self.matcher = build_matcher(name, self._load, self.maps, self.conf["matching"])
 
     def warm_up(self, indices: list[int] | None = None) -> None:

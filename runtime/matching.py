@@ -19,6 +19,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from imloc.maps.config import merge_conf
 from imloc.maps.errors import ModelError
 
 from .images import resize_image, to_tensor
@@ -142,7 +143,7 @@ class SparseMatcher:
     }
 
     def __init__(self, extractor: OnnxModel, matcher: OnnxModel | None, maps: MapImageSource, conf: dict | None = None):
-        self.conf = {**self.default_conf, **(conf or {})}
+        self.conf = merge_conf(self.default_conf, conf, "matching", name="matching")
         self.extractor, self.matcher, self.maps = extractor, matcher, maps
         self._fixed_hw = _fixed_image_size(extractor)
         self._multiple = int(self.conf["size_multiple"] or extractor.spec.get("config", {}).get("size_multiple", 32))
@@ -295,7 +296,7 @@ class DenseMatcher:
     }
 
     def __init__(self, model: OnnxModel, maps: MapImageSource, conf: dict | None = None):
-        self.conf = {**self.default_conf, **(conf or {})}
+        self.conf = merge_conf(self.default_conf, conf, "matching", name="matching")
         self.model, self.maps = model, maps
         hw = _fixed_image_size(model, "query") or self.conf["resolution"] or model.spec.get("resolution")
         if hw is None:

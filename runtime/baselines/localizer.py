@@ -13,6 +13,7 @@ import os
 import time
 
 import numpy as np
+from imloc.maps.config import merge_conf
 
 from ..models import load_model
 from . import structure, structureless
@@ -37,15 +38,12 @@ class BaselineLocalizer:
         from imloc.runtime.retrieval import Retriever
         from tqdm import tqdm
 
+        self.conf = merge_conf(default_conf, conf, "baseline", name="baseline")
         unknown = set(methods) - set(METHODS)
         if unknown:
             raise InputError(f"unknown baseline(s) {', '.join(sorted(unknown))}; known: {', '.join(METHODS)}")
         if not frames or any(not f.has_pose for f in frames):
             raise InputError("the baselines need posed mapping frames")
-        conf = conf or {}
-        self.conf = {**default_conf, **conf,
-                     "structure": {**structure.default_conf, **conf.get("structure", {})},
-                     "structureless": {**structureless.default_conf, **conf.get("structureless", {})}}
         self.frames, self.methods = list(frames), tuple(methods)
         self.retriever = Retriever(models_dir, retrieval, providers=device)
         self.map_descriptors = np.stack([

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pycolmap
+from imloc.maps.config import merge_conf
 from imloc.maps.geometry import Camera, camera_center
 
 from .features import KeypointIndex, match_indices
@@ -92,7 +93,7 @@ def triangulate_map(frames: list, matcher, max_size: int, conf: dict | None = No
     """Triangulate the map frames' keypoints (`matcher.map_features`) into a `PointCloud`."""
     from tqdm import tqdm
 
-    conf = {**default_conf, **(conf or {})}
+    conf = merge_conf(default_conf, conf, "baseline.structure", name="baseline")
     feats = [matcher.map_features(i, max_size) for i in
              tqdm(range(len(frames)), desc="baseline map features", unit="image", disable=not progress)]
     lookups = [KeypointIndex(f["keypoints"]) for f in feats]

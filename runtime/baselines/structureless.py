@@ -15,6 +15,7 @@ import itertools
 
 import numpy as np
 import pycolmap
+from imloc.maps.config import merge_conf
 from imloc.maps.geometry import Camera, camera_center
 
 from .structure import pycolmap_camera
@@ -57,7 +58,7 @@ def interpolate_relative_poses(relative: list[tuple[object, np.ndarray, np.ndarr
                                ) -> dict:
     """Query pose from [(map frame, R_rel, t_rel, inliers)]. Status `ok` with >= 2 consistent rays;
     `one_ray` (rotation estimated, centre = that map camera's) or `no_relative_pose` otherwise."""
-    conf = {**default_conf, **(conf or {})}
+    conf = merge_conf(default_conf, conf, "baseline.structureless", name="baseline")
     if not relative:
         return {"status": "no_relative_pose", "R": None, "t": None, "num_rays": 0}
     rotations = [R_rel @ f.R for f, R_rel, _, _ in relative]

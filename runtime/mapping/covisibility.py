@@ -17,6 +17,7 @@ from __future__ import annotations
 import warnings
 
 import numpy as np
+from imloc.maps.config import merge_conf
 from imloc.maps.errors import InputError
 from imloc.maps.geometry import Camera, camera_center, scene_depth_from_poses
 
@@ -67,10 +68,7 @@ def covisible_images(cameras: list[Camera], poses: list[tuple[np.ndarray, np.nda
 
     cameras [N], poses [N] world-to-camera (R, t); descriptors [N, D] L2-normalised or None.
     """
-    conf = {**default_conf, **(conf or {})}
-    unknown = set(conf) - set(default_conf)
-    if unknown:
-        raise InputError(f"unknown covisibility option(s): {', '.join(sorted(unknown))}")
+    conf = merge_conf(default_conf, conf, "covisibility", name="covisibility")
     n = len(cameras)
     if len(poses) != n or (descriptors is not None and len(descriptors) != n):
         raise InputError(f"covisibility: {n} cameras, {len(poses)} poses, "

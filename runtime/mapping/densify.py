@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+from imloc.maps.config import merge_conf
 
 default_conf = {
     "fill": "mesh",  # mesh | cells
@@ -102,7 +103,7 @@ def keypoints_to_grid(xy: np.ndarray, depth: np.ndarray, width: int, height: int
 
     `scale`: original-image pixels per grid pixel (so `max_edge` keeps its meaning at any grid size).
     """
-    conf = {**default_conf, **(conf or {})}
+    conf = merge_conf(default_conf, conf, "densify", name="densify")
     xy, depth = np.asarray(xy, np.float64).reshape(-1, 2), np.asarray(depth, np.float64).ravel()
     cells = cell_medians(xy, depth, width, height)
     if conf["fill"] == "cells":

@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 from imloc.maps import codecs
 from imloc.maps.atomic import atomic_path
+from imloc.maps.config import merge_conf
 from imloc.maps.errors import InputError, ModelError
 from imloc.maps.geometry import Camera
 from imloc.maps.parallel import fork_pool_is_safe
@@ -64,24 +65,14 @@ SPARSE_TRIANGULATION = {"min_inliers": 2}
 
 
 def merge(conf: dict | None) -> dict:
-    """Options with defaults filled in (unknown keys are an InputError); sparse matchers get SPARSE_TRIANGULATION
-    unless the caller sets those keys."""
+    """Options with defaults filled in (strict: `merge_conf`, key paths `mapping.*`); sparse matchers get
+    SPARSE_TRIANGULATION unless the caller sets those keys."""
     from imloc.runtime.matching import DENSE_PIPELINES
 
-    conf = dict(conf or {})
-    unknown = set(conf) - set(default_conf)
-    if unknown:
-        raise InputError(f"unknown mapping option(s): {', '.join(sorted(unknown))}; known: {', '.join(default_conf)}")
-    out = {**default_conf, **conf}
-    for key in ("covisibility", "triangulation", "densify"):
-        sub = dict(conf.get(key) or {})
-        bad = set(sub) - set(default_conf[key])
-        if bad:
-            raise InputError(f"unknown mapping option(s) {key}.{', '.join(sorted(bad))}")
-        if key == "triangulation" and out["matcher"] not in DENSE_PIPELINES:
-            sub = {**SPARSE_TRIANGULATION, **sub}
-        out[key] = {**default_conf[key], **sub}
-    return out
+    defaults = default_conf
+    if (conf or {}).get("matcher", default_conf["matcher"]) not in DENSE_PIPELINES:
+        defaults = {**default_conf, "triangulation": {**default_conf["triangulation"], **SPARSE_TRIANGULATION}}
+    return merge_conf(defaults, conf, "mapping", open_keys=("matching",), name="mapping")
 
 
 
@@ -124,9 +115,7 @@ class DepthEstimator:
         name = conf["matcher"]
         defaults = DENSE_DEFAULTS if name in DENSE_PIPELINES else SPARSE_DEFAULTS
         cls = DenseMatcher if name in DENSE_PIPELINES else SparseMatcher
-        unknown = set(user) - set(cls.default_conf)
-        if unknown:
-            raise InputError(f"unknown matching option(s) {', '.join(sorted(unknown))} for matcher {name}")
+        merge_conf(cls.default_conf, user, "mapping.matching", name=f"{name} matcher")  # before loading
 
         def load(model):
             return load_model(models_dir, model, device=conf["device"], threads=conf["threads"])

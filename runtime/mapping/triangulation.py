@@ -12,6 +12,7 @@ observations are built with repeat/cumsum, and per-pixel reductions use bincount
 from __future__ import annotations
 
 import numpy as np
+from imloc.maps.config import merge_conf
 
 default_conf = {
     "inlier_threshold_deg": 2.0,  # angular error of an inlier (the method's value)
@@ -72,7 +73,7 @@ def triangulate_pixels(data: dict, conf: dict | None = None) -> dict:
         confidence [M]: match confidence in [0, 1]
     Returns {"depth" [P] float64 (0 = no reliable estimate), "num_inliers" [P] int, "num_observations" [P] int}.
     """
-    conf = {**default_conf, **(conf or {})}
+    conf = merge_conf(default_conf, conf, "triangulation", name="triangulation")
     rays = np.asarray(data["rays"], np.float64)
     P = len(rays)
     pixel = np.asarray(data["pixel"], np.int64)
