@@ -26,6 +26,7 @@ from . import images as images_mod
 from . import lifting as lifting_mod
 from .matching import DENSE_PIPELINES, DenseMatcher, MapImageSource, Matches, SparseMatcher, build_matcher
 from .models import OnnxModel, open_model, read_manifest
+from .status import LOCALIZER_STATUSES, Status
 
 if TYPE_CHECKING:
     from .lightglue_adaptive import AdaptiveLightGlue
@@ -66,7 +67,7 @@ default_conf = {
 REPROJ_ERROR_BY_DEPTH = {"triangulate": 4.0, "sensor": 8.0, "fused": 8.0}
 DEFAULT_REPROJ_ERROR = 8.0  # a map that does not say where its depth came from
 
-STATUSES = ("ok", "no_retrieval_match", "too_few_matches", "degenerate", "no_consensus", "low_inlier_support")
+STATUSES = LOCALIZER_STATUSES  # Result.status is one of these (a str Enum: compare with the bare strings)
 STAGES = ("retrieval", "decode", "matching", "lifting", "ransac", "total")
 
 
@@ -87,7 +88,7 @@ class Prior:
 
 @dataclass
 class Result:
-    status: str
+    status: Status
     R: np.ndarray | None = None  # world-to-camera
     t: np.ndarray | None = None
     num_inliers: int = 0
@@ -103,7 +104,7 @@ class Result:
 
     @property
     def success(self) -> bool:
-        return self.status == "ok"
+        return self.status == Status.OK
 
     @property
     def center(self) -> np.ndarray | None:
@@ -111,7 +112,7 @@ class Result:
 
     def to_dict(self) -> dict:
         d = {
-            "status": self.status,
+            "status": str(self.status),
             "message": self.message,
             "R": None if self.R is None else np.asarray(self.R).tolist(),
             "t": None if self.t is None else np.asarray(self.t).tolist(),
@@ -225,7 +226,7 @@ class Localizer:
         times["retrieval"] = time.perf_counter() - t0
         if not retrieved:
             times["total"] = time.perf_counter() - t_start
-            return Result("no_retrieval_match", times=times,
+            return Result(Status.NO_RETRIEVAL_MATCH, times=times,
                           message="no map image within the prior" if prior else "no map image retrieved")
         indices = [i for i, _ in retrieved]
 
@@ -251,7 +252,7 @@ class Localizer:
                 "num_correspondences": len(p2d)}
         if len(p2d) < max(4, self.conf["min_correspondences"]):
             times["total"] = time.perf_counter() - t_start
-            return Result("too_few_matches", times=times, message=f"{len(p2d)} lifted correspondences", **base)
+            return Result(Status.TOO_FEW_MATCHES, times=times, message=f"{len(p2d)} lifted correspondences", **base)
 
         if self.conf["keep_correspondences"]:
             base["correspondences"] = {"points2d": p2d, "points3d": p3d, "weights": w, "camera": camera}
@@ -262,16 +263,16 @@ class Localizer:
         inliers = np.asarray(pose.inliers, dtype=bool) if pose.inliers is not None else np.zeros(len(p2d), bool)
         n_in = int(inliers.sum())
         ratio = n_in / len(p2d)
-        status = pose.status if pose.status != "too_few_correspondences" else "too_few_matches"
+        status = Status(pose.status) if pose.status != Status.TOO_FEW_CORRESPONDENCES else Status.TOO_FEW_MATCHES
         message = ""
-        if status == "ok" and (n_in < self.conf["min_inliers"] or ratio < self.conf["min_inlier_ratio"]):
-            status = "low_inlier_support"
+        if status == Status.OK and (n_in < self.conf["min_inliers"] or ratio < self.conf["min_inlier_ratio"]):
+            status = Status.LOW_INLIER_SUPPORT
             message = (f"{n_in} inliers ({ratio:.1%}) < min_inliers {self.conf['min_inliers']} or "
                        f"min_inlier_ratio {self.conf['min_inlier_ratio']:.1%}")
-        elif status == "ok":
+        elif status == Status.OK:
             spread = inlier_spread(p2d[inliers], camera.width, camera.height)
             if spread < self.conf["min_inlier_spread"]:
-                status = "low_inlier_support"
+                status = Status.LOW_INLIER_SUPPORT
                 message = f"inliers cover {spread:.1%} of the image (< min_inlier_spread)"
         return Result(status, R=pose.R, t=pose.t, num_inliers=n_in, inlier_ratio=ratio, times=times, message=message,
                       inliers_per_image={self.names[i]: int(inliers[owner == k].sum()) for k, i in enumerate(indices)},

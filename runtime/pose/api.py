@@ -10,6 +10,7 @@ import numpy as np
 from imloc.maps.errors import InputError
 from imloc.maps.geometry import Camera
 
+from ..status import Status
 from .backends import BACKENDS, get_kernels
 from .blas_threads import single_threaded_blas
 from .data import Correspondences
@@ -186,17 +187,17 @@ def _rig_pose(pose, k: int) -> tuple[np.ndarray, np.ndarray]:
     return R, t
 
 
-def _precheck(data: Correspondences) -> str | None:
+def _precheck(data: Correspondences) -> Status | None:
     """A status for inputs no pose can come from (too few usable points, identical or collinear points)."""
     usable = data.w > 0
     if np.count_nonzero(usable) < MIN_CORRESPONDENCES:
-        return "too_few_correspondences"
+        return Status.TOO_FEW_CORRESPONDENCES
     X = data.X[usable]
     extent = np.abs(X).max() + 1.0
     Xc = X - X.mean(axis=0)
     s = np.sqrt(np.maximum(np.linalg.eigvalsh(Xc.T @ Xc)[::-1], 0.0))  # singular values of Xc
     if s[0] < 1e-9 * extent or s[1] < 1e-9 * s[0] * len(X) ** 0.5:
-        return "degenerate"  # all 3D points identical or on one line
+        return Status.DEGENERATE  # all 3D points identical or on one line
     if np.ptp(data.x[usable], axis=0).max() < 1e-12:
-        return "degenerate"  # all image points identical
+        return Status.DEGENERATE  # all image points identical
     return None

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from imloc.maps.errors import InputError
 
-STATUSES = ("ok", "too_few_correspondences", "degenerate", "no_consensus")
+from ..status import Status
 
 
 @dataclass(frozen=True)
@@ -84,14 +84,14 @@ class PoseResult:
     inliers: np.ndarray
     score: float
     num_iterations: int
-    status: str
+    status: Status  # one of status.POSE_STATUSES
     backend: str = "numpy"
     time_s: float = 0.0
     timings: dict[str, float] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
-        return self.status == "ok"
+        return self.status == Status.OK
 
     @property
     def num_inliers(self) -> int:

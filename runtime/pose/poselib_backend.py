@@ -11,6 +11,7 @@ import time
 import numpy as np
 from imloc.maps.errors import InputError
 
+from ..status import Status
 from .options import PoseResult, RansacOptions
 
 
@@ -60,6 +61,6 @@ def estimate_with_poselib(points2d_list, points3d_list, Ks, rig_poses, opt: Rans
     ok = int(inliers.sum()) >= max(opt.min_inliers, 4)
     return PoseResult(
         pose.R.copy() if ok else None, pose.t.copy() if ok else None, inliers, float(info.get("model_score", np.nan)),
-        int(info.get("iterations", info.get("num_iterations", 0))), "ok" if ok else "no_consensus",
+        int(info.get("iterations", info.get("num_iterations", 0))), Status.OK if ok else Status.NO_CONSENSUS,
         backend="poselib", time_s=elapsed, timings={"total": elapsed},
     )

@@ -9,6 +9,7 @@ import time
 
 import numpy as np
 
+from ..status import Status
 from .backends import Kernels
 from .data import Correspondences
 from .estimators import SAMPLE_SIZE, draw_samples
@@ -85,7 +86,7 @@ def run_ransac(estimator, opt: RansacOptions, kernels: Kernels) -> PoseResult:
         if iterations >= max(opt.min_iterations, needed):
             break
 
-    def result(status: str, R=None, t=None, inliers=None, score=math.inf) -> PoseResult:
+    def result(status: Status, R=None, t=None, inliers=None, score=math.inf) -> PoseResult:
         timings["total"] = time.perf_counter() - t_start
         return PoseResult(
             R, t, np.zeros(n, dtype=bool) if inliers is None else inliers, score, iterations, status,
@@ -93,7 +94,7 @@ def run_ransac(estimator, opt: RansacOptions, kernels: Kernels) -> PoseResult:
         )
 
     if best_R is None:
-        return result("no_consensus")
+        return result(Status.NO_CONSENSUS)
     t0 = time.perf_counter()
     inliers = kernels.squared_residuals(best_R, best_t, data) < data.thr2
     if opt.final_refinement and inliers.sum() >= opt.min_inliers:
@@ -106,5 +107,5 @@ def run_ransac(estimator, opt: RansacOptions, kernels: Kernels) -> PoseResult:
         best_score = float(kernels.score_hypotheses(best_R[None], best_t[None], sub)[0][0])
     timings["final"] = time.perf_counter() - t0
     if inliers.sum() < max(opt.min_inliers, SAMPLE_SIZE + 1):
-        return result("no_consensus", inliers=inliers, score=best_score)
-    return result("ok", best_R, best_t, inliers, best_score)
+        return result(Status.NO_CONSENSUS, inliers=inliers, score=best_score)
+    return result(Status.OK, best_R, best_t, inliers, best_score)
