@@ -79,6 +79,14 @@ class Camera:
     def has_distortion(self) -> bool:
         return any(v != 0 for v in self.distortion)
 
+    def unproject(self, xy: np.ndarray) -> np.ndarray:
+        """Pixels `xy [N, 2]` -> rays `[N, 3]` in the camera frame with z = 1 (pinhole part; distortion ignored)."""
+        return unproject_pixels(xy, self.K)
+
+    def project(self, X: np.ndarray) -> np.ndarray:
+        """Points `X [N, 3]` in the camera frame -> pixels `[N, 2]` (pinhole part; distortion ignored)."""
+        return project_points(X, self.K)
+
     def scaled(self, width: int, height: int, keep_distortion: bool = False) -> Camera:
         """The pinhole camera of this image resized to `width` x `height` (pixel-centre convention); with
         `keep_distortion`, a distorted camera stays distorted (OPENCV: the coefficients act on normalized
@@ -96,6 +104,22 @@ class Camera:
     @staticmethod
     def from_dict(d: dict) -> Camera:
         return Camera(str(d["model"]), int(d["width"]), int(d["height"]), tuple(float(v) for v in d["params"]))
+
+
+def unproject_pixels(xy: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixels `xy [N, 2]` -> rays `[N, 3]` (z = 1) of the pinhole `K` (3x3); `Camera.unproject` for a Camera.
+    Scaled by z-depth (`rays * z[:, None]`) they are the camera-frame points."""
+    K = np.asarray(K)
+    xy = np.asarray(xy)
+    return np.stack([(xy[:, 0] - K[0, 2]) / K[0, 0], (xy[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(xy))], 1)
+
+
+def project_points(X: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Camera-frame points `X [N, 3]` -> pixels `[N, 2]` of the pinhole `K` (3x3); `Camera.project` for a Camera.
+    Points at z = 0 give inf/nan: callers keep the ones in front."""
+    K = np.asarray(K)
+    X = np.asarray(X)
+    return np.stack([K[0, 0] * X[:, 0] / X[:, 2] + K[0, 2], K[1, 1] * X[:, 1] / X[:, 2] + K[1, 2]], 1)
 
 
 def qvec_to_rotmat(q: np.ndarray) -> np.ndarray:

@@ -68,10 +68,9 @@ def sample_depth(depth: np.ndarray, xy: np.ndarray, conf: dict | None = None) ->
 
 def unproject(xy: np.ndarray, z: np.ndarray, camera: Camera, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Pixels `xy [M, 2]` of `camera` with z-depth `z [M]` -> world points `[M, 3]` (pose world-to-camera)."""
-    K = camera.K
     xy = np.asarray(xy, dtype=np.float64)
     z = np.asarray(z, dtype=np.float64)
-    cam = np.stack([(xy[:, 0] - K[0, 2]) / K[0, 0] * z, (xy[:, 1] - K[1, 2]) / K[1, 1] * z, z], axis=1)
+    cam = camera.unproject(xy) * z[:, None]
     return (cam - np.asarray(t, dtype=np.float64)) @ np.asarray(R, dtype=np.float64)  # R^T (x - t), row-wise
 
 

@@ -55,9 +55,8 @@ def view_points(camera: Camera, R: np.ndarray, t: np.ndarray, conf: dict) -> np.
     xs = (np.arange(nx) + 0.5) / nx * camera.width - 0.5
     ys = (np.arange(ny) + 0.5) / ny * camera.height - 0.5
     zs = np.geomspace(*conf["depth_range"], nz)
-    K = camera.K
     gx, gy = np.meshgrid(xs, ys)
-    rays = np.stack([(gx.ravel() - K[0, 2]) / K[0, 0], (gy.ravel() - K[1, 2]) / K[1, 1], np.ones(gx.size)], 1)
+    rays = camera.unproject(np.stack([gx.ravel(), gy.ravel()], 1))
     cam = (rays[None] * zs[:, None, None]).reshape(-1, 3)
     return (cam - t) @ R
 

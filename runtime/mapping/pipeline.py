@@ -92,8 +92,7 @@ def expand_to_camera(grid: np.ndarray, width: int, height: int) -> np.ndarray:
 
 
 def _bearings(xy: np.ndarray, camera: Camera) -> np.ndarray:
-    K = camera.K
-    v = np.stack([(xy[:, 0] - K[0, 2]) / K[0, 0], (xy[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(xy))], 1)
+    v = camera.unproject(xy)
     return v / np.linalg.norm(v, axis=1, keepdims=True)
 
 
@@ -178,9 +177,7 @@ class DepthEstimator:
 
         t0 = time.perf_counter()
         keypoints = obs["keypoints"].astype(np.float64)
-        K = cam.K
-        rays = np.stack([(keypoints[:, 0] - K[0, 2]) / K[0, 0], (keypoints[:, 1] - K[1, 2]) / K[1, 1],
-                         np.ones(len(keypoints))], 1)
+        rays = cam.unproject(keypoints)
         Rs = np.array([self.frames[j].R for j in covisible], np.float64)
         ts = np.array([self.frames[j].t for j in covisible], np.float64)
         R_rel, t_rel = tri_mod.relative_poses(np.asarray(frame.R, np.float64), np.asarray(frame.t, np.float64), Rs, ts)

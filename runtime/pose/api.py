@@ -8,7 +8,7 @@ from collections.abc import Sequence
 
 import numpy as np
 from imloc.maps.errors import InputError
-from imloc.maps.geometry import Camera
+from imloc.maps.geometry import Camera, unproject_pixels
 
 from ..status import Status
 from .backends import BACKENDS, get_kernels
@@ -83,7 +83,7 @@ def _estimate(points2d_list, points3d_list, cameras, rig_poses, weights, options
         w = _weights(None if weights is None else weights[k], len(p2))
         Rk, tk = _rig_pose(rig_poses[k], k)
         f = 0.5 * (K[0, 0] + K[1, 1])
-        xs.append(np.stack([(p2[:, 0] - K[0, 2]) / K[0, 0], (p2[:, 1] - K[1, 2]) / K[1, 1]], axis=1))
+        xs.append(unproject_pixels(p2, K)[:, :2])  # focal-normalised
         Xs.append(p3)
         ws.append(w)
         thr2s.append(np.full(len(p2), (opt.max_reproj_error / f) ** 2))

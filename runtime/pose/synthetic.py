@@ -35,8 +35,7 @@ def random_rotation(rng: np.random.Generator) -> np.ndarray:
 
 
 def backproject(camera: Camera, uv: np.ndarray, depth: np.ndarray) -> np.ndarray:
-    K = camera.K
-    return np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0] * depth, (uv[:, 1] - K[1, 2]) / K[1, 1] * depth, depth], 1)
+    return camera.unproject(uv) * np.asarray(depth)[:, None]
 
 
 def make_scene(

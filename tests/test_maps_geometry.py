@@ -1,0 +1,36 @@
+"""Camera projection and unprojection (the pinhole part; pixel centres at integers), tested once here."""
+
+import numpy as np
+import pytest
+from imloc.maps.geometry import Camera, project_points, unproject_pixels
+
+CAMERAS = [
+    Camera("PINHOLE", 640, 480, (525.0, 520.0, 319.5, 239.5)),
+    Camera("SIMPLE_PINHOLE", 100, 80, (90.0, 48.0, 41.0)),
+    Camera("OPENCV", 320, 240, (250.0, 251.0, 160.2, 119.1, -0.2, 0.05, 0.001, 0.0)),  # distortion ignored
+]
+
+
+@pytest.mark.parametrize("camera", CAMERAS, ids=lambda c: c.model)
+def test_unproject_project_round_trip(camera):
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-0.5, 1, (200, 2)) * [camera.width, camera.height]
+    rays = camera.unproject(xy)
+    assert rays.shape == (200, 3) and (rays[:, 2] == 1).all()
+    z = rng.uniform(0.1, 50, 200)
+    np.testing.assert_allclose(camera.project(rays * z[:, None]), xy, rtol=0, atol=1e-9)
+    X = rng.normal(size=(50, 3)) + [0, 0, 5]
+    np.testing.assert_allclose(camera.unproject(camera.project(X)) * X[:, 2:], X, rtol=0, atol=1e-9)
+
+
+def test_principal_point_and_focal_length():
+    cam = CAMERAS[0]
+    K = cam.K
+    np.testing.assert_array_equal(cam.unproject(np.array([[319.5, 239.5], [844.5, 759.5]])),
+                                  [[0.0, 0.0, 1.0], [1.0, 1.0, 1.0]])
+    np.testing.assert_array_equal(cam.project(np.array([[0.0, 0.0, 2.0], [2.0, -2.0, 2.0]])),
+                                  [[319.5, 239.5], [844.5, -280.5]])
+    xy = np.array([[3.0, 4.0]])  # the K-matrix forms are the same formula
+    np.testing.assert_array_equal(unproject_pixels(xy, K), cam.unproject(xy))
+    np.testing.assert_array_equal(project_points(np.array([[1.0, 2.0, 3.0]]), K),
+                                  cam.project(np.array([[1.0, 2.0, 3.0]])))
