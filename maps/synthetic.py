@@ -24,7 +24,7 @@ from tqdm import tqdm
 from .atomic import atomic_open
 from .config import merge_conf
 from .errors import InputError
-from .geometry import Camera, camera_center, rotmat_to_qvec
+from .geometry import Camera, camera_center, project_points, rotmat_to_qvec
 
 LIST_NAME = "synthetic.txt"
 FOLDER_VERSION = 1  # bump when the written files change, so cached folders are rendered again
@@ -257,8 +257,7 @@ def _face_window(f: Face, R: np.ndarray, t: np.ndarray, K: np.ndarray, width: in
     if not kept:
         return None
     pts = np.array(kept)
-    x = K[0, 0] * pts[:, 0] / pts[:, 2] + K[0, 2]
-    y = K[1, 1] * pts[:, 1] / pts[:, 2] + K[1, 2]
+    x, y = project_points(pts, K).T
     x0, x1 = max(0, int(np.floor(x.min())) - 1), min(width, int(np.ceil(x.max())) + 2)
     y0, y1 = max(0, int(np.floor(y.min())) - 1), min(height, int(np.ceil(y.max())) + 2)
     return (x0, x1, y0, y1) if x0 < x1 and y0 < y1 else None

@@ -23,6 +23,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from ..geometry import project_points, unproject_pixels
+
 FILLS = ("nearest", "splat")
 
 
@@ -58,14 +60,12 @@ def register_depth(
         return cv2.resize(coarse, (width, height), interpolation=cv2.INTER_NEAREST)
     v, u = np.nonzero(depth > 0)
     z = depth[v, u].astype(np.float64)
-    fx, fy, cx, cy = K_depth[0, 0], K_depth[1, 1], K_depth[0, 2], K_depth[1, 2]
-    pts = np.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], axis=1)
+    pts = unproject_pixels(np.stack([u, v], axis=1), K_depth) * z[:, None]
     T = np.asarray(color_from_depth, dtype=np.float64)
     pts = pts @ T[:3, :3].T + T[:3, 3]
     pts = pts[pts[:, 2] > 1e-6]
     zc = pts[:, 2]
-    uc = K_color[0, 0] * pts[:, 0] / zc + K_color[0, 2]
-    vc = K_color[1, 1] * pts[:, 1] / zc + K_color[1, 2]
+    uc, vc = project_points(pts, K_color).T
 
     if fill == "nearest":
         cols = [np.rint(uc).astype(np.int64)]
@@ -100,12 +100,11 @@ def depth_agreement(
     (nearest pixel in b; pixels where b has no depth are skipped). Poses are world-to-camera."""
     v, u = np.nonzero(depth_a > 0)
     z = depth_a[v, u].astype(np.float64)
-    X = np.stack([(u - K_a[0, 2]) / K_a[0, 0] * z, (v - K_a[1, 2]) / K_a[1, 1] * z, z], axis=1)
+    X = unproject_pixels(np.stack([u, v], axis=1), K_a) * z[:, None]
     Xb = ((X - t_a) @ R_a) @ R_b.T + t_b
     zb = Xb[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
-        ub = np.rint(K_b[0, 0] * Xb[:, 0] / zb + K_b[0, 2])
-        vb = np.rint(K_b[1, 1] * Xb[:, 1] / zb + K_b[1, 2])
+        ub, vb = np.rint(project_points(Xb, K_b)).T
     h, w = depth_b.shape
     ok = (zb > 0) & (ub >= 0) & (ub < w) & (vb >= 0) & (vb < h)
     ref = depth_b[vb[ok].astype(np.int64), ub[ok].astype(np.int64)]
