@@ -79,6 +79,11 @@ class Camera:
     def has_distortion(self) -> bool:
         return any(v != 0 for v in self.distortion)
 
+    def without_distortion(self) -> Camera:
+        """The PINHOLE camera with the same size, focal lengths and principal point (what undistortion maps to)."""
+        K = self.K
+        return Camera("PINHOLE", self.width, self.height, (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+
     def unproject(self, xy: np.ndarray) -> np.ndarray:
         """Pixels `xy [N, 2]` -> rays `[N, 3]` in the camera frame with z = 1 (pinhole part; distortion ignored)."""
         return unproject_pixels(xy, self.K)

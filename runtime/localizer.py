@@ -350,5 +350,4 @@ def _undistort(xy: np.ndarray, camera: Camera) -> tuple[np.ndarray, Camera]:
     K = camera.K
     und = cv2.undistortPoints(xy.reshape(-1, 1, 2).astype(np.float64), K, np.asarray(camera.distortion, np.float64),
                               None, None, K, UNDISTORT_CRITERIA)
-    pinhole = Camera("PINHOLE", camera.width, camera.height, (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
-    return und.reshape(-1, 2), pinhole
+    return und.reshape(-1, 2), camera.without_distortion()

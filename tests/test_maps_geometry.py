@@ -34,3 +34,11 @@ def test_principal_point_and_focal_length():
     np.testing.assert_array_equal(unproject_pixels(xy, K), cam.unproject(xy))
     np.testing.assert_array_equal(project_points(np.array([[1.0, 2.0, 3.0]]), K),
                                   cam.project(np.array([[1.0, 2.0, 3.0]])))
+
+
+def test_without_distortion_keeps_size_focal_and_principal_point():
+    cam = CAMERAS[2]
+    pin = cam.without_distortion()
+    assert pin.model == "PINHOLE" and (pin.width, pin.height) == (cam.width, cam.height) and not pin.has_distortion
+    np.testing.assert_array_equal(pin.K, cam.K)
+    assert cam.has_distortion and cam.distortion == (-0.2, 0.05, 0.001, 0.0)

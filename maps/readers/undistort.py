@@ -31,12 +31,6 @@ def distortion_coefficients(camera: Camera) -> np.ndarray:
     return np.array(camera.distortion, dtype=np.float64)
 
 
-def pinhole(camera: Camera) -> Camera:
-    """The distortion-free camera with the same size, focal lengths and principal point."""
-    K = camera.K
-    return Camera("PINHOLE", camera.width, camera.height, (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
-
-
 @lru_cache(maxsize=8)
 def _remap_tables(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
     # Per camera, not per frame: a dataset has few cameras and the triangulation loads each image many times.
@@ -76,7 +70,8 @@ def undistort_frame(frame: Frame) -> Frame:
     if not frame.camera.has_distortion:
         return frame
     depth = _UndistortedDepth(frame) if frame.depth_loader is not None else None
-    return UndistortedFrame(frame.name, frame.image_path, pinhole(frame.camera), frame.R, frame.t, depth, source=frame)
+    return UndistortedFrame(frame.name, frame.image_path, frame.camera.without_distortion(), frame.R, frame.t, depth,
+                            source=frame)
 
 
 def undistort_dataset(dataset: Dataset) -> Dataset:
