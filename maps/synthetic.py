@@ -22,8 +22,9 @@ import numpy as np
 from tqdm import tqdm
 
 from .atomic import atomic_open
+from .config import merge_conf
 from .errors import InputError
-from .geometry import Camera, camera_center, rotmat_to_qvec
+from .geometry import Camera, camera_center, project_points, rotmat_to_qvec
 
 LIST_NAME = "synthetic.txt"
 FOLDER_VERSION = 1  # bump when the written files change, so cached folders are rendered again
@@ -223,7 +224,7 @@ def _pack_atlas(faces: list[Face]) -> np.ndarray:
 
 def build_scene(seed: int = 0, conf: dict | None = None) -> Scene:
     """The room, its boxes and their textures, deterministic from `seed`."""
-    conf = {**default_conf, **(conf or {})}
+    conf = merge_conf(default_conf, conf, "synthetic", name="synthetic scene")
     rng = np.random.default_rng(seed)
     room = tuple(float(v) for v in conf["room_size"])
     boxes = _place_boxes(rng, room, int(conf["num_boxes"]))
@@ -256,8 +257,7 @@ def _face_window(f: Face, R: np.ndarray, t: np.ndarray, K: np.ndarray, width: in
     if not kept:
         return None
     pts = np.array(kept)
-    x = K[0, 0] * pts[:, 0] / pts[:, 2] + K[0, 2]
-    y = K[1, 1] * pts[:, 1] / pts[:, 2] + K[1, 2]
+    x, y = project_points(pts, K).T
     x0, x1 = max(0, int(np.floor(x.min())) - 1), min(width, int(np.ceil(x.max())) + 2)
     y0, y1 = max(0, int(np.floor(y.min())) - 1), min(height, int(np.ceil(y.max())) + 2)
     return (x0, x1, y0, y1) if x0 < x1 and y0 < y1 else None
@@ -376,7 +376,7 @@ def make_synthetic_scene(
     """Render the scene into `out_dir` as a `list` dataset and return the list file (`imloc pack LIST --format
     list` reads it). Of the `num_frames` trajectory frames, 0, 4, 8, ... are mapping images and 2, 6, 10, ...
     queries (only those are rendered). A folder completed with the same arguments is reused as is."""
-    conf = {**default_conf, **(conf or {})}
+    conf = merge_conf(default_conf, conf, "synthetic", name="synthetic scene")
     out_dir = Path(out_dir)
     width, height = int(size[0]), int(size[1])
     if num_frames < conf["map_every"] or width < 16 or height < 16:

@@ -8,6 +8,7 @@ the ray of the RGB pixel is scaled by it. Depth is z-depth in metres, 0 = invali
 from __future__ import annotations
 
 import numpy as np
+from imloc.maps.config import merge_conf
 from imloc.maps.geometry import Camera
 
 default_conf = {
@@ -32,7 +33,7 @@ def sample_depth(depth: np.ndarray, xy: np.ndarray, conf: dict | None = None) ->
     those in the outer half pixel use the border value. With `require_all_neighbours`, one invalid
     neighbour drops the match: interpolating across a hole or a depth edge invents geometry.
     """
-    conf = {**default_conf, **(conf or {})}
+    conf = merge_conf(default_conf, conf, "lifting", name="lifting")
     h, w = depth.shape
     xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
     x, y = xy[:, 0], xy[:, 1]
@@ -67,10 +68,9 @@ def sample_depth(depth: np.ndarray, xy: np.ndarray, conf: dict | None = None) ->
 
 def unproject(xy: np.ndarray, z: np.ndarray, camera: Camera, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Pixels `xy [M, 2]` of `camera` with z-depth `z [M]` -> world points `[M, 3]` (pose world-to-camera)."""
-    K = camera.K
     xy = np.asarray(xy, dtype=np.float64)
     z = np.asarray(z, dtype=np.float64)
-    cam = np.stack([(xy[:, 0] - K[0, 2]) / K[0, 0] * z, (xy[:, 1] - K[1, 2]) / K[1, 1] * z, z], axis=1)
+    cam = camera.unproject(xy) * z[:, None]
     return (cam - np.asarray(t, dtype=np.float64)) @ np.asarray(R, dtype=np.float64)  # R^T (x - t), row-wise
 
 

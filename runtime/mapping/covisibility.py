@@ -17,6 +17,7 @@ from __future__ import annotations
 import warnings
 
 import numpy as np
+from imloc.maps.config import merge_conf
 from imloc.maps.errors import InputError
 from imloc.maps.geometry import Camera, camera_center, scene_depth_from_poses
 
@@ -54,9 +55,8 @@ def view_points(camera: Camera, R: np.ndarray, t: np.ndarray, conf: dict) -> np.
     xs = (np.arange(nx) + 0.5) / nx * camera.width - 0.5
     ys = (np.arange(ny) + 0.5) / ny * camera.height - 0.5
     zs = np.geomspace(*conf["depth_range"], nz)
-    K = camera.K
     gx, gy = np.meshgrid(xs, ys)
-    rays = np.stack([(gx.ravel() - K[0, 2]) / K[0, 0], (gy.ravel() - K[1, 2]) / K[1, 1], np.ones(gx.size)], 1)
+    rays = camera.unproject(np.stack([gx.ravel(), gy.ravel()], 1))
     cam = (rays[None] * zs[:, None, None]).reshape(-1, 3)
     return (cam - t) @ R
 
@@ -67,10 +67,7 @@ def covisible_images(cameras: list[Camera], poses: list[tuple[np.ndarray, np.nda
 
     cameras [N], poses [N] world-to-camera (R, t); descriptors [N, D] L2-normalised or None.
     """
-    conf = {**default_conf, **(conf or {})}
-    unknown = set(conf) - set(default_conf)
-    if unknown:
-        raise InputError(f"unknown covisibility option(s): {', '.join(sorted(unknown))}")
+    conf = merge_conf(default_conf, conf, "covisibility", name="covisibility")
     n = len(cameras)
     if len(poses) != n or (descriptors is not None and len(descriptors) != n):
         raise InputError(f"covisibility: {n} cameras, {len(poses)} poses, "

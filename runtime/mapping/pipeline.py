@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 from imloc.maps import codecs
 from imloc.maps.atomic import atomic_path
+from imloc.maps.config import merge_conf
 from imloc.maps.errors import InputError, ModelError
 from imloc.maps.geometry import Camera
 from imloc.maps.parallel import fork_pool_is_safe
@@ -64,24 +65,14 @@ SPARSE_TRIANGULATION = {"min_inliers": 2}
 
 
 def merge(conf: dict | None) -> dict:
-    """Options with defaults filled in (unknown keys are an InputError); sparse matchers get SPARSE_TRIANGULATION
-    unless the caller sets those keys."""
+    """Options with defaults filled in (strict: `merge_conf`, key paths `mapping.*`); sparse matchers get
+    SPARSE_TRIANGULATION unless the caller sets those keys."""
     from imloc.runtime.matching import DENSE_PIPELINES
 
-    conf = dict(conf or {})
-    unknown = set(conf) - set(default_conf)
-    if unknown:
-        raise InputError(f"unknown mapping option(s): {', '.join(sorted(unknown))}; known: {', '.join(default_conf)}")
-    out = {**default_conf, **conf}
-    for key in ("covisibility", "triangulation", "densify"):
-        sub = dict(conf.get(key) or {})
-        bad = set(sub) - set(default_conf[key])
-        if bad:
-            raise InputError(f"unknown mapping option(s) {key}.{', '.join(sorted(bad))}")
-        if key == "triangulation" and out["matcher"] not in DENSE_PIPELINES:
-            sub = {**SPARSE_TRIANGULATION, **sub}
-        out[key] = {**default_conf[key], **sub}
-    return out
+    defaults = default_conf
+    if (conf or {}).get("matcher", default_conf["matcher"]) not in DENSE_PIPELINES:
+        defaults = {**default_conf, "triangulation": {**default_conf["triangulation"], **SPARSE_TRIANGULATION}}
+    return merge_conf(defaults, conf, "mapping", open_keys=("matching",), name="mapping")
 
 
 
@@ -101,8 +92,7 @@ def expand_to_camera(grid: np.ndarray, width: int, height: int) -> np.ndarray:
 
 
 def _bearings(xy: np.ndarray, camera: Camera) -> np.ndarray:
-    K = camera.K
-    v = np.stack([(xy[:, 0] - K[0, 2]) / K[0, 0], (xy[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(xy))], 1)
+    v = camera.unproject(xy)
     return v / np.linalg.norm(v, axis=1, keepdims=True)
 
 
@@ -124,9 +114,7 @@ class DepthEstimator:
         name = conf["matcher"]
         defaults = DENSE_DEFAULTS if name in DENSE_PIPELINES else SPARSE_DEFAULTS
         cls = DenseMatcher if name in DENSE_PIPELINES else SparseMatcher
-        unknown = set(user) - set(cls.default_conf)
-        if unknown:
-            raise InputError(f"unknown matching option(s) {', '.join(sorted(unknown))} for matcher {name}")
+        merge_conf(cls.default_conf, user, "mapping.matching", name=f"{name} matcher")  # before loading
 
         def load(model):
             return load_model(models_dir, model, device=conf["device"], threads=conf["threads"])
@@ -189,9 +177,7 @@ class DepthEstimator:
 
         t0 = time.perf_counter()
         keypoints = obs["keypoints"].astype(np.float64)
-        K = cam.K
-        rays = np.stack([(keypoints[:, 0] - K[0, 2]) / K[0, 0], (keypoints[:, 1] - K[1, 2]) / K[1, 1],
-                         np.ones(len(keypoints))], 1)
+        rays = cam.unproject(keypoints)
         Rs = np.array([self.frames[j].R for j in covisible], np.float64)
         ts = np.array([self.frames[j].t for j in covisible], np.float64)
         R_rel, t_rel = tri_mod.relative_poses(np.asarray(frame.R, np.float64), np.asarray(frame.t, np.float64), Rs, ts)

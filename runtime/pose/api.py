@@ -8,8 +8,9 @@ from collections.abc import Sequence
 
 import numpy as np
 from imloc.maps.errors import InputError
-from imloc.maps.geometry import Camera
+from imloc.maps.geometry import Camera, unproject_pixels
 
+from ..status import Status
 from .backends import BACKENDS, get_kernels
 from .blas_threads import single_threaded_blas
 from .data import Correspondences
@@ -82,7 +83,7 @@ def _estimate(points2d_list, points3d_list, cameras, rig_poses, weights, options
         w = _weights(None if weights is None else weights[k], len(p2))
         Rk, tk = _rig_pose(rig_poses[k], k)
         f = 0.5 * (K[0, 0] + K[1, 1])
-        xs.append(np.stack([(p2[:, 0] - K[0, 2]) / K[0, 0], (p2[:, 1] - K[1, 2]) / K[1, 1]], axis=1))
+        xs.append(unproject_pixels(p2, K)[:, :2])  # focal-normalised
         Xs.append(p3)
         ws.append(w)
         thr2s.append(np.full(len(p2), (opt.max_reproj_error / f) ** 2))
@@ -186,17 +187,17 @@ def _rig_pose(pose, k: int) -> tuple[np.ndarray, np.ndarray]:
     return R, t
 
 
-def _precheck(data: Correspondences) -> str | None:
+def _precheck(data: Correspondences) -> Status | None:
     """A status for inputs no pose can come from (too few usable points, identical or collinear points)."""
     usable = data.w > 0
     if np.count_nonzero(usable) < MIN_CORRESPONDENCES:
-        return "too_few_correspondences"
+        return Status.TOO_FEW_CORRESPONDENCES
     X = data.X[usable]
     extent = np.abs(X).max() + 1.0
     Xc = X - X.mean(axis=0)
     s = np.sqrt(np.maximum(np.linalg.eigvalsh(Xc.T @ Xc)[::-1], 0.0))  # singular values of Xc
     if s[0] < 1e-9 * extent or s[1] < 1e-9 * s[0] * len(X) ** 0.5:
-        return "degenerate"  # all 3D points identical or on one line
+        return Status.DEGENERATE  # all 3D points identical or on one line
     if np.ptp(data.x[usable], axis=0).max() < 1e-12:
-        return "degenerate"  # all image points identical
+        return Status.DEGENERATE  # all image points identical
     return None
