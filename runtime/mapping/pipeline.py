@@ -345,7 +345,10 @@ def scene_depth_range(frames, models_dir, conf: dict, depth_size: int, work_dir,
     if near_far is not None or len(frames) < 2:
         return near_far or covis_mod.fallback_depth_range()
     centers = -np.einsum("nji,nj->ni", Rs, ts)
-    gaps = np.linalg.norm(centers[:, None] - centers[None], axis=2) + np.diag(np.full(len(frames), np.inf))
+    # nearest-neighbour distance of up to 256 evenly spread cameras to all others: O(256 N), not O(N^2)
+    some = np.unique(np.linspace(0, len(frames) - 1, min(len(frames), 256)).round().astype(int))
+    gaps = np.linalg.norm(centers[some, None] - centers[None], axis=2)
+    gaps[np.arange(len(some)), some] = np.inf
     spacing = float(np.median(gaps.min(axis=1)))
     if not spacing > 0:
         return covis_mod.fallback_depth_range()
