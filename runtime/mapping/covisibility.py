@@ -31,8 +31,8 @@ default_conf = {
     "good_parallax_deg": 8.0,  # ranking: overlap x min(1, parallax / this); depth error falls with parallax
 }
 # Sampled depths span scene depth / 4 .. x 4: on 7-Scenes (1.27 m from the poses) that is 0.32-5.1 m, the room
-FALLBACK_DEPTH_RANGE = (0.5, 8.0)  # no converging camera pair: the indoor range this module used to assume
 DEPTH_RANGE_FACTOR = 4.0
+FALLBACK_DEPTH_RANGE = (0.5, 8.0)  # neither poses nor a probe give the depth: the indoor range this module assumed
 
 
 def depth_range_from_poses(Rs: np.ndarray, ts: np.ndarray) -> tuple[float, float] | None:
