@@ -49,8 +49,11 @@ class MapSettings:
 
 PRESETS: dict[str, MapSettings] = {
     "full": MapSettings(rgb_size=560, quality=90, depth_size=560),
-    "micro": MapSettings(rgb_size=280, quality=30, depth_size=70),
-    "nano": MapSettings(rgb_size=280, quality=30, depth_size=70, stride=8),
+    # The method's micro stores RGB at 280 px; 420 px (same q30, depth 70) is better on all four development sets
+    # by pairs (castle 10.2 -> 2.8 cm, templeRing 0.28 -> 0.20 cm, mic 1.9 -> 1.6 cm, 7-Scenes a tie) at 1.1-1.4x
+    # the bytes, still 58-77x smaller than the hloc map (docs/RESULTS.md, "Where micro loses: its RGB")
+    "micro": MapSettings(rgb_size=420, quality=30, depth_size=70),
+    "nano": MapSettings(rgb_size=420, quality=30, depth_size=70, stride=8),
 }
 
 
@@ -64,10 +67,10 @@ def budget_ladder(depth_bits: int = 8) -> list[MapSettings]:
     """Candidate settings from best to smallest, in the order the budget solver tries them."""
     full = replace(PRESETS["full"], depth_bits=depth_bits)
     rungs = [replace(full, depth_size=d) for d in (560, 280, 140, 70)]
-    for rgb, q in ((560, 70), (560, 50), (420, 50), (420, 30), (280, 30)):  # ends at micro
+    for rgb, q in ((560, 70), (560, 50), (420, 50), (420, 30), (280, 30)):  # micro's RGB, then smaller
         rungs.append(replace(full, rgb_size=rgb, quality=q, depth_size=70))
-    micro = replace(PRESETS["micro"], depth_bits=depth_bits)
-    rungs += [replace(micro, stride=s) for s in (2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64)]
+    smallest = rungs[-1]  # RGB 280 q30, depth 70: frames are dropped only once every image is this small
+    rungs += [replace(smallest, stride=s) for s in (2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64)]
     return rungs
 
 

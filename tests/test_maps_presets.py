@@ -1,5 +1,7 @@
 """Presets, size parsing and the byte-budget solver."""
 
+from dataclasses import replace
+
 import pytest
 from imloc.maps import builder, presets
 from imloc.maps import container as C
@@ -10,8 +12,8 @@ from maps_testdata import make_frames
 
 def test_presets_match_the_method():
     assert presets.preset("full") == MapSettings(560, 90, 560, 8, 1)
-    assert presets.preset("micro") == MapSettings(280, 30, 70, 8, 1)
-    assert presets.preset("nano") == MapSettings(280, 30, 70, 8, 8)
+    assert presets.preset("micro") == MapSettings(420, 30, 70, 8, 1)
+    assert presets.preset("nano") == MapSettings(420, 30, 70, 8, 8)
     with pytest.raises(InputError, match="unknown preset"):
         presets.preset("huge")
 
@@ -37,7 +39,8 @@ def test_ladder_follows_the_trade_offs():
     assert all(s.depth_size < 560 for s in ladder[1:first_rgb_change])
     # ...and frames are dropped only after everything else reached micro.
     first_drop = next(i for i, s in enumerate(ladder) if s.stride > 1)
-    assert ladder[first_drop - 1] == presets.preset("micro")
+    assert ladder[first_drop - 1] == replace(presets.preset("micro"), rgb_size=280)  # frames go last, below micro
+    assert presets.preset("micro") in ladder[:first_drop]
     assert all(s.stride > 1 for s in ladder[first_drop:])
     assert len(set(ladder)) == len(ladder)
 
