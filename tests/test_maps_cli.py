@@ -38,7 +38,7 @@ def test_pack_and_info(s50_nano, capsys):
     assert info["preset"] == "nano" and info["verified"]
     b = info["bytes"]
     assert b["rgb"] + b["depth"] + b["descriptors"] + b["metadata"] == b["total"] == s50_nano.stat().st_size
-    assert info["resolutions"]["rgb"] == [{"size": [280, 210], "count": 3}]
+    assert info["resolutions"]["rgb"] == [{"size": [420, 315], "count": 3}]  # nano = micro: RGB 420 px
     assert info["resolutions"]["depth"] == [{"size": [70, 52], "count": 3}]
     with C.open_map(s50_nano) as m:
         assert m.names == sorted(m.names)
