@@ -33,7 +33,7 @@ default_conf = {
     "seed": 0,
     "presets": ("micro", "nano"),
     "matcher": None,  # None: the Localizer's default (what `imloc localize` runs), like every other option
-    "export_keypoints": 1024,  # keypoints of an extractor the demo exports itself (enough for 280 px map images)
+    "export_keypoints": 1024,  # keypoints of an extractor the demo exports itself (its scene is small and sharp)
     "recall": (0.05, 5.0),  # metres, degrees
 }
 
