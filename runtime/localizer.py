@@ -38,7 +38,7 @@ default_conf = {
     "retrieval": {
         "model": None,  # descriptor set / model name; None = the only (or first) one map and models share
         # 10 loses to 5 on 7-Scenes s25 (full +0.10 cm, micro +0.15 cm paired) and templeRing, ties castle and mic
-        # (docs/RESULTS.md, "Retrieval top-K"): past 5 the extra images add more wrong matches than support
+        # (docs/RESULTS.md, "What closed the gap"): past 5 the extra images add more wrong matches than support
         "topk": 5,
     },
     "matcher": "xfeat+mnn",  # most accurate and fastest on 7-Scenes s25 micro (docs/ARCHITECTURE.md, Runtime)
@@ -63,7 +63,7 @@ default_conf = {
 # Inlier threshold by the map's depth source (meta created.depth): triangulated depth agrees with the map poses
 # by construction, so a tight 4 px wins on every exact-pose set (templeRing 0.23 -> 0.15 cm, castle 3.0 -> 1.9 cm,
 # mic 2.3 -> 1.5 cm) and ties on 7-Scenes; registered sensor depth disagrees with the colour poses by 3-5 % and
-# keeps the 8 px it was tuned at (4 px: s25 full 1.32 -> 1.58 cm). docs/RESULTS.md, "RANSAC threshold".
+# keeps the 8 px it was tuned at (4 px: s25 full 1.32 -> 1.58 cm). docs/RESULTS.md, "What closed the gap".
 REPROJ_ERROR_BY_DEPTH = {"triangulate": 4.0, "sensor": 8.0, "fused": 8.0}
 DEFAULT_REPROJ_ERROR = 8.0  # a map that does not say where its depth came from
 
