@@ -9,7 +9,7 @@ import os
 from contextlib import contextmanager
 from pathlib import Path
 
-from imloc.maps.atomic import atomic_open
+from imloc.core.atomic import atomic_open
 from imloc.runtime.manifest import FORMAT, MANIFEST_NAME, VERSION, load_manifest, sha256_file, validate_manifest
 
 __all__ = ["load_manifest", "sha256_file", "update_manifest", "empty_manifest"]

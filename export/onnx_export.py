@@ -10,11 +10,11 @@ from pathlib import Path
 
 import onnx
 import torch
+from imloc.core.atomic import atomic_path
+from imloc.core.errors import ModelError
 from imloc.export.manifest import sha256_file, update_manifest
 from imloc.export.registry import get_spec
 from imloc.export.spec import ExportSpec
-from imloc.maps.atomic import atomic_path
-from imloc.maps.errors import ModelError
 
 OPSET = 17
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 import onnx
-from imloc.maps.errors import ModelError
+from imloc.core.errors import ModelError
 from onnx import helper, numpy_helper
 
 MULTIPLE = 8

@@ -17,7 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
-from imloc.maps.errors import InputError
+from imloc.core.errors import InputError
 
 
 def load_rgb(path: str | Path, size: tuple[int, int] | None = None) -> np.ndarray:

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import importlib
 
+from imloc.core.errors import ModelError
 from imloc.export.spec import ExportSpec
-from imloc.maps.errors import ModelError
 
 MODELS: dict[str, str] = {
     "xfeat": "imloc.export.models.xfeat:SPEC",

@@ -1,17 +1,2 @@
-"""imloc.maps: the map container, its codecs, presets, byte budgets and dataset readers (torch-free)."""
-
-from .errors import DatasetError, ImlocError, InputError, MapFormatError, ModelError
-from .geometry import Camera, camera_center, pose_errors, qvec_to_rotmat, rotmat_to_qvec
-
-__all__ = [
-    "Camera",
-    "DatasetError",
-    "ImlocError",
-    "InputError",
-    "MapFormatError",
-    "ModelError",
-    "camera_center",
-    "pose_errors",
-    "qvec_to_rotmat",
-    "rotmat_to_qvec",
-]
+"""imloc.maps: the map. Container, codecs, presets and byte budgets, the builder, dataset readers;
+`imloc.maps.depth` estimates map depth from RGB by matching (a build step: it uses the runtime matcher)."""

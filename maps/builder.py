@@ -16,14 +16,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
-from . import codecs
-from .atomic import fsync_dir
-from .container import HEADER, RECORD, EncodedImage, MapWriter, open_map
-from .errors import DatasetError, ImlocError, InputError
-from .geometry import Camera
-from .parallel import fork_pool_is_safe
-from .presets import BudgetEstimator, MapSettings, choose_settings, format_size, next_rung
+from imloc.core.atomic import fsync_dir
+from imloc.core.errors import DatasetError, ImlocError, InputError
+from imloc.core.geometry import Camera
+from imloc.core.parallel import fork_pool_is_safe
+from imloc.maps import codecs
+from imloc.maps.container import HEADER, RECORD, EncodedImage, MapWriter, open_map
+from imloc.maps.presets import BudgetEstimator, MapSettings, choose_settings, format_size, next_rung
 
 MIN_FRAMES_FOR_POOL = 8  # below this, starting worker processes costs more than it saves
 BUDGET_SAMPLES = 6  # frames encoded per candidate setting by the budget solver
@@ -153,7 +152,7 @@ def pack(
     staging = out.parent / f".{out.name}.staging-{os.getpid()}"
     meta = dict(meta or {})
     meta["settings"] = dict(meta.get("settings", {}), **settings.to_dict())
-    from .readers.undistort import undistortion_record
+    from imloc.maps.readers.undistort import undistortion_record
 
     undistorted = undistortion_record(chosen)
     if undistorted is not None:  # the stored frames' provenance: which lenses were undistorted to pinholes

@@ -19,8 +19,7 @@ from __future__ import annotations
 
 import imagecodecs
 import numpy as np
-
-from .errors import InputError, MapFormatError
+from imloc.core.errors import InputError, MapFormatError
 
 DEPTH_MIN = 0.25  # metres: the fixed range of format version 1 maps
 DEPTH_MAX = 128.0

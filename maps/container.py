@@ -35,11 +35,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
-from . import codecs
-from .atomic import atomic_open, fsync_dir
-from .errors import ImlocError, InputError, MapFormatError
-from .geometry import CAMERA_MODELS, Camera, qvec_to_rotmat, rotmat_to_qvec
+from imloc.core.atomic import atomic_open, fsync_dir
+from imloc.core.errors import ImlocError, InputError, MapFormatError
+from imloc.core.geometry import CAMERA_MODELS, Camera, qvec_to_rotmat, rotmat_to_qvec
+from imloc.core.jsonio import json_default
+from imloc.maps import codecs
 
 MAGIC = b"IMLOCMAP"
 FORMAT_VERSION = 2
@@ -739,17 +739,6 @@ def write_map(path: str | os.PathLike, images: Iterable[EncodedImage], meta: dic
     for im in images:
         w.add_image(im)
     return w.commit()
-
-
-def json_default(o):
-    """`json.dumps(default=...)` for what imloc writes: numpy scalars and arrays, paths; TypeError otherwise."""
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
 def _meta_json_default(o):

@@ -13,9 +13,8 @@ import os
 from pathlib import Path
 
 import numpy as np
-
-from .errors import InputError
-from .geometry import Camera
+from imloc.core.errors import InputError
+from imloc.core.geometry import Camera
 
 ORIENTATION = 0x0112  # IFD0
 EXIF_IFD = 0x8769

@@ -10,8 +10,8 @@ from __future__ import annotations
 import re
 from dataclasses import asdict, dataclass, replace
 
-from .codecs import DEPTH_BITS_ALLOWED
-from .errors import InputError
+from imloc.core.errors import InputError
+from imloc.maps.codecs import DEPTH_BITS_ALLOWED
 
 DEPTH_RANGES = ("image", "fixed")  # see codecs.stored_depth_range
 
@@ -121,7 +121,7 @@ class BudgetEstimator:
         self._depth: dict[tuple[int, int], float] = {}
 
     def rgb_bytes(self, s: MapSettings) -> float:
-        from .codecs import encode_rgb, resize_rgb
+        from imloc.maps.codecs import encode_rgb, resize_rgb
 
         key = (s.rgb_size, s.quality)
         if key not in self._rgb:
@@ -130,7 +130,7 @@ class BudgetEstimator:
         return self._rgb[key]
 
     def depth_bytes(self, s: MapSettings) -> float:
-        from .codecs import encode_depth, resize_depth, stored_depth_range, stored_size
+        from imloc.maps.codecs import encode_depth, resize_depth, stored_depth_range, stored_size
 
         key = (s.depth_size, s.depth_bits, s.depth_range)
         if key not in self._depth:

@@ -13,10 +13,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from imloc.maps.config import merge_conf
-from imloc.maps.errors import InputError
+from imloc.core.config import merge_conf
+from imloc.core.errors import InputError
+from imloc.core.geometry import Camera
 from imloc.maps.exif import apply_orientation, camera_from_exif, exif_orientation
-from imloc.maps.geometry import Camera
 
 default_conf = {
     "min_size": 16,  # smaller images carry no usable features
@@ -106,7 +106,7 @@ def check_image(image: np.ndarray, conf: dict | None = None, name: str = "query 
 def check_camera(camera: Camera, image: np.ndarray) -> None:
     """The camera must describe this image: same size (intrinsics of another size silently give wrong poses)."""
     if not isinstance(camera, Camera):
-        raise InputError(f"camera must be an imloc.maps.geometry.Camera, got {type(camera).__name__}")
+        raise InputError(f"camera must be an imloc.core.geometry.Camera, got {type(camera).__name__}")
     h, w = image.shape[:2]
     if (camera.width, camera.height) != (w, h):
         raise InputError(

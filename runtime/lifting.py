@@ -8,8 +8,8 @@ the ray of the RGB pixel is scaled by it. Depth is z-depth in metres, 0 = invali
 from __future__ import annotations
 
 import numpy as np
-from imloc.maps.config import merge_conf
-from imloc.maps.geometry import Camera
+from imloc.core.config import merge_conf
+from imloc.core.geometry import Camera
 
 default_conf = {
     "interpolation": "bilinear",  # "bilinear" (subpixel positions) or "nearest" (positions on the grid)

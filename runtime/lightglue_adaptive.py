@@ -16,7 +16,7 @@ import os
 from pathlib import Path
 
 import numpy as np
-from imloc.maps.errors import InputError, ModelError
+from imloc.core.errors import InputError, ModelError
 from imloc.runtime.models import OnnxModel, read_manifest
 
 

@@ -18,18 +18,17 @@ from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
-from imloc.maps.config import merge_conf
-from imloc.maps.errors import InputError, MapFormatError, ModelError
-from imloc.maps.geometry import Camera, camera_center
-
-from . import images as images_mod
-from . import lifting as lifting_mod
-from .matching import DENSE_PIPELINES, DenseMatcher, MapImageSource, Matches, SparseMatcher, build_matcher
-from .models import OnnxModel, open_model, read_manifest
-from .status import LOCALIZER_STATUSES, Status
+from imloc.core.config import merge_conf
+from imloc.core.errors import InputError, MapFormatError, ModelError
+from imloc.core.geometry import Camera, camera_center
+from imloc.runtime import images as images_mod
+from imloc.runtime import lifting as lifting_mod
+from imloc.runtime.matching import DENSE_PIPELINES, DenseMatcher, MapImageSource, Matches, SparseMatcher, build_matcher
+from imloc.runtime.models import OnnxModel, open_model, read_manifest
+from imloc.runtime.status import LOCALIZER_STATUSES, Status
 
 if TYPE_CHECKING:
-    from .lightglue_adaptive import AdaptiveLightGlue
+    from imloc.runtime.lightglue_adaptive import AdaptiveLightGlue
 
 default_conf = {
     "device": "auto",  # auto | cpu | cuda | tensorrt | openvino | coreml | directml

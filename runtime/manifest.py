@@ -14,8 +14,8 @@ import json
 import os
 from pathlib import Path
 
-from imloc.maps.errors import ModelError
-from imloc.maps.parallel import note_thread_pools_started
+from imloc.core.errors import ModelError
+from imloc.core.parallel import note_thread_pools_started
 from imloc.runtime.denormals import flush_denormals, keep_fp_state
 
 MANIFEST_NAME = "manifest.json"

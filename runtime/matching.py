@@ -18,11 +18,10 @@ import threading
 from dataclasses import dataclass, field
 
 import numpy as np
-from imloc.maps.config import merge_conf
-from imloc.maps.errors import ModelError
-
-from .images import resize_image, to_tensor
-from .models import OnnxModel
+from imloc.core.config import merge_conf
+from imloc.core.errors import ModelError
+from imloc.runtime.images import resize_image, to_tensor
+from imloc.runtime.models import OnnxModel
 
 
 @dataclass

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
-from imloc.maps.errors import ModelError
+from imloc.core.errors import ModelError
 from imloc.runtime.manifest import create_session
 
 PROVIDERS = {

@@ -14,7 +14,7 @@ import os
 from pathlib import Path
 
 import numpy as np
-from imloc.maps.errors import InputError, ModelError
+from imloc.core.errors import InputError, ModelError
 from imloc.runtime.images import resize_image, to_rgb8, to_tensor
 from imloc.runtime.models import PROVIDERS, OnnxModel, read_manifest
 

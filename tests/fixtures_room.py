@@ -11,8 +11,8 @@ import pytest
 
 @pytest.fixture(scope="session")
 def room(tmp_path_factory, models_dir) -> tuple[Path, Path, Path]:
-    from imloc.maps.synthetic import make_synthetic_scene
     from imloc.tools.cli import main
+    from imloc.tools.synthetic import make_synthetic_scene
 
     work = tmp_path_factory.mktemp("room")
     listing = make_synthetic_scene(work / "scene", seed=0, num_frames=32, size=(320, 240), progress=False)

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from imloc.core.geometry import Camera
 from imloc.maps.container import HEADER, RECORD, digest
-from imloc.maps.geometry import Camera
 
 
 @dataclass

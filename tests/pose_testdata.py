@@ -1,8 +1,8 @@
 """Shared synthetic data for the pose tests: a three-camera rig with known rig-to-camera poses."""
 
 import numpy as np
-from imloc.maps.geometry import Camera
-from imloc.runtime.pose.synthetic import CAMERA, make_scene, random_rotation
+from imloc.core.geometry import Camera
+from imloc.tools.pose_problems import CAMERA, make_scene, random_rotation
 
 
 def rig_problem(seed, n_per_cam=600, outlier_ratio=0.5):

@@ -6,12 +6,12 @@ import stat
 
 import numpy as np
 import pytest
+from imloc.core.atomic import atomic_open, atomic_path
+from imloc.core.jsonio import emit_json
 from imloc.export.manifest import update_manifest
 from imloc.maps import builder
-from imloc.maps.atomic import atomic_open, atomic_path
 from imloc.maps.presets import MapSettings
-from imloc.maps.results import write_results
-from imloc.tools.jsonout import emit_json
+from imloc.tools.evaluation.results import write_results
 from maps_testdata import make_frames
 
 
@@ -55,14 +55,14 @@ def test_outputs_are_0644_under_umask_022(tmp_path, umask_022, capsys):
 
 
 def test_exported_models_and_localize_sidecar_modes(models_dir, tmp_path):
-    from imloc.tools.cmd_localize import emit_json_quiet
+    from imloc.core.jsonio import emit_json
 
     expected = 0o666 & ~_umask()
     # (a folder reused through IMLOC_TEST_MODELS keeps the modes of whichever run exported into it)
     assert all(mode(p) == expected for p in models_dir.glob("*.onnx"))
     assert mode(models_dir / "manifest.json") == expected
     assert not (models_dir / ".manifest.lock").exists()
-    emit_json_quiet({"a": 1}, tmp_path / "r.txt.json")
+    emit_json({"a": 1}, tmp_path / "r.txt.json", echo=False)
     assert mode(tmp_path / "r.txt.json") == expected
 
 

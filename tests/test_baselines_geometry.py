@@ -5,11 +5,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from imloc.maps.geometry import Camera, camera_center, pose_errors
+from imloc.core.geometry import Camera, camera_center, pose_errors
 from imloc.maps.readers.base import Frame
-from imloc.runtime.baselines import structure, structureless
-from imloc.runtime.baselines.features import KeypointIndex
 from imloc.runtime.matching import Matches
+from imloc.tools.baselines import structure, structureless
+from imloc.tools.baselines.features import KeypointIndex
 
 CAMERA = Camera("PINHOLE", 640, 480, (525.0, 525.0, 319.5, 239.5))
 

@@ -1,21 +1,21 @@
-"""One config policy: every stage merges its `default_conf` through `imloc.maps.config.merge_conf`, so a typo
+"""One config policy: every stage merges its `default_conf` through `imloc.core.config.merge_conf`, so a typo
 in any option is a one-line InputError naming the key path (no models or data needed)."""
 
 import numpy as np
 import pytest
-from imloc.maps import synthetic
-from imloc.maps.config import merge_conf
-from imloc.maps.errors import InputError
-from imloc.maps.geometry import Camera
+from imloc.core.config import merge_conf
+from imloc.core.errors import InputError
+from imloc.core.geometry import Camera
+from imloc.maps.depth import pipeline
+from imloc.maps.depth.covisibility import covisible_images
+from imloc.maps.depth.densify import keypoints_to_grid
+from imloc.maps.depth.triangulation import triangulate_pixels
 from imloc.runtime import lifting
 from imloc.runtime import localizer as localizer_mod
-from imloc.runtime.baselines import structure, structureless
-from imloc.runtime.baselines.localizer import BaselineLocalizer
-from imloc.runtime.mapping import pipeline
-from imloc.runtime.mapping.covisibility import covisible_images
-from imloc.runtime.mapping.densify import keypoints_to_grid
-from imloc.runtime.mapping.triangulation import triangulate_pixels
 from imloc.runtime.matching import DenseMatcher, SparseMatcher
+from imloc.tools import synthetic
+from imloc.tools.baselines import structure, structureless
+from imloc.tools.baselines.localizer import BaselineLocalizer
 
 CAM = Camera("PINHOLE", 64, 48, (50.0, 50.0, 31.5, 23.5))
 

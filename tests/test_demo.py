@@ -7,7 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from imloc.maps.errors import InputError
+from imloc.core.errors import InputError
 from imloc.tools import cmd_demo
 from imloc.tools.cli import main
 

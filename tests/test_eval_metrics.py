@@ -4,11 +4,11 @@ import json
 
 import numpy as np
 import pytest
-from imloc.maps.errors import InputError
-from imloc.maps.geometry import Camera, camera_center, qvec_to_rotmat, rotmat_to_qvec
-from imloc.maps.metrics import compute_errors, parse_thresholds, recall, summarize, threshold_key
-from imloc.maps.results import read_query_list, read_results, write_query_list, write_results
+from imloc.core.errors import InputError
+from imloc.core.geometry import Camera, camera_center, qvec_to_rotmat, rotmat_to_qvec
 from imloc.tools.cli import main
+from imloc.tools.evaluation.metrics import compute_errors, parse_thresholds, recall, summarize, threshold_key
+from imloc.tools.evaluation.results import read_query_list, read_results, write_query_list, write_results
 
 
 def _rot(axis, deg):

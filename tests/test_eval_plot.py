@@ -2,11 +2,11 @@
 
 import cv2
 import numpy as np
-from imloc.maps.geometry import camera_center
+from imloc.core.geometry import camera_center
 from imloc.maps.readers import read_dataset
-from imloc.maps.results import write_results
 from imloc.tools.cli import main
 from imloc.tools.cmd_plot import _cdf
+from imloc.tools.evaluation.results import write_results
 
 
 def test_cdf_counts_missing_as_never_localized():

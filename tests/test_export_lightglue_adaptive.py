@@ -6,9 +6,9 @@ import functools
 import numpy as np
 import pytest
 import torch
+from imloc.core.errors import InputError, ModelError
 from imloc.export.onnx_export import export_model
 from imloc.export.parity import ReferenceMatcher, compare_matcher, load_rgb, to_input
-from imloc.maps.errors import InputError, ModelError
 from imloc.runtime.lightglue_adaptive import AdaptiveLightGlue, confidence_threshold
 from imloc.runtime.manifest import load_manifest, open_session
 

@@ -4,8 +4,8 @@ import json
 import shutil
 
 import pytest
+from imloc.core.errors import ModelError
 from imloc.export.manifest import empty_manifest, update_manifest
-from imloc.maps.errors import ModelError
 from imloc.runtime.manifest import load_manifest, model_entry
 from imloc.tools.cli import main
 

@@ -7,8 +7,8 @@ import onnx
 import onnxruntime as ort
 import pytest
 import torch
+from imloc.core.errors import ModelError
 from imloc.export.padding import misaligned_convs, pad_conv_channels
-from imloc.maps.errors import ModelError
 from imloc.runtime.manifest import load_manifest
 from torch import nn
 

@@ -9,8 +9,8 @@ torch = pytest.importorskip("torch")
 onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
 
+from imloc.core.errors import ModelError  # noqa: E402
 from imloc.export.models.dinov2 import DinoVisionTransformer, build_dinov2, load_dinov2  # noqa: E402
-from imloc.maps.errors import ModelError  # noqa: E402
 from roma_helpers import random_state  # noqa: E402
 
 

@@ -18,6 +18,7 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("onnxruntime")
 
+from imloc.core.errors import ModelError  # noqa: E402
 from imloc.export.models.roma import RoMa, build_roma, load_roma, roma_state_dict  # noqa: E402
 from imloc.export.models.roma_export import (  # noqa: E402
     conv_channel_report,
@@ -26,7 +27,6 @@ from imloc.export.models.roma_export import (  # noqa: E402
     ort_session,
     run_ort,
 )
-from imloc.maps.errors import ModelError  # noqa: E402
 from roma_helpers import load_frames, random_state  # noqa: E402
 
 REDUCED = {

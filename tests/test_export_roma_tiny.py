@@ -11,6 +11,7 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("onnxruntime")
 pytest.importorskip("cv2")
 
+from imloc.core.errors import ModelError  # noqa: E402
 from imloc.export.models.roma_export import (  # noqa: E402
     conv_channel_report,
     export_dense_matcher,
@@ -19,7 +20,6 @@ from imloc.export.models.roma_export import (  # noqa: E402
     run_ort,
 )
 from imloc.export.models.tiny_roma import build_tiny_roma, load_tiny_roma  # noqa: E402
-from imloc.maps.errors import ModelError  # noqa: E402
 from roma_helpers import load_frames, random_state  # noqa: E402
 
 

@@ -2,10 +2,10 @@
 
 import numpy as np
 import pytest
-from imloc.maps.errors import InputError
-from imloc.maps.geometry import Camera
-from imloc.maps.synthetic import look_rotation
-from imloc.runtime.mapping.covisibility import covisible_images
+from imloc.core.errors import InputError
+from imloc.core.geometry import Camera
+from imloc.maps.depth.covisibility import covisible_images
+from imloc.tools.synthetic import look_rotation
 
 CAM = Camera("PINHOLE", 640, 480, (525.0, 525.0, 319.5, 239.5))
 
@@ -70,7 +70,7 @@ def _orbit(n=12, radius=0.5, height=0.2):
 
 
 def test_scene_depth_from_poses():
-    from imloc.maps.geometry import scene_depth_from_poses
+    from imloc.core.geometry import scene_depth_from_poses
 
     poses = _orbit()
     Rs, ts = np.array([R for R, _ in poses]), np.array([t for _, t in poses])

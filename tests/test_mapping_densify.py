@@ -2,10 +2,10 @@
 
 import numpy as np
 import pytest
+from imloc.core.geometry import Camera
 from imloc.maps import codecs
-from imloc.maps.geometry import Camera
-from imloc.runtime.mapping.densify import cell_medians, keypoints_to_grid
-from imloc.runtime.mapping.pipeline import depth_grid_size, expand_to_camera
+from imloc.maps.depth.densify import cell_medians, keypoints_to_grid
+from imloc.maps.depth.pipeline import depth_grid_size, expand_to_camera
 
 
 def _plane(xy):

@@ -6,15 +6,15 @@ import dataclasses
 
 import numpy as np
 import pytest
-from imloc.maps import synthetic
+from imloc.core.errors import InputError
+from imloc.core.geometry import Camera, pose_errors
 from imloc.maps.codecs import resize_depth
 from imloc.maps.container import open_map
-from imloc.maps.errors import InputError
-from imloc.maps.geometry import Camera, pose_errors
 from imloc.maps.readers import read_dataset
 from imloc.maps.readers.base import Frame
 from imloc.maps.readers.listfile import write_list
 from imloc.maps.readers.undistort import undistort_dataset, undistort_frame
+from imloc.tools import synthetic
 from imloc.tools.cli import main
 
 SIZE = (320, 240)

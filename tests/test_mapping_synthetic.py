@@ -6,11 +6,11 @@ import warnings
 import cv2
 import numpy as np
 import pytest
-from imloc.maps import synthetic
-from imloc.maps.geometry import Camera, rotmat_to_qvec
+from imloc.core.geometry import Camera, rotmat_to_qvec
+from imloc.maps.depth import estimate_depths, load_result, triangulated_frames
+from imloc.maps.depth import pipeline as pipeline_mod
 from imloc.maps.readers.base import Frame
-from imloc.runtime.mapping import estimate_depths, load_result, triangulated_frames
-from imloc.runtime.mapping import pipeline as pipeline_mod
+from imloc.tools import synthetic
 
 CAMERA = Camera("PINHOLE", 640, 480, (500.0, 500.0, 319.5, 239.5))
 FRAME_IDS = list(range(0, 56, 8))  # 7 frames of a 160-frame loop, ~0.3 m and ~18 deg apart
@@ -203,7 +203,7 @@ class _ExactMatcher:
 
 def test_exact_matches_give_exact_depth(room):
     """Pipeline geometry (rays, bearings, relative poses, grid placement) without a learned matcher."""
-    from imloc.runtime.mapping.covisibility import covisible_images
+    from imloc.maps.depth.covisibility import covisible_images
 
     _, frames, depths = room
     est = object.__new__(pipeline_mod.DepthEstimator)
@@ -229,7 +229,7 @@ def test_exact_matches_give_exact_depth(room):
 def test_scene_depth_range_probes_where_the_poses_do_not_converge(room, models_dir, work):
     """The room's cameras look out at the walls, so no two axes converge: the range comes from a probe triangulation
     and brackets the true depths (the old fixed 0.5-8 m was only right for rooms in metres)."""
-    from imloc.maps.geometry import scene_depth_from_poses
+    from imloc.core.geometry import scene_depth_from_poses
 
     _, frames, depths = room
     assert scene_depth_from_poses(np.array([f.R for f in frames]), np.array([f.t for f in frames])) is None

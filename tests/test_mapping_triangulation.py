@@ -2,7 +2,7 @@
 
 import cv2
 import numpy as np
-from imloc.runtime.mapping.triangulation import closed_form_depth, relative_poses, triangulate_pixels
+from imloc.maps.depth.triangulation import closed_form_depth, relative_poses, triangulate_pixels
 
 
 def _scene(rng, num_pixels=400, num_views=6, noise=0.0, outliers=0.0, baseline=0.3):

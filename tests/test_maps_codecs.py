@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
+from imloc.core.errors import InputError, MapFormatError
+from imloc.core.geometry import Camera
 from imloc.maps import codecs
-from imloc.maps.errors import InputError, MapFormatError
-from imloc.maps.geometry import Camera
 
 
 def log_uniform_depths(n=200_000, seed=0):

@@ -10,9 +10,9 @@ import tracemalloc
 
 import numpy as np
 import pytest
+from imloc.core.errors import InputError, MapFormatError
 from imloc.maps import builder, codecs
 from imloc.maps import container as C
-from imloc.maps.errors import InputError, MapFormatError
 from imloc.maps.presets import MapSettings
 from maps_testdata import make_frames, rewrite_toc
 
@@ -413,12 +413,12 @@ def test_pack_pool_not_forked_once_torch_is_loaded():
 
     code = (
         "import sys, types; sys.modules['torch'] = types.ModuleType('torch');"
-        "from imloc.maps.parallel import fork_pool_is_safe; print(fork_pool_is_safe())"
+        "from imloc.core.parallel import fork_pool_is_safe; print(fork_pool_is_safe())"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
     out = subprocess.run(
-        [sys.executable, "-c", "from imloc.maps.parallel import fork_pool_is_safe; print(fork_pool_is_safe())"],
+        [sys.executable, "-c", "from imloc.core.parallel import fork_pool_is_safe; print(fork_pool_is_safe())"],
         capture_output=True, text=True, check=True,
     )
     assert out.stdout.strip() == "True"
@@ -438,7 +438,7 @@ def test_pack_pool_not_forked_once_an_onnx_session_is_open(tmp_path):
     path = tmp_path / "relu.onnx"
     onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), str(path))
     code = (
-        "import sys; from imloc.maps.parallel import fork_pool_is_safe; print(fork_pool_is_safe());"
+        "import sys; from imloc.core.parallel import fork_pool_is_safe; print(fork_pool_is_safe());"
         "from imloc.runtime.models import OnnxModel; OnnxModel(sys.argv[1], threads=1);"
         "print(fork_pool_is_safe())"
     )

@@ -1,12 +1,12 @@
-"""Fused map depth (imloc.maps.depth_fusion): triangulated where estimated, sensor elsewhere."""
+"""Fused map depth (imloc.maps.depth.fusion): triangulated where estimated, sensor elsewhere."""
 
 from pathlib import Path
 
 import numpy as np
 import pytest
-from imloc.maps.depth_fusion import fuse_depth, fused_frames
-from imloc.maps.errors import DatasetError, InputError
-from imloc.maps.geometry import Camera
+from imloc.core.errors import DatasetError, InputError
+from imloc.core.geometry import Camera
+from imloc.maps.depth.fusion import fuse_depth, fused_frames
 from imloc.maps.readers.base import Frame
 from imloc.tools.cli import main
 

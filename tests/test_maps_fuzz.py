@@ -3,9 +3,9 @@ opens and verifies to exactly the original content (mutations in padding are har
 
 import numpy as np
 import pytest
+from imloc.core.errors import MapFormatError
 from imloc.maps import builder
 from imloc.maps import container as C
-from imloc.maps.errors import MapFormatError
 from imloc.maps.presets import MapSettings
 from maps_testdata import make_frames, rewrite_toc
 

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from imloc.maps.geometry import Camera, project_points, unproject_pixels
+from imloc.core.geometry import Camera, project_points, unproject_pixels
 
 CAMERAS = [
     Camera("PINHOLE", 640, 480, (525.0, 520.0, 319.5, 239.5)),

@@ -3,9 +3,9 @@
 from dataclasses import replace
 
 import pytest
+from imloc.core.errors import InputError
 from imloc.maps import builder, presets
 from imloc.maps import container as C
-from imloc.maps.errors import InputError
 from imloc.maps.presets import MapSettings, parse_size
 from maps_testdata import make_frames
 

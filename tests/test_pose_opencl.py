@@ -12,7 +12,7 @@ from imloc.runtime.pose import (
     estimate_generalized_absolute_pose,
     numpy_kernels,
 )
-from imloc.runtime.pose.synthetic import CAMERA, make_scene
+from imloc.tools.pose_problems import CAMERA, make_scene
 from pose_testdata import rig_problem
 
 pytestmark = pytest.mark.opencl

@@ -3,8 +3,8 @@ determinism, statuses and input validation; PoseLib as a reference behind the sa
 
 import numpy as np
 import pytest
-from imloc.maps.errors import InputError
-from imloc.maps.geometry import pose_errors
+from imloc.core.errors import InputError
+from imloc.core.geometry import pose_errors
 from imloc.runtime.pose import (
     PoseResult,
     RansacOptions,
@@ -12,7 +12,7 @@ from imloc.runtime.pose import (
     estimate_generalized_absolute_pose,
 )
 from imloc.runtime.pose.ransac import required_iterations
-from imloc.runtime.pose.synthetic import CAMERA, make_scene, random_rotation
+from imloc.tools.pose_problems import CAMERA, make_scene, random_rotation
 from pose_testdata import rig_problem
 
 

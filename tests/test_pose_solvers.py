@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from imloc.runtime.pose.gp3p import gp3p
 from imloc.runtime.pose.p3p import p3p
-from imloc.runtime.pose.synthetic import random_rotation
+from imloc.tools.pose_problems import random_rotation
 
 
 def _exact_problems(rng, B, rig=False):

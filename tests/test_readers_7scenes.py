@@ -6,8 +6,8 @@ import time
 import cv2
 import numpy as np
 import pytest
-from imloc.maps.errors import DatasetError
-from imloc.maps.geometry import camera_center
+from imloc.core.errors import DatasetError
+from imloc.core.geometry import camera_center
 from imloc.maps.readers import detect_format, read_dataset
 from imloc.maps.readers.base import read_depth_file
 from imloc.maps.readers.registration import depth_agreement, register_depth

@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
-from imloc.maps.geometry import scene_depth_from_poses
-from imloc.maps.metrics import SCENE_RELATIVE_THRESHOLDS
+from imloc.core.geometry import scene_depth_from_poses
 from imloc.maps.readers import read_dataset
+from imloc.maps.readers.protocols import SCENE_RELATIVE_THRESHOLDS
 
 # Camera-to-scene distance per set README: templeRing ~0.52 m, mic 4.0311 units, castle depths 5-40 m.
 SCENE_DEPTH = {"middlebury-templering": (0.45, 0.65), "nerf-synthetic-mic": (4.0, 4.06),

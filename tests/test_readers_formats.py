@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pycolmap
 import pytest
-from imloc.maps.errors import DatasetError
-from imloc.maps.geometry import Camera, camera_center, qvec_to_rotmat, rotmat_to_qvec
+from imloc.core.errors import DatasetError
+from imloc.core.geometry import Camera, camera_center, qvec_to_rotmat, rotmat_to_qvec
 from imloc.maps.readers import detect_format, read_dataset
 
 W, H = 32, 24
@@ -434,8 +434,8 @@ def test_undistort_distorted_frames(tmp_path):
 def test_list_datasets_named_by_folder_with_scene_relative_thresholds(tmp_path, scale):
     """`imloc.list` files are named by their folder (caches and results are keyed by the name), and their recall
     thresholds follow the scene depth of the poses, whatever the unit."""
-    from imloc.maps.metrics import SCENE_RELATIVE_THRESHOLDS
-    from imloc.maps.synthetic import look_rotation
+    from imloc.maps.readers.protocols import SCENE_RELATIVE_THRESHOLDS
+    from imloc.tools.synthetic import look_rotation
 
     folder = tmp_path / "my-object"
     _write_image(folder / "img.png")

@@ -5,10 +5,10 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from imloc.core.errors import ModelError  # noqa: E402
 from imloc.export.models.eigenplaces import EigenPlaces, load_eigenplaces  # noqa: E402
 from imloc.export.models.resnet import build_resnet_trunk, torchvision_to_trunk_keys  # noqa: E402
 from imloc.export.onnx_export import export_model  # noqa: E402
-from imloc.maps.errors import ModelError  # noqa: E402
 
 # Keys and shapes of the official `ResNet50_2048_eigenplaces.pth` (GeoLocalizationNet_: Sequential backbone of
 # torchvision resnet50's children without avgpool/fc; aggregation = L2Norm, GeM, Flatten, Linear, L2Norm).

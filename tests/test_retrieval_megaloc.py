@@ -8,9 +8,9 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from imloc.core.errors import ModelError  # noqa: E402
 from imloc.export.models.megaloc import MegaLoc, load_megaloc, log_optimal_transport  # noqa: E402
 from imloc.export.onnx_export import export_model  # noqa: E402
-from imloc.maps.errors import ModelError  # noqa: E402
 
 SMALL = {"resize": {"mode": "fixed", "size": [224, 168], "multiple": 14}}  # 16 x 12 patches: a short test
 

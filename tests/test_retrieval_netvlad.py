@@ -8,9 +8,9 @@ import pytest
 torch = pytest.importorskip("torch")
 scipy_io = pytest.importorskip("scipy.io")
 
+from imloc.core.errors import ModelError  # noqa: E402
 from imloc.export.models.netvlad import NetVLAD, NetVLADLayer, convert_mat, load_netvlad  # noqa: E402
 from imloc.export.onnx_export import export_model  # noqa: E402
-from imloc.maps.errors import ModelError  # noqa: E402
 
 WHITEN = 64
 MEAN = np.array([122.7, 114.9, 101.6], np.float32)

@@ -5,7 +5,7 @@ import json
 
 import numpy as np
 import pytest
-from imloc.maps.errors import InputError, ModelError
+from imloc.core.errors import InputError, ModelError
 from imloc.runtime.retrieval import Retriever, default_retrieval_name, policy_size, pose_prior_mask, retrieve
 from imloc.tools.bench_retrieval import oracle_overlap, pose_distances, recall_at_k
 

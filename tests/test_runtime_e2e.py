@@ -7,8 +7,8 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
-from imloc.maps.errors import ImlocError, InputError, MapFormatError, ModelError
-from imloc.maps.geometry import Camera, pose_errors
+from imloc.core.errors import ImlocError, InputError, MapFormatError, ModelError
+from imloc.core.geometry import Camera, pose_errors
 from imloc.maps.readers import read_dataset
 
 QUERY_INDICES = (2, 10, 18, 26, 34)  # of the 40 s25 queries
@@ -130,8 +130,8 @@ def test_bad_maps_and_models(micro_map, models_dir, tmp_path):
 def test_cli_localize_and_eval(micro_map, models_dir, seven_scenes, tmp_path, capsys):
     import json
 
-    from imloc.maps.results import read_results, write_query_list
     from imloc.tools.cli import main
+    from imloc.tools.evaluation.results import read_results, write_query_list
 
     out = tmp_path / "results.txt"
     rc = main(["localize", str(seven_scenes), "--format", "7scenes", "--split", "s25", "--map", str(micro_map),

@@ -3,8 +3,8 @@
 import cv2
 import numpy as np
 import pytest
-from imloc.maps.errors import InputError
-from imloc.maps.geometry import Camera
+from imloc.core.errors import InputError
+from imloc.core.geometry import Camera
 from imloc.runtime.images import check_camera, check_image, read_image, resize_to_max_size, to_rgb8
 
 

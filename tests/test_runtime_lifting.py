@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from imloc.maps.geometry import Camera, qvec_to_rotmat
+from imloc.core.geometry import Camera, qvec_to_rotmat
 from imloc.runtime.lifting import lift, rgb_to_depth_grid, sample_depth, unproject
 
 RGB_CAM = Camera("PINHOLE", 280, 210, (229.7, 229.7, 139.5, 104.5))

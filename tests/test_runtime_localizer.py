@@ -2,8 +2,8 @@
 
 import numpy as np
 import pytest
-from imloc.maps.errors import InputError
-from imloc.maps.geometry import Camera
+from imloc.core.errors import InputError
+from imloc.core.geometry import Camera
 from imloc.runtime.localizer import Prior, Result, _undistort, default_conf, merge_conf
 
 

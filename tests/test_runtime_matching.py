@@ -5,7 +5,7 @@ import threading
 import numpy as np
 import onnx
 import pytest
-from imloc.maps.errors import ModelError
+from imloc.core.errors import ModelError
 from imloc.runtime.matching import DenseMatcher, SparseMatcher, build_matcher, rescale_xy, working_size
 from imloc.runtime.models import OnnxModel
 from onnx import TensorProto, helper, numpy_helper

@@ -5,7 +5,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import onnx
 import pytest
-from imloc.maps.errors import ModelError
+from imloc.core.errors import ModelError
 from imloc.runtime.models import OnnxModel, select_providers
 from onnx import TensorProto, helper
 

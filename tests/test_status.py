@@ -5,8 +5,8 @@ import json
 import numpy as np
 from imloc.runtime import localizer
 from imloc.runtime.pose import estimate_absolute_pose
-from imloc.runtime.pose.synthetic import make_scene
 from imloc.runtime.status import LOCALIZER_STATUSES, POSE_STATUSES, Status
+from imloc.tools.pose_problems import make_scene
 
 
 def test_strings_are_the_documented_ones():

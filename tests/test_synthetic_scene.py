@@ -2,8 +2,8 @@
 
 import numpy as np
 import pytest
-from imloc.maps import synthetic
-from imloc.maps.geometry import Camera, camera_center
+from imloc.core.geometry import Camera, camera_center
+from imloc.tools import synthetic
 
 SMALL = {"texels_per_metre": 150}  # coarser textures: the geometry checks do not need detail
 TINY = {"texels_per_metre": 60, "num_boxes": 2}  # for checks that build several scenes
@@ -129,7 +129,7 @@ def test_image_is_textured_and_antialiased(scene):
 
 
 def test_bad_arguments(tmp_path):
-    from imloc.maps.errors import InputError
+    from imloc.core.errors import InputError
 
     with pytest.raises(InputError, match="too small"):
         synthetic.make_synthetic_scene(tmp_path, num_frames=2)

@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from imloc.maps.errors import InputError
+from imloc.core.errors import InputError
 
 DEPTHS = ("sensor", "triangulate", "fused")
 
@@ -104,10 +104,10 @@ def localize_cached(loc, matches: dict, queries: list) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    from imloc.maps.metrics import compute_errors, summarize
+    from imloc.core.jsonio import emit_json
     from imloc.maps.readers import read_dataset
     from imloc.runtime.localizer import Localizer
-    from imloc.tools.jsonout import emit_json
+    from imloc.tools.evaluation.metrics import compute_errors, summarize
     from tqdm import tqdm
 
     if args.seeds < 1:

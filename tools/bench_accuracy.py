@@ -24,13 +24,13 @@ import time
 from pathlib import Path
 
 import numpy as np
-from imloc.maps.errors import ImlocError, InputError
+from imloc.core.errors import ImlocError, InputError
 from imloc.tools.common import DATASET_FORMATS, RETRIEVAL, ensure_map, ensure_models, matcher_models
 
 BASELINES = ("top1", "interp", "hloc")
 PRODUCT = ("full", "micro", "nano", "full_tri", "micro_tri", "nano_tri", "full_fused", "micro_fused", "nano_fused")
 DEPTH_SUFFIXES = {"": "sensor", "tri": "triangulate", "fused": "fused"}
-# full_fused: the most accurate full map on s25 and s50 (imloc.maps.depth_fusion, docs/RESULTS.md)
+# full_fused: the most accurate full map on s25 and s50 (imloc.maps.depth.fusion, docs/RESULTS.md)
 DEFAULT_METHODS = ["top1", "interp", "hloc", "full", "micro", "nano", "full_fused"]
 
 
@@ -130,7 +130,7 @@ def run_product(method: str, matcher: str, args, dataset, queries: list, models:
 
 
 def run_baselines(methods: list[str], matcher: str | None, args, dataset, queries: list, models: Path) -> dict:
-    from imloc.runtime.baselines.localizer import BaselineLocalizer
+    from imloc.tools.baselines.localizer import BaselineLocalizer
     from tqdm import tqdm
 
     conf = {"topk": args.topk, "matching": matching_options(args)}
@@ -161,7 +161,7 @@ def run_baselines(methods: list[str], matcher: str | None, args, dataset, querie
 
 
 def summarize_run(name: str, run: dict, dataset, queries: list) -> tuple[dict, object]:
-    from imloc.maps.metrics import compute_errors, summarize
+    from imloc.tools.evaluation.metrics import compute_errors, summarize
 
     errors = compute_errors(run["poses"], [(q.name, q.R, q.t) for q in queries])
     s = summarize(errors, dataset.recall_thresholds or [(0.05, 5.0)])
@@ -176,10 +176,10 @@ def summarize_run(name: str, run: dict, dataset, queries: list) -> tuple[dict, o
 
 
 def run(args: argparse.Namespace) -> int:
-    from imloc.maps.geometry import scene_depth_from_poses
+    from imloc.core.geometry import scene_depth_from_poses
+    from imloc.core.jsonio import emit_json
     from imloc.maps.readers import read_dataset
-    from imloc.maps.results import write_results
-    from imloc.tools.jsonout import emit_json
+    from imloc.tools.evaluation.results import write_results
 
     if args.min_cossim is not None and not -1.0 <= args.min_cossim <= 1.0:
         raise InputError(f"--min-cossim must be in [-1, 1], got {args.min_cossim}")

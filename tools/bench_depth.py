@@ -32,10 +32,9 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from imloc.maps.errors import DatasetError, InputError
-
-from .bench_runtime import RECALL_THRESHOLDS, _finite
-from .common import DEFAULT_DATA, RETRIEVAL, ensure_models, matcher_models
+from imloc.core.errors import DatasetError, InputError
+from imloc.tools.bench_runtime import RECALL_THRESHOLDS, _finite
+from imloc.tools.common import DEFAULT_DATA, RETRIEVAL, ensure_models, matcher_models
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -60,7 +59,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--depth-range", default=None, metavar="MIN,MAX|scene",
                    help="covisibility depth range for the estimation (scene: reference depth's 2-98th percentile)")
     p.add_argument("--preset", default="micro", help="map preset of the 7-Scenes localization: full | micro | nano")
-    p.add_argument("--matcher", default=None, help="mapping matcher (default: imloc.runtime.mapping's)")
+    p.add_argument("--matcher", default=None, help="mapping matcher (default: imloc.maps.depth's)")
     p.add_argument("--max-covisible", type=int, default=None, help="matched views per map image")
     p.add_argument("--fill", default=None, help="depth grid fill: mesh | cells")
     p.add_argument("--min-inliers", type=int, default=None, help="inlier observations a depth needs")
@@ -117,9 +116,9 @@ def _pack(frames, out: Path, preset_name: str, models: Path, quiet: bool, tag: s
 
 
 def localize_all(map_path: Path, models: Path, queries, loc_conf: dict, quiet: bool, label: str) -> dict:
-    from imloc.maps.geometry import pose_errors
-    from imloc.maps.metrics import threshold_key
+    from imloc.core.geometry import pose_errors
     from imloc.runtime.localizer import Localizer
+    from imloc.tools.evaluation.metrics import threshold_key
     from tqdm import tqdm
 
     loc = Localizer(map_path, models, loc_conf)
@@ -157,8 +156,8 @@ class _ScaledDepth:
 
 def synthetic_frames(args) -> list:
     """Map frames (sorted by name) of the synthetic room at scale 1, rendered once into WORK (cached)."""
-    from imloc.maps import synthetic
     from imloc.maps.readers import read_dataset
+    from imloc.tools import synthetic
 
     try:
         w, h = (int(v) for v in args.synthetic_size.lower().split("x"))
@@ -232,12 +231,11 @@ def _scene_range(refs: dict[int, np.ndarray]) -> tuple[float, float]:
 def measure_dataset(name: str, frames: list, facts: dict, args, models: Path, conf: dict, grids: list[str],
                     depth_work: Path) -> tuple[dict, tuple]:
     """One dataset's quality report (JSON part) and its plot row."""
+    from imloc.maps.depth import estimate_depths, load_result, merge
+    from imloc.maps.depth.pipeline import depth_grid_size, scene_depth_range
     from imloc.maps.presets import preset
-    from imloc.runtime.mapping import estimate_depths, load_result, merge
-    from imloc.runtime.mapping.pipeline import depth_grid_size, scene_depth_range
+    from imloc.tools.depth_quality import DepthQuality, _range_json, band_edges, band_labels, covisibility_check
     from tqdm import tqdm
-
-    from .depth_quality import DepthQuality, _range_json, band_edges, band_labels, covisibility_check
 
     targets = list(range(len(frames)))
     if args.max_images and args.max_images < len(frames):
@@ -345,9 +343,9 @@ def band_table(rows: list[dict], grid: str) -> str:
 
 def run(args: argparse.Namespace) -> int:
     import cv2
+    from imloc.core.jsonio import emit_json
+    from imloc.maps.depth import merge
     from imloc.maps.presets import PRESETS, preset
-    from imloc.runtime.mapping import merge
-    from imloc.tools.jsonout import emit_json
 
     if not args.synthetic and args.format == "7scenes" and not (args.data / "frames").is_dir():
         raise DatasetError(f"7-Scenes data not found at {args.data} (pass --data or set IMLOC_7SCENES)")
@@ -380,7 +378,7 @@ def run(args: argparse.Namespace) -> int:
         out["datasets"].append(row)
         plot_rows.append(curves)
     if args.plot:
-        from .depth_quality import plot_cdfs
+        from imloc.tools.depth_quality import plot_cdfs
 
         args.plot.parent.mkdir(parents=True, exist_ok=True)
         plot_cdfs(plot_rows, args.plot)
@@ -396,8 +394,8 @@ def run(args: argparse.Namespace) -> int:
 
 def localization(args, models: Path, conf: dict, depth_work: Path, settings) -> dict:
     """7-Scenes: per split, sensor-depth vs triangulated-depth maps through the runtime Localizer."""
+    from imloc.maps.depth import estimate_depths, triangulated_frames
     from imloc.maps.readers import read_dataset
-    from imloc.runtime.mapping import estimate_depths, triangulated_frames
 
     loc_conf: dict = {"retrieval": {"topk": args.topk}}
     if args.loc_matcher:

@@ -26,9 +26,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from imloc.maps.errors import InputError
+from imloc.core.errors import InputError
+from imloc.core.jsonio import emit_json
 from imloc.tools.common import DEFAULT_DATA
-from imloc.tools.jsonout import emit_json
 from tqdm import tqdm
 
 DEFAULT_MODELS = ("xfeat", "lighterglue", "disk", "lightglue")

@@ -12,11 +12,11 @@ from functools import partial
 from pathlib import Path
 
 import numpy as np
+from imloc.core.geometry import Camera
+from imloc.core.jsonio import emit_json
 from imloc.maps import codecs
 from imloc.maps.container import EncodedImage, MapWriter, open_map
-from imloc.maps.geometry import Camera
 from imloc.maps.presets import preset
-from imloc.tools.jsonout import emit_json
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -17,11 +17,11 @@ import platform
 import time
 
 import numpy as np
-from imloc.maps.errors import InputError
-from imloc.maps.geometry import pose_errors
+from imloc.core.errors import InputError
+from imloc.core.geometry import pose_errors
+from imloc.core.jsonio import emit_json
 from imloc.runtime.pose import RansacOptions, estimate_absolute_pose
-from imloc.runtime.pose.synthetic import make_scene
-from imloc.tools.jsonout import emit_json
+from imloc.tools.pose_problems import make_scene
 from tqdm import tqdm
 
 # numpy_ws: the numpy backend with confidence-proportional sampling; run on the weighted cases only.

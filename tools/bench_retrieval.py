@@ -21,10 +21,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from imloc.maps.errors import DatasetError, ModelError
-from imloc.maps.geometry import camera_center
+from imloc.core.errors import DatasetError, ModelError
+from imloc.core.geometry import camera_center
+from imloc.core.jsonio import emit_json
 from imloc.tools.common import DEFAULT_DATA
-from imloc.tools.jsonout import emit_json
 from tqdm import tqdm
 
 ROTATION_WEIGHT = 0.025  # metres per degree

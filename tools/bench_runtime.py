@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from imloc.maps.errors import DatasetError, InputError
+from imloc.core.errors import DatasetError, InputError
 from imloc.tools.common import DEFAULT_DATA, RETRIEVAL, ensure_map, ensure_models, matcher_models
 
 RECALL_THRESHOLDS = [(0.02, 2.0), (0.05, 5.0), (0.10, 10.0)]
@@ -71,7 +71,7 @@ def poselib_ransac(corr: dict, max_error: float) -> tuple[np.ndarray, np.ndarray
 _COLD_START = """
 import json, sys, time
 t0 = time.perf_counter()
-from imloc.maps.geometry import Camera
+from imloc.core.geometry import Camera
 from imloc.runtime.localizer import Localizer
 t1 = time.perf_counter()
 map_path, models, conf, image, camera = json.loads(sys.argv[1])
@@ -101,12 +101,12 @@ def measure_cold_start(map_path: Path, models: Path, conf: dict, image: Path, ca
 
 
 def run(args: argparse.Namespace) -> int:
-    from imloc.maps.geometry import pose_errors
-    from imloc.maps.metrics import threshold_key
+    from imloc.core.geometry import pose_errors
+    from imloc.core.jsonio import emit_json
     from imloc.maps.readers import read_dataset
     from imloc.runtime.localizer import STAGES, Localizer
     from imloc.tools.cmd_localize import load_config
-    from imloc.tools.jsonout import emit_json
+    from imloc.tools.evaluation.metrics import threshold_key
     from tqdm import tqdm
 
     if not (args.data / "frames").is_dir():

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from imloc.maps.errors import ImlocError
+from imloc.core.errors import ImlocError
 from imloc.tools import (
     cmd_bench,
     cmd_demo,

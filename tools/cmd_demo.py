@@ -1,7 +1,7 @@
 """`imloc demo`: the whole pipeline on a synthetic room with exact ground truth, from a bare install.
 
 Steps (each cached in the work folder, so a second run only localizes again):
-  1. scene        render the synthetic room (`imloc.maps.synthetic`) as a `list` dataset
+  1. scene        render the synthetic room (`imloc.tools.synthetic`) as a `list` dataset
   2. models       export the shipped models if the models folder lacks them (`imloc.export`)
   3. pack         micro and nano maps of the mapping frames (`imloc.maps.builder`)
   4. retrieval    global descriptors of every map image (`imloc.runtime.retrieval`)
@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from imloc.maps.errors import ImlocError, InputError
+from imloc.core.errors import ImlocError, InputError
 from imloc.tools import common
 
 default_conf = {
@@ -138,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def make_scene(work: Path, conf: dict) -> Path:
-    from imloc.maps.synthetic import make_synthetic_scene
+    from imloc.tools.synthetic import make_synthetic_scene
 
     # A fixed walking speed (one loop per 160 frames): fewer frames cover less of the room, at the same baselines.
     return make_synthetic_scene(work / "scene", seed=conf["seed"], num_frames=conf["frames"], size=conf["size"],
@@ -215,7 +215,7 @@ def localize_all(map_path: Path, models_dir: Path, queries: list, conf: dict, de
 
 def write_results(runs: dict, folder: Path) -> dict[str, Path]:
     """One hloc-style results file per map (localized queries only: failures are missing lines)."""
-    from imloc.maps import results as results_mod
+    from imloc.tools.evaluation import results as results_mod
     folder.mkdir(parents=True, exist_ok=True)
     paths = {}
     for preset, results in runs.items():
@@ -227,8 +227,8 @@ def write_results(runs: dict, folder: Path) -> dict[str, Path]:
 def evaluate(runs: dict, result_files: dict, queries, maps: dict, conf: dict) -> dict:
     """Per map: size, median errors, recall and median time per query (failures count as infinite errors),
     scored from the results files the way `imloc eval` scores them."""
-    from imloc.maps import metrics
     from imloc.tools import cmd_eval
+    from imloc.tools.evaluation import metrics
     threshold = tuple(conf["recall"])
     rows = {}
     for preset, results in runs.items():

@@ -7,7 +7,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from imloc.maps.errors import InputError
+from imloc.core.errors import InputError
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -9,12 +9,13 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from imloc.maps.errors import DatasetError, InputError
-from imloc.maps.metrics import PROTOCOLS, PoseErrors, compute_errors, parse_thresholds, summarize
+from imloc.core.errors import DatasetError, InputError
+from imloc.core.jsonio import emit_json
 from imloc.maps.readers import Dataset, read_dataset
-from imloc.maps.results import read_results
+from imloc.maps.readers.protocols import PROTOCOLS
 from imloc.tools.common import DATASET_FORMATS
-from imloc.tools.jsonout import emit_json
+from imloc.tools.evaluation.metrics import PoseErrors, compute_errors, parse_thresholds, summarize
+from imloc.tools.evaluation.results import read_results
 
 
 def add_dataset_arguments(p: argparse.ArgumentParser) -> None:

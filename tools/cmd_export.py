@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from imloc.maps.errors import InputError
+from imloc.core.errors import InputError
 
 
 def parse_resolution(text: str) -> tuple[int, int]:
@@ -43,8 +43,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def default_models() -> list[str]:
     """The models the default configuration runs: the localizer's and map building's matcher, the default retrieval."""
     from imloc.export.models.default_retrieval import DEFAULT_NAME
+    from imloc.maps.depth.pipeline import default_conf as mapping_conf
     from imloc.runtime.localizer import default_conf as localizer_conf
-    from imloc.runtime.mapping.pipeline import default_conf as mapping_conf
     from imloc.runtime.matching import PIPELINES
 
     names = [m for matcher in (localizer_conf["matcher"], mapping_conf["matcher"]) for m in PIPELINES[matcher] if m]

@@ -5,9 +5,9 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
+from imloc.core.jsonio import emit_json
 from imloc.maps.container import FORMAT_VERSION, open_map
 from imloc.maps.presets import format_size
-from imloc.tools.jsonout import emit_json
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -24,7 +24,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
-from imloc.maps.errors import DatasetError, ImlocError, InputError
+from imloc.core.errors import DatasetError, ImlocError, InputError
 from imloc.tools.common import DATASET_FORMATS
 
 
@@ -94,7 +94,7 @@ def query_jobs(args: argparse.Namespace) -> list[tuple[str, Path, object]]:
                          f"got {len(paths)} paths")
     path = paths[0]
     if args.queries is not None:
-        from imloc.maps.results import read_query_list
+        from imloc.tools.evaluation.results import read_query_list
 
         if not path.is_dir():
             raise DatasetError(f"{path} is not a folder (query list images are relative to it)")
@@ -110,10 +110,10 @@ def query_jobs(args: argparse.Namespace) -> list[tuple[str, Path, object]]:
 def run(args: argparse.Namespace) -> int:
     import time
 
-    from imloc.maps.results import format_result_line, write_results
+    from imloc.core.jsonio import emit_json
     from imloc.runtime.images import read_query
     from imloc.runtime.localizer import STAGES, Localizer
-    from imloc.tools.jsonout import emit_json
+    from imloc.tools.evaluation.results import format_result_line, write_results
     from tqdm import tqdm
 
     if args.workers < 1:
@@ -175,7 +175,7 @@ def run(args: argparse.Namespace) -> int:
               "queries": ordered}
     if sidecar is not None:
         try:
-            emit_json_quiet(report, sidecar)
+            emit_json(report, sidecar, echo=False, indent=1)
         except OSError as e:
             raise ImlocError(f"cannot write {sidecar}: {e}") from None
     not_localized = len(jobs) - len(poses) - invalid
@@ -187,12 +187,3 @@ def run(args: argparse.Namespace) -> int:
     return 1 if invalid else 0
 
 
-def emit_json_quiet(obj: dict, path: Path) -> None:
-    """Write JSON to `path` only (the per-query sidecar is too long for the terminal)."""
-    from imloc.maps.atomic import atomic_open
-    from imloc.maps.container import json_default
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_open(path) as f:
-        json.dump(obj, f, indent=1, default=json_default)
-        f.write("\n")

@@ -10,8 +10,8 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+from imloc.core.errors import DatasetError, InputError
 from imloc.maps.codecs import DEPTH_BITS_ALLOWED
-from imloc.maps.errors import DatasetError, InputError
 from imloc.maps.presets import PRESETS, format_size, parse_size, preset
 from imloc.maps.readers import read_dataset
 from imloc.tools.common import DATASET_FORMATS
@@ -93,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
     frames = load_map_frames(args.path, args.format, args.split)
 
     if args.depth in ("triangulate", "fused"):
-        from imloc.runtime import mapping
+        from imloc.maps import depth as mapping
 
         # Contract (see docs/ARCHITECTURE.md, "Map format"): frames whose load_depth() gives estimated depth.
         estimated = mapping.triangulated_frames(
@@ -106,8 +106,8 @@ def run(args: argparse.Namespace) -> int:
             workers=args.workers,
             conf=mapping_conf,
         )
-        if args.depth == "fused":  # imloc.maps.depth_fusion: why and what it measured
-            from imloc.maps.depth_fusion import fused_frames
+        if args.depth == "fused":  # imloc.maps.depth.fusion: why and what it measured
+            from imloc.maps.depth.fusion import fused_frames
 
             estimated = fused_frames(frames, estimated)
         frames = estimated

@@ -12,7 +12,7 @@ import importlib
 from pathlib import Path
 
 import numpy as np
-from imloc.maps.errors import InputError
+from imloc.core.errors import InputError
 from imloc.maps.readers import read_dataset
 from imloc.tools.cmd_eval import add_dataset_arguments, evaluate_file
 

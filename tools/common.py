@@ -8,7 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from imloc.maps.errors import ImlocError, InputError
+from imloc.core.errors import ImlocError, InputError
 from imloc.maps.readers import FORMATS
 
 REPO = Path(__file__).resolve().parents[1]

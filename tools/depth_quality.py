@@ -14,8 +14,8 @@ signed median.
 from __future__ import annotations
 
 import numpy as np
+from imloc.core.errors import InputError
 from imloc.maps import codecs
-from imloc.maps.errors import InputError
 
 BAND_FACTORS = (0.71, 0.84, 1.0, 1.19, 1.41)  # band edges relative to the scene's median depth (2^(k/4))
 ERROR_STEPS = (0.01, 0.02, 0.05)
@@ -243,9 +243,9 @@ def covisibility_check(frames, refs: dict[int, np.ndarray], conf: dict, ranges: 
     scene points (reference depth every `step` pixels of each target in `refs`, occlusion ignored): views per
     image, median overlap and parallax there, share of views under the selection's own minimum parallax,
     and how many of the selected views the ranges share (Jaccard to the first range)."""
-    from imloc.maps.geometry import camera_center
-    from imloc.runtime.mapping.covisibility import covisible_images
-    from imloc.runtime.mapping.covisibility import default_conf as covis_defaults
+    from imloc.core.geometry import camera_center
+    from imloc.maps.depth.covisibility import covisible_images
+    from imloc.maps.depth.covisibility import default_conf as covis_defaults
 
     conf = {**covis_defaults, **conf}
     cams, poses = [f.camera for f in frames], [(f.R, f.t) for f in frames]

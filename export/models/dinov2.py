@@ -15,7 +15,7 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
-from imloc.maps.errors import ModelError
+from imloc.core.errors import ModelError
 from torch import nn
 
 

@@ -10,10 +10,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import torch
+from imloc.core.errors import ModelError
 from imloc.export.models.dinov2 import load_checked, read_checkpoint
 from imloc.export.models.resnet import build_resnet_trunk
 from imloc.export.models.retrieval_common import GeM, ImageNetNorm, l2n, resize_policy, retrieval_spec
-from imloc.maps.errors import ModelError
 from torch import nn
 
 default_conf = {

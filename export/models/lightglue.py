@@ -16,8 +16,8 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
+from imloc.core.errors import ModelError
 from imloc.export.spec import IO, ExportSpec
-from imloc.maps.errors import ModelError
 from kornia.feature.lightglue import LightGlue as KorniaLightGlue
 from torch import nn
 

@@ -16,9 +16,9 @@ import math
 from pathlib import Path
 
 import torch
+from imloc.core.errors import ModelError
 from imloc.export.models.dinov2 import DinoVisionTransformer, load_checked, read_checkpoint
 from imloc.export.models.retrieval_common import ImageNetNorm, l2n, resize_policy, retrieval_spec
-from imloc.maps.errors import ModelError
 from torch import nn
 
 default_conf = {

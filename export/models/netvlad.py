@@ -18,10 +18,10 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
+from imloc.core.errors import ModelError
 from imloc.export.models.dinov2 import load_checked, read_checkpoint
 from imloc.export.models.retrieval_common import resize_policy, retrieval_spec
 from imloc.export.models.vgg import build_vgg
-from imloc.maps.errors import ModelError
 from torch import nn
 
 default_conf = {

@@ -14,13 +14,13 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
+from imloc.core.errors import ModelError
 from imloc.export.models.dinov2 import DinoVisionTransformer, read_checkpoint, state_problems
 from imloc.export.models.roma_common import assemble_warps, imagenet_normalize, resize_bicubic
 from imloc.export.models.roma_decoder import TransformerDecoder, cls_to_flow_refine
 from imloc.export.models.roma_gp import GP
 from imloc.export.models.roma_refiner import ConvRefiner
 from imloc.export.models.vgg import build_vgg
-from imloc.maps.errors import ModelError
 from torch import nn
 
 SCALES = ["16", "8", "4", "2", "1"]

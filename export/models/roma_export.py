@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 import onnx
 import torch
+from imloc.core.errors import ModelError
 from imloc.export.padding import misaligned_convs, pad_conv_channels
 from imloc.export.spec import IO, ExportSpec
-from imloc.maps.errors import ModelError
 from torch import nn
 
 OUTPUT_NAMES = ["warp", "certainty", "warp_rev", "certainty_rev"]

@@ -10,14 +10,13 @@ import os
 from collections.abc import Callable
 from pathlib import Path
 
-from imloc.maps.errors import DatasetError
-
-from .base import Dataset, Frame
-from .cambridge import read_cambridge
-from .colmap import read_colmap
-from .kapture import read_kapture
-from .listfile import read_list
-from .seven_scenes import read_7scenes
+from imloc.core.errors import DatasetError
+from imloc.maps.readers.base import Dataset, Frame
+from imloc.maps.readers.cambridge import read_cambridge
+from imloc.maps.readers.colmap import read_colmap
+from imloc.maps.readers.kapture import read_kapture
+from imloc.maps.readers.listfile import read_list
+from imloc.maps.readers.seven_scenes import read_7scenes
 
 FORMATS: dict[str, Callable[..., Dataset]] = {
     "7scenes": read_7scenes,

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from imloc.maps.errors import DatasetError
+from imloc.core.errors import DatasetError
+from imloc.core.geometry import Camera, qvec_to_rotmat
 from imloc.maps.exif import apply_orientation, displayed_size, exif_orientation
-from imloc.maps.geometry import Camera, qvec_to_rotmat
 
 
 @dataclass

@@ -24,11 +24,10 @@ import warnings
 from pathlib import Path
 
 import numpy as np
-from imloc.maps.errors import DatasetError
-from imloc.maps.geometry import Camera, qvec_to_rotmat
-from imloc.maps.metrics import PROTOCOLS
-
-from .base import Dataset, Frame, camera_from_colmap, image_size, sort_frames
+from imloc.core.errors import DatasetError
+from imloc.core.geometry import Camera, qvec_to_rotmat
+from imloc.maps.readers.base import Dataset, Frame, camera_from_colmap, image_size, sort_frames
+from imloc.maps.readers.protocols import PROTOCOLS
 
 HEADER_LINES = 3
 COLMAP_DIRS = ("sparse", "model", "empty_all")
@@ -83,7 +82,7 @@ def _read_nvm_focals(path: Path) -> dict[str, float]:
 
 
 def _colmap_cameras(root: Path) -> dict[str, tuple[str, int, int, tuple[float, ...]]] | None:
-    from .colmap import load_reconstruction
+    from imloc.maps.readers.colmap import load_reconstruction
 
     for sub in COLMAP_DIRS:
         d = root / sub

@@ -24,11 +24,10 @@ from functools import partial
 from pathlib import Path
 
 import numpy as np
-from imloc.maps.errors import DatasetError, ImlocError
-from imloc.maps.geometry import CAMERA_MODELS, Camera
-from imloc.maps.metrics import GENERIC_THRESHOLDS
-
-from .base import Dataset, Frame, camera_from_colmap, read_name_list, sort_frames
+from imloc.core.errors import DatasetError, ImlocError
+from imloc.core.geometry import CAMERA_MODELS, Camera
+from imloc.maps.readers.base import Dataset, Frame, camera_from_colmap, read_name_list, sort_frames
+from imloc.maps.readers.protocols import GENERIC_THRESHOLDS
 
 MODEL_DIRS = ("sparse/0", "sparse", "model", ".")
 

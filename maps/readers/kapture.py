@@ -28,12 +28,11 @@ from functools import partial
 from pathlib import Path
 
 import numpy as np
-from imloc.maps.errors import DatasetError, ImlocError
-from imloc.maps.geometry import CAMERA_MODELS, Camera
-from imloc.maps.metrics import GENERIC_THRESHOLDS
-
-from .base import Dataset, Frame, camera_from_colmap, read_name_list, rigid_from_qt, sort_frames
-from .registration import register_depth
+from imloc.core.errors import DatasetError, ImlocError
+from imloc.core.geometry import CAMERA_MODELS, Camera
+from imloc.maps.readers.base import Dataset, Frame, camera_from_colmap, read_name_list, rigid_from_qt, sort_frames
+from imloc.maps.readers.protocols import GENERIC_THRESHOLDS
+from imloc.maps.readers.registration import register_depth
 
 MAX_RIG_DEPTH = 10
 

@@ -27,11 +27,10 @@ from __future__ import annotations
 from functools import partial
 from pathlib import Path
 
-from imloc.maps.errors import DatasetError, ImlocError
-from imloc.maps.geometry import CAMERA_MODELS, Camera
-from imloc.maps.metrics import scene_thresholds
-
-from .base import Dataset, Frame, read_depth_file, rigid_from_qt, sort_frames
+from imloc.core.errors import DatasetError, ImlocError
+from imloc.core.geometry import CAMERA_MODELS, Camera
+from imloc.maps.readers.base import Dataset, Frame, read_depth_file, rigid_from_qt, sort_frames
+from imloc.maps.readers.protocols import scene_thresholds
 
 ROLES = ("mapping", "query")
 
@@ -105,7 +104,7 @@ def write_list(dataset: Dataset, out_dir: Path, name: str = "imloc.list") -> Pat
     remapping frames such as `undistort.UndistortedFrame` are stored as they load) and return the list file."""
     import cv2
     import numpy as np
-    from imloc.maps.geometry import rotmat_to_qvec
+    from imloc.core.geometry import rotmat_to_qvec
 
     out_dir = Path(out_dir)
     for sub in ("images", "depth"):

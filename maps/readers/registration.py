@@ -22,8 +22,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-
-from ..geometry import project_points, unproject_pixels
+from imloc.core.geometry import project_points, unproject_pixels
 
 FILLS = ("nearest", "splat")
 

@@ -18,11 +18,10 @@ from functools import partial
 from pathlib import Path
 
 import numpy as np
-from imloc.maps.errors import DatasetError
-from imloc.maps.geometry import Camera
-
-from .base import Dataset, Frame, image_size, read_depth_file, read_name_list, rigid_from_matrix
-from .registration import register_depth
+from imloc.core.errors import DatasetError
+from imloc.core.geometry import Camera
+from imloc.maps.readers.base import Dataset, Frame, image_size, read_depth_file, read_name_list, rigid_from_matrix
+from imloc.maps.readers.registration import register_depth
 
 RECALL_THRESHOLDS = [(0.05, 5.0)]
 

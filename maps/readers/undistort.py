@@ -19,9 +19,8 @@ from functools import lru_cache
 
 import cv2
 import numpy as np
-from imloc.maps.geometry import Camera
-
-from .base import Dataset, Frame
+from imloc.core.geometry import Camera
+from imloc.maps.readers.base import Dataset, Frame
 
 MAX_RECORDED_CAMERAS = 16  # distinct source cameras listed in the map's record (COLMAP may give one per image)
 

@@ -7,16 +7,15 @@ import time
 from collections.abc import Sequence
 
 import numpy as np
-from imloc.maps.errors import InputError
-from imloc.maps.geometry import Camera, unproject_pixels
-
-from ..status import Status
-from .backends import BACKENDS, get_kernels
-from .blas_threads import single_threaded_blas
-from .data import Correspondences
-from .estimators import AbsolutePoseEstimator, GeneralizedAbsolutePoseEstimator
-from .options import PoseResult, RansacOptions
-from .ransac import run_ransac
+from imloc.core.errors import InputError
+from imloc.core.geometry import Camera, unproject_pixels
+from imloc.runtime.pose.backends import BACKENDS, get_kernels
+from imloc.runtime.pose.blas_threads import single_threaded_blas
+from imloc.runtime.pose.data import Correspondences
+from imloc.runtime.pose.estimators import AbsolutePoseEstimator, GeneralizedAbsolutePoseEstimator
+from imloc.runtime.pose.options import PoseResult, RansacOptions
+from imloc.runtime.pose.ransac import run_ransac
+from imloc.runtime.status import Status
 
 MIN_CORRESPONDENCES = 4
 
@@ -107,7 +106,7 @@ def _estimate(points2d_list, points3d_list, cameras, rig_poses, weights, options
         return PoseResult(None, None, np.zeros(n, dtype=bool), float("inf"), 0, status, backend=backend,
                           time_s=time.perf_counter() - t_start)
     if backend == "poselib":
-        from .poselib_backend import estimate_with_poselib
+        from imloc.runtime.pose.poselib_backend import estimate_with_poselib
 
         p2 = [_points(p, 2, "points2d") for p in points2d_list]
         res = estimate_with_poselib(p2, Xs, Ks, [(cam_R[k], cam_t[k]) for k in range(n_cams)], opt, generalized)

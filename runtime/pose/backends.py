@@ -8,9 +8,8 @@ import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from imloc.maps.errors import InputError
-
-from . import numpy_kernels
+from imloc.core.errors import InputError
+from imloc.runtime.pose import numpy_kernels
 
 BACKENDS = ("numpy", "opencl", "poselib")
 
@@ -42,7 +41,7 @@ def get_kernels(name: str) -> Kernels:
         return NUMPY
     if name == "opencl":
         if _opencl_kernels is None:
-            from .opencl import OpenCLUnavailable, make_opencl_kernels
+            from imloc.runtime.pose.opencl import OpenCLUnavailable, make_opencl_kernels
 
             try:
                 _opencl_kernels = make_opencl_kernels()

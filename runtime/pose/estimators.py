@@ -5,10 +5,9 @@ its data and its minimal solver, as in PoseLib's design."""
 from __future__ import annotations
 
 import numpy as np
-
-from .data import Correspondences
-from .gp3p import gp3p
-from .p3p import p3p
+from imloc.runtime.pose.data import Correspondences
+from imloc.runtime.pose.gp3p import gp3p
+from imloc.runtime.pose.p3p import p3p
 
 SAMPLE_SIZE = 3
 

@@ -12,8 +12,7 @@ between the three world points and the three points on the rays.
 from __future__ import annotations
 
 import numpy as np
-
-from .p3p import no_solutions
+from imloc.runtime.pose.p3p import no_solutions
 
 MAX_SOLUTIONS = 8
 _DEG = 8

@@ -6,8 +6,7 @@ Every backend implements these three functions with the same meaning (see `backe
 from __future__ import annotations
 
 import numpy as np
-
-from .data import Correspondences
+from imloc.runtime.pose.data import Correspondences
 
 # Hypothesis chunk so that one [3 * chunk, n] block (2 MB) stays in cache: measured 1.5x faster than 16 MB.
 _BLOCK_ELEMENTS = 250_000

@@ -7,9 +7,8 @@ from __future__ import annotations
 from importlib import resources
 
 import numpy as np
-
-from .backends import Kernels
-from .data import Correspondences
+from imloc.runtime.pose.backends import Kernels
+from imloc.runtime.pose.data import Correspondences
 
 _TRIU = np.triu_indices(6)
 _CHUNK = 256  # points per work-item

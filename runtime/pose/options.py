@@ -6,9 +6,8 @@ import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
-from imloc.maps.errors import InputError
-
-from ..status import Status
+from imloc.core.errors import InputError
+from imloc.runtime.status import Status
 
 
 @dataclass(frozen=True)

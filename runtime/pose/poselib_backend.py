@@ -9,10 +9,9 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from imloc.maps.errors import InputError
-
-from ..status import Status
-from .options import PoseResult, RansacOptions
+from imloc.core.errors import InputError
+from imloc.runtime.pose.options import PoseResult, RansacOptions
+from imloc.runtime.status import Status
 
 
 def _camera_dict(K: np.ndarray) -> dict:

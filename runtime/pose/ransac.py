@@ -8,13 +8,12 @@ import math
 import time
 
 import numpy as np
-
-from ..status import Status
-from .backends import Kernels
-from .data import Correspondences
-from .estimators import SAMPLE_SIZE, draw_samples
-from .options import PoseResult, RansacOptions
-from .refine import refine_pose
+from imloc.runtime.pose.backends import Kernels
+from imloc.runtime.pose.data import Correspondences
+from imloc.runtime.pose.estimators import SAMPLE_SIZE, draw_samples
+from imloc.runtime.pose.options import PoseResult, RansacOptions
+from imloc.runtime.pose.refine import refine_pose
+from imloc.runtime.status import Status
 
 
 def required_iterations(inlier_ratio: float, opt: RansacOptions) -> float:

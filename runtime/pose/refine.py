@@ -6,8 +6,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
-
-from .data import Correspondences
+from imloc.runtime.pose.data import Correspondences
 
 NormalEquations = Callable[[np.ndarray, np.ndarray, Correspondences, str, np.ndarray], tuple]
 

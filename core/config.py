@@ -9,7 +9,7 @@ from __future__ import annotations
 import copy
 import numbers
 
-from .errors import InputError
+from imloc.core.errors import InputError
 
 
 def merge_conf(defaults: dict, user: dict | None, path: str = "config", open_keys: tuple[str, ...] = (),

@@ -8,7 +8,7 @@ same tracking), but triangulation leaves holes (too few agreeing views), which c
 Taking the triangulated value where there is one and the sensor's elsewhere keeps both: measured with the
 same matches (xfeat+mnn, top-5, 3 RANSAC seeds) full map median translation error s25 1.45 -> 1.23 cm (31 of
 40 queries better), s50 1.82 -> 1.71 cm (43 of 60), s10 0.68 -> 0.67 cm (63 of 100); docs/RESULTS.md.
-Torch-free: the estimated frames come from `imloc.runtime.mapping.triangulated_frames`.
+Torch-free: the estimated frames come from `imloc.maps.depth.triangulated_frames`.
 """
 
 from __future__ import annotations
@@ -17,8 +17,7 @@ from collections.abc import Sequence
 from dataclasses import replace
 
 import numpy as np
-
-from .errors import DatasetError, InputError
+from imloc.core.errors import DatasetError, InputError
 
 
 def fuse_depth(estimated: np.ndarray, sensor: np.ndarray | None) -> np.ndarray:

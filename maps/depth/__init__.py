@@ -4,6 +4,6 @@
 (keypoint depths -> the preset's depth grid), `pipeline` (matching, process pool, cache, pack hook).
 """
 
-from .pipeline import default_conf, estimate_depths, load_result, merge, triangulated_frames
+from imloc.maps.depth.pipeline import default_conf, estimate_depths, load_result, merge, triangulated_frames
 
 __all__ = ["default_conf", "estimate_depths", "load_result", "merge", "triangulated_frames"]

@@ -15,10 +15,9 @@ import itertools
 
 import numpy as np
 import pycolmap
-from imloc.maps.config import merge_conf
-from imloc.maps.geometry import Camera, camera_center
-
-from .structure import pycolmap_camera
+from imloc.core.config import merge_conf
+from imloc.core.geometry import Camera, camera_center
+from imloc.tools.baselines.structure import pycolmap_camera
 
 default_conf = {
     "max_epipolar_px": 2.0,  # essential-matrix RANSAC threshold (px)

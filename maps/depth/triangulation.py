@@ -12,7 +12,7 @@ observations are built with repeat/cumsum, and per-pixel reductions use bincount
 from __future__ import annotations
 
 import numpy as np
-from imloc.maps.config import merge_conf
+from imloc.core.config import merge_conf
 
 default_conf = {
     "inlier_threshold_deg": 2.0,  # angular error of an inlier (the method's value)

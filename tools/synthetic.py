@@ -19,12 +19,11 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from imloc.core.atomic import atomic_open
+from imloc.core.config import merge_conf
+from imloc.core.errors import InputError
+from imloc.core.geometry import Camera, camera_center, project_points, rotmat_to_qvec
 from tqdm import tqdm
-
-from .atomic import atomic_open
-from .config import merge_conf
-from .errors import InputError
-from .geometry import Camera, camera_center, project_points, rotmat_to_qvec
 
 LIST_NAME = "synthetic.txt"
 FOLDER_VERSION = 1  # bump when the written files change, so cached folders are rendered again
@@ -398,7 +397,7 @@ def make_synthetic_scene(
         (out_dir / sub).mkdir(parents=True, exist_ok=True)
     list_path.unlink(missing_ok=True)  # a half-written folder must not look complete
     cam = f"{camera.model} {width} {height} " + " ".join(f"{v:.10g}" for v in camera.params)
-    lines = ["# synthetic room (imloc.maps.synthetic): ROLE NAME IMAGE MODEL W H PARAMS QW QX QY QZ TX TY TZ DEPTH"]
+    lines = ["# synthetic room (imloc.tools.synthetic): ROLE NAME IMAGE MODEL W H PARAMS QW QX QY QZ TX TY TZ DEPTH"]
     for k in tqdm(sorted(roles), desc="rendering synthetic scene", unit="frame", disable=not progress):
         R, t = poses[k]
         rgb, depth = render(scene, R, t, camera, int(conf["supersample"]))
@@ -510,8 +509,8 @@ def make_distorted_scene(list_path: str | Path, out_dir: str | Path, model: str,
     OPENCV k1 k2 p1 p2), `lens_camera` per camera; same poses; depth (if any) resampled alike."""
     from dataclasses import replace
 
-    from .readers.base import Frame
-    from .readers.listfile import read_list, write_list
+    from imloc.maps.readers.base import Frame
+    from imloc.maps.readers.listfile import read_list, write_list
 
     @dataclass
     class LensFrame(Frame):

@@ -8,9 +8,8 @@ sparse matcher copies bit for bit from the keypoint arrays.
 from __future__ import annotations
 
 import numpy as np
-from imloc.maps.errors import InputError
-
-from ..matching import FrameImageSource, Matches, SparseMatcher, build_matcher
+from imloc.core.errors import InputError
+from imloc.runtime.matching import FrameImageSource, Matches, SparseMatcher, build_matcher
 
 # The baselines at their own best mutual-NN threshold, XFeat's 0.82: the product's strict 0.9 pairs cost the hloc-style
 # map points and recall (7-Scenes s50 recall 0.900 -> 0.817, docs/RESULTS.md "Matcher threshold")

@@ -17,9 +17,9 @@ from __future__ import annotations
 import warnings
 
 import numpy as np
-from imloc.maps.config import merge_conf
-from imloc.maps.errors import InputError
-from imloc.maps.geometry import Camera, camera_center, scene_depth_from_poses
+from imloc.core.config import merge_conf
+from imloc.core.errors import InputError
+from imloc.core.geometry import Camera, camera_center, scene_depth_from_poses
 
 default_conf = {
     "max_covisible": 20,  # matched views per image (the method uses up to 50); 6 or 10 localize worse on s25

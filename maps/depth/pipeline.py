@@ -28,16 +28,15 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+from imloc.core.atomic import atomic_path
+from imloc.core.config import merge_conf
+from imloc.core.errors import InputError, ModelError
+from imloc.core.geometry import Camera
+from imloc.core.parallel import fork_pool_is_safe
 from imloc.maps import codecs
-from imloc.maps.atomic import atomic_path
-from imloc.maps.config import merge_conf
-from imloc.maps.errors import InputError, ModelError
-from imloc.maps.geometry import Camera
-from imloc.maps.parallel import fork_pool_is_safe
-
-from . import covisibility as covis_mod
-from . import densify as densify_mod
-from . import triangulation as tri_mod
+from imloc.maps.depth import covisibility as covis_mod
+from imloc.maps.depth import densify as densify_mod
+from imloc.maps.depth import triangulation as tri_mod
 
 CACHE_VERSION = 1
 

@@ -14,11 +14,10 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 
 import numpy as np
-
-from .atomic import atomic_open
-from .errors import ImlocError, InputError
-from .geometry import CAMERA_MODELS, Camera, qvec_to_rotmat, rotmat_to_qvec
-from .readers.base import camera_from_colmap, shift_principal_point
+from imloc.core.atomic import atomic_open
+from imloc.core.errors import ImlocError, InputError
+from imloc.core.geometry import CAMERA_MODELS, Camera, qvec_to_rotmat, rotmat_to_qvec
+from imloc.maps.readers.base import camera_from_colmap, shift_principal_point
 
 QUATERNION_TOLERANCE = 1e-3  # |norm - 1| allowed; hloc writes 15+ digits, so anything worse is a bug upstream
 

@@ -20,10 +20,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import pycolmap
-from imloc.maps.config import merge_conf
-from imloc.maps.geometry import Camera, camera_center
-
-from .features import KeypointIndex, match_indices
+from imloc.core.config import merge_conf
+from imloc.core.geometry import Camera, camera_center
+from imloc.tools.baselines.features import KeypointIndex, match_indices
 
 default_conf = {
     "num_neighbors": 5,  # map pairs per map image, nearest by view distance (the known poses)

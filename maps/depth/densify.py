@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-from imloc.maps.config import merge_conf
+from imloc.core.config import merge_conf
 
 default_conf = {
     "fill": "mesh",  # mesh | cells

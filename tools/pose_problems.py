@@ -6,7 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from imloc.maps.geometry import Camera
+from imloc.core.geometry import Camera
 
 CAMERA = Camera("PINHOLE", 640, 480, (525.0, 525.0, 319.5, 239.5))
 

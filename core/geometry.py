@@ -6,8 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-from .errors import InputError
+from imloc.core.errors import InputError
 
 # Parameter names per supported COLMAP model; distortion-free models are what the maps store.
 CAMERA_MODELS: dict[str, tuple[str, ...]] = {

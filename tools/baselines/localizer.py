@@ -13,11 +13,10 @@ import os
 import time
 
 import numpy as np
-from imloc.maps.config import merge_conf
-
-from ..models import load_model
-from . import structure, structureless
-from .features import KeypointIndex, build_frame_matcher, match_indices
+from imloc.core.config import merge_conf
+from imloc.runtime.models import load_model
+from imloc.tools.baselines import structure, structureless
+from imloc.tools.baselines.features import KeypointIndex, build_frame_matcher, match_indices
 
 METHODS = ("top1", "interp", "hloc")
 MATCHING_METHODS = ("interp", "hloc")
@@ -34,7 +33,7 @@ class BaselineLocalizer:
     def __init__(self, frames: list, models_dir: str | os.PathLike, matcher: str = "xfeat+mnn",
                  methods: tuple[str, ...] = METHODS, conf: dict | None = None, device: str = "auto",
                  progress: bool = False, retrieval: str | None = None):
-        from imloc.maps.errors import InputError
+        from imloc.core.errors import InputError
         from imloc.runtime.retrieval import Retriever
         from tqdm import tqdm
 

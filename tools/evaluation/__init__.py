@@ -1,0 +1,1 @@
+"""imloc.tools.evaluation: pose errors, recall and the results files of localization runs."""
