@@ -12,9 +12,9 @@ import onnx
 import torch
 from imloc.core.atomic import atomic_path
 from imloc.core.errors import ModelError
-from imloc.export.manifest import sha256_file, update_manifest
 from imloc.export.registry import get_spec
 from imloc.export.spec import ExportSpec
+from imloc.runtime.manifest import sha256_file, update_manifest
 
 OPSET = 17
 

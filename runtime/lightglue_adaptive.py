@@ -17,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 from imloc.core.errors import InputError, ModelError
-from imloc.runtime.models import OnnxModel, read_manifest
+from imloc.runtime.manifest import read_manifest
+from imloc.runtime.models import OnnxModel
 
 
 def confidence_threshold(layer_index: int, n_layers: int) -> np.float32:

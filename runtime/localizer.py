@@ -23,8 +23,9 @@ from imloc.core.errors import InputError, MapFormatError, ModelError
 from imloc.core.geometry import Camera, camera_center
 from imloc.runtime import images as images_mod
 from imloc.runtime import lifting as lifting_mod
-from imloc.runtime.matching import DENSE_PIPELINES, DenseMatcher, MapImageSource, Matches, SparseMatcher, build_matcher
-from imloc.runtime.models import OnnxModel, open_model, read_manifest
+from imloc.runtime.manifest import read_manifest
+from imloc.runtime.matching import MapImageSource, Matches, build_matcher
+from imloc.runtime.models import OnnxModel, load_model
 from imloc.runtime.status import LOCALIZER_STATUSES, Status
 
 if TYPE_CHECKING:
@@ -41,7 +42,7 @@ default_conf = {
         "topk": 5,
     },
     "matcher": "xfeat+mnn",  # most accurate and fastest on 7-Scenes s25 micro (docs/ARCHITECTURE.md, Runtime)
-    "matching": {},  # options of the matcher class (SparseMatcher / DenseMatcher default_conf)
+    "matching": {},  # options of the matcher's class (imloc.runtime.matching, its default_conf), checked strictly
     "lifting": dict(lifting_mod.default_conf),
     "ransac": {
         "backend": "numpy",  # numpy | opencl | poselib
@@ -157,11 +158,10 @@ class Localizer:
     # -- set-up ----------------------------------------------------------------------------------------
     def _load(self, name: str) -> OnnxModel | AdaptiveLightGlue:
         """Model `name` from the manifest read (and sha256-verified) once at start-up."""
-        spec = self._manifest["models"].get(name)
-        if spec is None:
+        if name not in self._manifest["models"]:
             raise ModelError(f"models folder {self.models_dir} has no model {name!r} (needed by matcher "
                              f"{self.conf['matcher']}); it has: {', '.join(sorted(self._manifest['models']))}")
-        return open_model(self.models_dir, name, spec, device=self.conf["device"], threads=self.conf["threads"],
+        return load_model(self.models_dir, name, device=self.conf["device"], threads=self.conf["threads"],
                           manifest=self._manifest)
 
     def _init_retrieval(self) -> None:
@@ -198,18 +198,16 @@ class Localizer:
                                  f"expected ({len(self.names)}, {self.retriever.dim})")
 
     def _init_matcher(self) -> None:
-        name = self.conf["matcher"]
-        cls = DenseMatcher if name in DENSE_PIPELINES else SparseMatcher
-        merge_conf(cls.default_conf, self.conf["matching"], "config.matching", name=f"{name} matcher")  # before loading
-        self.matcher = build_matcher(name, self._load, self.maps, self.conf["matching"])
+        # the options are checked against the matcher's class before any model is loaded
+        self.matcher = build_matcher(self.conf["matcher"], self._load, self.maps, self.conf["matching"],
+                                     "config.matching")
 
     def warm_up(self, indices: list[int] | None = None) -> None:
-        """Decode and extract map-side features now (all images by default) instead of at first use."""
-        if not isinstance(self.matcher, SparseMatcher):
-            return
-        for i in range(len(self.names)) if indices is None else indices:
+        """Decode depth and compute map-side features now (all images by default) instead of at first use."""
+        indices = list(range(len(self.names))) if indices is None else list(indices)
+        for i in indices:
             self.maps.depth(i)
-            self.matcher.map_features(i, self.matcher.working_max_size)  # the key every query uses
+        self.matcher.warm_up(indices)
 
     def cache_bytes(self) -> dict[str, int]:
         return {"map_features": self.matcher.cache_bytes(), "depth": self.maps.depth_cache_bytes()}
@@ -230,18 +228,13 @@ class Localizer:
         indices = [i for i, _ in retrieved]
 
         t0 = time.perf_counter()
-        query_max = self.matcher.working_max_size if isinstance(self.matcher, SparseMatcher) else None
-        rgbs = {i: self.maps.rgb(i) for i in indices if not self.matcher.is_cached(i, query_max)}
         depths = {i: self.maps.depth(i) for i in indices}
         times["decode"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        query = self.matcher.extract_query(image)
-        if isinstance(self.matcher, DenseMatcher):
-            matches = self.matcher.match_many(query, indices, rgbs)
-        else:
-            matches = [self.matcher.match(query, i, rgbs.get(i)) for i in indices]
-        times["matching"] = time.perf_counter() - t0
+        matches, decode_s = self._match(image, indices)
+        times["decode"] += decode_s
+        times["matching"] = time.perf_counter() - t0 - decode_s
 
         t0 = time.perf_counter()
         p2d, p3d, w, owner = self._lift(indices, matches, depths)
@@ -276,6 +269,14 @@ class Localizer:
         return Result(status, R=pose.R, t=pose.t, num_inliers=n_in, inlier_ratio=ratio, times=times, message=message,
                       inliers_per_image={self.names[i]: int(inliers[owner == k].sum()) for k, i in enumerate(indices)},
                       ransac_iterations=int(getattr(pose, "num_iterations", 0) or 0), **base)
+
+    def _match(self, image: np.ndarray, indices: list[int]) -> tuple[list[Matches], float]:
+        """Matches of the (prepared) query image against map images `indices`, in order, and the seconds spent
+        decoding the map RGB images whose features are not cached."""
+        t0 = time.perf_counter()
+        rgbs = self.matcher.prefetch(indices)
+        decode_s = time.perf_counter() - t0
+        return self.matcher.match_many(self.matcher.extract_query(image), indices, rgbs), decode_s
 
     def _prepare(self, image, camera: Camera) -> tuple[np.ndarray, Camera]:
         iconf = self.conf["image"]

@@ -1,36 +1,79 @@
-"""Reading `models/manifest.json` (written by `imloc export`) without torch, and the ONNX Runtime
-session options the runtime should use for those graphs.
+"""`models/manifest.json`, the one module that reads, validates and writes it (torch-free).
 
 Manifest format (docs/ARCHITECTURE.md, "Export"):
     {"format": "imloc-models", "version": 1, "models": {NAME: ENTRY, ...}}
 ENTRY: kind, file, opset, inputs, outputs (name, shape, dtype, meaning), resolution [H, W], config,
 sha256 (of the .onnx file), weights_sha256, package_version, precision, padded.
+
+`read_manifest` parses a folder's manifest once per version of the file and checks each graph's sha256 once
+per version of the graph (both keyed on path, size and mtime_ns), so a Localizer, its retriever and every
+worker share one read and one hash per graph. `update_manifest` is what `imloc export` writes with.
 """
 
 from __future__ import annotations
 
+import copy
+import fcntl
 import hashlib
 import json
 import os
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
+from imloc.core.atomic import atomic_open
 from imloc.core.errors import ModelError
-from imloc.core.parallel import note_thread_pools_started
-from imloc.runtime.denormals import flush_denormals, keep_fp_state
 
 MANIFEST_NAME = "manifest.json"
 FORMAT = "imloc-models"
 VERSION = 1
 KINDS = ("extractor", "matcher", "dense_matcher", "retrieval")
 REQUIRED_KEYS = ("kind", "file", "opset", "inputs", "outputs", "config", "sha256")
+# A file modified this recently may be rewritten within the same filesystem timestamp tick (coarse clocks): its
+# size and mtime would not tell the versions apart, so its digest is not cached (git's "racy" entries)
+_RACY_NS = 2_000_000_000
+
+_lock = threading.Lock()
+_digests: dict[tuple[str, int, int], str] = {}  # (resolved path, size, mtime_ns) -> sha256 hex
+_manifests: dict[tuple[str, int, int], dict] = {}  # the same key of manifest.json -> parsed, validated manifest
 
 
 def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+    """sha256 hex digest of a file's bytes, always computed (what the exporter records)."""
     digest = hashlib.sha256()
     with open(path, "rb") as f:
         while block := f.read(chunk):
             digest.update(block)
     return digest.hexdigest()
+
+
+def _file_key(path: Path) -> tuple[str, int, int]:
+    st = path.stat()
+    return str(path.resolve()), st.st_size, st.st_mtime_ns
+
+
+def graph_sha256(path: str | os.PathLike) -> str:
+    """sha256 of a graph, hashed once per version of the file (size + mtime_ns): verifying a folder again is free."""
+    path = Path(path)
+    key = _file_key(path)
+    with _lock:
+        digest = _digests.get(key)
+    if digest is None:
+        started = time.time_ns()
+        digest = sha256_file(path)
+        if key[2] < started - _RACY_NS:
+            with _lock:
+                _digests[key] = digest
+    return digest
+
+
+def clear_caches() -> None:
+    """Forget every parsed manifest and graph digest (tests; a process that rewrites graphs in place)."""
+    with _lock:
+        _digests.clear()
+        _manifests.clear()
 
 
 def validate_manifest(manifest: dict, where: str = "manifest") -> None:
@@ -56,29 +99,42 @@ def validate_manifest(manifest: dict, where: str = "manifest") -> None:
                     raise ModelError(f"{where}: model {name!r} {side} entry {io!r} needs name, shape, dtype")
 
 
-def load_manifest(models_dir: str | os.PathLike, verify: bool = True) -> dict:
-    """Read and validate `models_dir/manifest.json`. With `verify`, every listed graph must exist and
-    match its sha256 (a stale or truncated .onnx is reported, not run). Returns the manifest dict."""
+def _parse(path: Path) -> dict:
+    key = _file_key(path)
+    with _lock:
+        cached = _manifests.get(key)
+    if cached is None:
+        try:
+            cached = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise ModelError(f"{path}: not valid JSON ({e})") from None
+        validate_manifest(cached, str(path))
+        if key[2] < time.time_ns() - _RACY_NS:
+            with _lock:
+                _manifests[key] = cached
+    return copy.deepcopy(cached)  # callers may edit their copy
+
+
+def read_manifest(models_dir: str | os.PathLike, verify: bool = True) -> dict:
+    """The validated manifest of `models_dir` as a dict (a copy the caller may change). With `verify`, every
+    listed graph must exist and match its sha256 (a stale or truncated .onnx is reported, not run)."""
     models_dir = Path(models_dir)
     path = models_dir / MANIFEST_NAME
     if not path.is_file():
         raise ModelError(f"no {MANIFEST_NAME} in {models_dir} (run `imloc export`)")
-    try:
-        manifest = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ModelError(f"{path}: not valid JSON ({e})") from None
-    validate_manifest(manifest, str(path))
+    manifest = _parse(path)
     if verify:
         for name, entry in manifest["models"].items():
             graph = models_dir / entry["file"]
             if not graph.is_file():
                 raise ModelError(f"{path}: model {name!r} file {entry['file']} is missing")
-            if sha256_file(graph) != entry["sha256"]:
+            if graph_sha256(graph) != entry["sha256"]:
                 raise ModelError(f"{path}: model {name!r} file {entry['file']} does not match its sha256 (re-export)")
     return manifest
 
 
 def model_entry(manifest: dict, name: str) -> dict:
+    """The entry of model `name`; ModelError naming the models the manifest has."""
     try:
         return manifest["models"][name]
     except KeyError:
@@ -86,56 +142,37 @@ def model_entry(manifest: dict, name: str) -> dict:
         raise ModelError(f"model {name!r} is not in the manifest (have: {have})") from None
 
 
-def session_options(threads: int | None = None, inter_threads: int = 1, spinning: bool = False):
-    """The ONNX Runtime options every session of the project uses on CPU (see `imloc bench export`): full graph
-    optimisation, sequential execution, intra-op threads = all cores unless given, denormals flushed on the pool
-    threads (`imloc.runtime.denormals` does the calling thread), and no spin-waiting workers: they burn the cores
-    other sessions and threads need (measured: LighterGlue 1024 keypoints on a loaded 2-core machine 3.7 s
-    spinning vs 2.3 s not; on an idle machine it makes no difference)."""
-    import onnxruntime as ort
-
-    options = ort.SessionOptions()
-    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    options.intra_op_num_threads = int(threads or (os.cpu_count() or 1))
-    options.inter_op_num_threads = int(inter_threads)
-    options.log_severity_level = 3  # warnings about unused initializers etc. are noise for users
-    options.add_session_config_entry("session.set_denormal_as_zero", "1")
-    options.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
-    return options
+# -- writing (imloc export) ---------------------------------------------------------------------------------
+def empty_manifest() -> dict:
+    return {"format": FORMAT, "version": VERSION, "models": {}}
 
 
-class Session:
-    """An `onnxruntime.InferenceSession` whose `run` flushes denormals on the calling thread too
-    (`imloc.runtime.denormals`); everything else is the session's own."""
-
-    def __init__(self, session):
-        self.session = session
-
-    def run(self, output_names, feeds, run_options=None):
-        with flush_denormals():
-            return self.session.run(output_names, feeds, run_options)
-
-    def __getattr__(self, name: str):
-        return getattr(self.session, name)
-
-
-def create_session(path: str | os.PathLike, threads: int | None = None, providers: list[str] | None = None,
-                   inter_threads: int = 1) -> Session:
-    """A `Session` on the graph at `path` with `session_options`: created with the caller's floating-point state
-    kept (ORT may set FTZ/DAZ on the creating thread for good), and noted for `maps.parallel` (no forking after)."""
-    import onnxruntime as ort
-
-    with keep_fp_state():
-        session = ort.InferenceSession(str(path), session_options(threads, inter_threads),
-                                       providers=providers or ["CPUExecutionProvider"])
-    note_thread_pools_started()
-    return Session(session)
+@contextmanager
+def _locked(models_dir: Path) -> Iterator[None]:
+    """Serialise concurrent `imloc export` runs into the same folder. The lock is taken on the folder
+    itself, so no lock file is left behind."""
+    fd = os.open(models_dir, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fd, fcntl.LOCK_UN)
+    finally:
+        os.close(fd)
 
 
-def open_session(models_dir: str | os.PathLike, name: str, manifest: dict | None = None, threads: int | None = None,
-                 providers: list[str] | None = None) -> Session:
-    """A `Session` (InferenceSession with denormal flushing) for model `name` with the default options."""
-    manifest = manifest or load_manifest(models_dir)
-    entry = model_entry(manifest, name)
-    return create_session(Path(models_dir) / entry["file"], threads, providers)
+def update_manifest(models_dir: str | os.PathLike, entries: dict[str, dict]) -> dict:
+    """Add or replace `entries` in `models_dir/manifest.json`, atomically (temp file + rename).
+    An existing manifest that is unreadable is an error, not silently overwritten."""
+    models_dir = Path(models_dir)
+    models_dir.mkdir(parents=True, exist_ok=True)
+    with _locked(models_dir):
+        path = models_dir / MANIFEST_NAME
+        manifest = read_manifest(models_dir, verify=False) if path.exists() else empty_manifest()
+        manifest["models"].update(entries)
+        validate_manifest(manifest, str(path))
+        with atomic_open(path) as f:
+            json.dump(manifest, f, indent=2)
+            f.write("\n")
+    return manifest

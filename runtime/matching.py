@@ -1,4 +1,10 @@
-"""Query-to-map matching behind one interface, for sparse and dense ONNX pipelines.
+"""Query-to-map matching behind one interface (`Matcher`), for sparse and dense ONNX pipelines.
+
+`build_matcher(name, load, maps, conf)` is the one way to get a matcher: it picks the class for the pipeline
+`name`, validates `conf` strictly against that class's `default_conf` before any model is loaded, then loads the
+models through `load(model_name)`. Every matcher answers the same calls: `extract_query(image) -> dict`,
+`match_many(query, indices, images=None) -> list[Matches]` (a batch of map images; map-side features or tensors
+are cached inside), `is_cached(index)`, `prefetch(indices)`, `warm_up(indices)` and `cache_bytes()`.
 
 Every pipeline returns `Matches`: query pixels `[M, 2]` (in the query image as given), map pixels
 `[M, 2]` (in the stored map image's pixel grid), confidences `[M]`, and `on_map_grid [M]` (True where
@@ -15,7 +21,9 @@ the map position is a pixel of the map grid: dense map->query matches, which rea
 from __future__ import annotations
 
 import threading
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
+from typing import final
 
 import numpy as np
 from imloc.core.config import merge_conf
@@ -115,8 +123,45 @@ class FrameImageSource:
         return self.frames[index].load_image()
 
 
-class SparseMatcher:
-    """Extractor + matcher. `match(query, index)` with `query = self.extract_query(image)`."""
+class Matcher(ABC):
+    """The interface every matching pipeline implements. `maps`: a `MapImageSource` (or `FrameImageSource`)."""
+
+    default_conf: dict = {}
+    dense = False  # True: matches come from a warp over the map image (no keypoints to keep)
+
+    @abstractmethod
+    def extract_query(self, image: np.ndarray) -> dict:
+        """Query-side input of `match_many` from an RGB uint8 image [H, W, 3]."""
+
+    @abstractmethod
+    def match_many(self, query: dict, indices: list[int], images: dict[int, np.ndarray] | None = None) -> list[Matches]:
+        """Matches of `query` against map images `indices`, in that order. `images`: map RGB already decoded
+        (by `prefetch`), by index; any other image is read from the map source when its features are not cached."""
+
+    @abstractmethod
+    def is_cached(self, index: int) -> bool:
+        """Whether map image `index` needs no RGB decode for the next query (its features or tensor are cached)."""
+
+    @abstractmethod
+    def cache_bytes(self) -> int:
+        """Bytes held by the map-side cache."""
+
+    @abstractmethod
+    def warm_up(self, indices: list[int]) -> None:
+        """Compute the map-side features (or tensors) of `indices` now, under the key every query uses."""
+
+    def prefetch(self, indices: list[int]) -> dict[int, np.ndarray]:
+        """Decoded RGB of the map images in `indices` that `match_many` will need (those not cached)."""
+        return {i: self.maps.rgb(i) for i in indices if not self.is_cached(i)}
+
+    @final
+    def match(self, query: dict, index: int, image: np.ndarray | None = None) -> Matches:
+        """`match_many` for one map image."""
+        return self.match_many(query, [index], None if image is None else {index: image})[0]
+
+
+class SparseMatcher(Matcher):
+    """Extractor + matcher graph (or mutual nearest neighbours), one map image at a time."""
 
     default_conf = {
         # working size (longest side) of both images; None: the map images' longest side, so that map features are
@@ -197,17 +242,26 @@ class SparseMatcher:
                 self._cache[key] = feats
         return feats
 
-    def is_cached(self, index: int, max_size: int) -> bool:
+    def is_cached(self, index: int) -> bool:
+        key = (index, self.working_max_size)  # the size every query is extracted at
         with self._cache_lock:
-            return (index, max_size) in self._cache
+            return key in self._cache
 
     def cache_bytes(self) -> int:
         with self._cache_lock:
             return sum(sum(v.nbytes for v in f.values() if isinstance(v, np.ndarray)) for f in self._cache.values())
 
+    def warm_up(self, indices: list[int]) -> None:
+        for i in indices:
+            self.map_features(i, self.working_max_size)
+
     # -- matching --------------------------------------------------------------------------------------
-    def match(self, query: dict, index: int, image: np.ndarray | None = None) -> Matches:
-        ref = self.map_features(index, query["max_size"], image)
+    def match_many(self, query: dict, indices: list[int], images: dict[int, np.ndarray] | None = None) -> list[Matches]:
+        images = images or {}
+        return [self._match_pair(query, self.map_features(i, query["max_size"], images.get(i))) for i in indices]
+
+    def _match_pair(self, query: dict, ref: dict) -> Matches:
+        """Matches between query features and one map image's features (dicts of `_extract`)."""
         if self.matcher is None:
             i0, i1, conf = _mutual_nn(query, ref, self.conf["min_cossim"])
             strict = self.conf["strict_cossim"]
@@ -245,8 +299,7 @@ class XFeatStarMatcher(SparseMatcher):
             "orig_wh": np.array((w, h)),
         }
 
-    def match(self, query: dict, index: int, image: np.ndarray | None = None) -> Matches:
-        ref = self.map_features(index, query["max_size"], image)
+    def _match_pair(self, query: dict, ref: dict) -> Matches:
         out = self.matcher(kpts0=query["keypoints_work"][None], desc0=query["descriptors"][None],
                            desc1=ref["descriptors"][None], scales0=query["scales"][None])
         m0, s0, refined = out["matches0"][0], out["mscores0"][0], out["kpts0_refined"][0]
@@ -277,8 +330,10 @@ def _fixed_image_size(model: OnnxModel, input_name: str | None = None) -> tuple[
     return None
 
 
-class DenseMatcher:
+class DenseMatcher(Matcher):
     """RoMa-style dense matcher graph: `query [1,3,H,W]`, `refs [B,3,H,W]` -> warp + certainty."""
+
+    dense = True
 
     default_conf = {
         "resolution": None,  # (H, W) fed to the graph when its input is dynamic; fixed graphs use theirs
@@ -313,13 +368,17 @@ class DenseMatcher:
                 self._cache[index] = t
         return t
 
-    def is_cached(self, index: int, max_size=None) -> bool:
+    def is_cached(self, index: int) -> bool:
         with self._cache_lock:
             return index in self._cache
 
     def cache_bytes(self) -> int:
         with self._cache_lock:
             return sum(t.nbytes for t in self._cache.values())
+
+    def warm_up(self, indices: list[int]) -> None:
+        for i in indices:
+            self._ref_tensor(i, None)
 
     def match_many(self, query: dict, indices: list[int], images: dict[int, np.ndarray] | None = None) -> list[Matches]:
         """Matches of the query against each map image in `indices` (graph runs in batches)."""
@@ -333,9 +392,6 @@ class DenseMatcher:
             for b, index in enumerate(chunk):
                 results.append(self._sample(out, b, query["wh"], self.maps.size(index)))
         return results
-
-    def match(self, query: dict, index: int, image: np.ndarray | None = None) -> Matches:
-        return self.match_many(query, [index], {index: image} if image is not None else None)[0]
 
     def _sample(self, out: dict, b: int, query_wh, map_wh) -> Matches:
         rng = np.random.default_rng(self.conf["seed"])
@@ -373,12 +429,30 @@ PIPELINES = {
 DENSE_PIPELINES = {"roma": "roma", "tiny_roma": "tiny_roma"}
 
 
-def build_matcher(name: str, load, maps: MapImageSource, conf: dict | None = None):
-    """Matcher pipeline `name` with models from `load(model_name) -> OnnxModel`."""
+def matcher_class(name: str) -> type[Matcher]:
+    """The `Matcher` class of pipeline `name` (its `default_conf` and `dense` flag). ModelError if unknown."""
     if name in DENSE_PIPELINES:
-        return DenseMatcher(load(DENSE_PIPELINES[name]), maps, conf)
+        return DenseMatcher
     if name not in PIPELINES:
         raise ModelError(f"unknown matcher {name!r}; known: {', '.join([*PIPELINES, *DENSE_PIPELINES])}")
+    return XFeatStarMatcher if name == "xfeat*" else SparseMatcher
+
+
+def matcher_models(name: str) -> list[str]:
+    """Names of the models pipeline `name` loads (manifest entries), in load order."""
+    matcher_class(name)  # unknown name: ModelError
+    if name in DENSE_PIPELINES:
+        return [DENSE_PIPELINES[name]]
+    return [m for m in PIPELINES[name] if m]
+
+
+def build_matcher(name: str, load, maps, conf: dict | None = None, where: str = "matching") -> Matcher:
+    """Matcher pipeline `name` over `maps`, with models from `load(model_name) -> OnnxModel`. `conf` is merged
+    strictly with the class's `default_conf` first (an unknown or mistyped option is an InputError naming
+    `where.key` before any model is loaded)."""
+    cls = matcher_class(name)
+    conf = merge_conf(cls.default_conf, conf, where, name=f"{name} matcher")
+    if cls is DenseMatcher:
+        return DenseMatcher(load(DENSE_PIPELINES[name]), maps, conf)
     ext, mat = PIPELINES[name]
-    cls = XFeatStarMatcher if name == "xfeat*" else SparseMatcher
     return cls(load(ext), load(mat) if mat else None, maps, conf)

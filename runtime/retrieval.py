@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 from imloc.core.errors import InputError, ModelError
 from imloc.runtime.images import resize_image, to_rgb8, to_tensor
-from imloc.runtime.models import PROVIDERS, OnnxModel, read_manifest
+from imloc.runtime.manifest import read_manifest
+from imloc.runtime.models import PROVIDERS, OnnxModel
 
 
 def policy_size(policy: dict, width: int, height: int) -> tuple[int, int]:
@@ -31,11 +32,6 @@ def policy_size(policy: dict, width: int, height: int) -> tuple[int, int]:
     else:
         raise ModelError(f"unknown retrieval resize mode {mode!r} (expected 'longest_side' or 'fixed')")
     return max(multiple, round(w / multiple) * multiple), max(multiple, round(h / multiple) * multiple)
-
-
-def read_models(models_dir: str | os.PathLike) -> dict:
-    """The validated manifest of a models folder as a dict (every listed graph checked against its sha256)."""
-    return read_manifest(models_dir)
 
 
 def retrieval_models(manifest: dict) -> list[str]:
@@ -71,7 +67,7 @@ class Retriever:
     """A retrieval graph of a models folder: `describe(image) -> float32 [D]` (L2-normalised)."""
 
     def __init__(self, models_dir: str | os.PathLike, name: str | None = None, providers=None, threads: int = 0):
-        manifest = read_models(models_dir)
+        manifest = read_manifest(models_dir)
         self.name = name or default_retrieval_name(manifest)
         spec = manifest["models"].get(self.name)
         if spec is None:

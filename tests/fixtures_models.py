@@ -17,11 +17,11 @@ FIXTURE_MODELS = ["xfeat", "lighterglue", "disk", "lightglue", "xfeat_gem_pyr"] 
 
 def _export_missing(folder: Path, names: list[str]) -> Path:
     from imloc.export.onnx_export import export_model
-    from imloc.runtime.manifest import load_manifest
+    from imloc.runtime.manifest import read_manifest
 
     have = set()
     if (folder / "manifest.json").is_file():
-        have = set(load_manifest(folder)["models"])
+        have = set(read_manifest(folder)["models"])
     for name in names:
         if name not in have:
             export_model(name, folder, log=lambda m: None)

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from imloc.core.atomic import atomic_open, atomic_path
 from imloc.core.jsonio import emit_json
-from imloc.export.manifest import update_manifest
 from imloc.maps import builder
 from imloc.maps.presets import MapSettings
+from imloc.runtime.manifest import update_manifest
 from imloc.tools.evaluation.results import write_results
 from maps_testdata import make_frames
 

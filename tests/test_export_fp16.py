@@ -5,11 +5,11 @@ import onnx
 import onnxruntime as ort
 from imloc.export.onnx_export import to_float16
 from imloc.export.parity import load_rgb, to_input
-from imloc.runtime.manifest import load_manifest
+from imloc.runtime.manifest import read_manifest
 
 
 def test_xfeat_fp16_keeps_io_and_keypoints(models_dir, seven_scenes):
-    entry = load_manifest(models_dir)["models"]["xfeat"]
+    entry = read_manifest(models_dir)["models"]["xfeat"]
     model = onnx.load(str(models_dir / entry["file"]))
     half = to_float16(model)
     onnx.checker.check_model(half)

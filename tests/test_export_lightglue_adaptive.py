@@ -10,7 +10,8 @@ from imloc.core.errors import InputError, ModelError
 from imloc.export.onnx_export import export_model
 from imloc.export.parity import ReferenceMatcher, compare_matcher, load_rgb, to_input
 from imloc.runtime.lightglue_adaptive import AdaptiveLightGlue, confidence_threshold
-from imloc.runtime.manifest import load_manifest, open_session
+from imloc.runtime.manifest import read_manifest
+from imloc.runtime.models import open_session
 
 FRAMES = ("frame-000000", "frame-000012")
 NAMES = {"lightglue_adaptive": ("lightglue", "disk"), "lighterglue_adaptive": ("lighterglue", "xfeat")}
@@ -78,7 +79,7 @@ def check_adaptive(adaptive_dir, models_dir, seven_scenes, name, top):
 def test_adaptive_matches_upstream(adaptive_dir, models_dir, seven_scenes, name):
     """Same indices and layer count as upstream adaptive torch; pruning and (LightGlue) early exit happen."""
     stats, feeds = check_adaptive(adaptive_dir, models_dir, seven_scenes, name, top=1024)
-    n_layers = load_manifest(adaptive_dir)["models"][name]["config"]["n_layers"]
+    n_layers = read_manifest(adaptive_dir)["models"][name]["config"]["n_layers"]
     assert stats["points0"][-1] < feeds["kpts0"].shape[1] and stats["points1"][-1] < feeds["kpts1"].shape[1], stats
     if name == "lightglue_adaptive":  # upstream's XFeat LighterGlue has early exit off (depth_confidence -1)
         assert stats["stopped_early"] and stats["layers"] < n_layers, stats
@@ -93,7 +94,7 @@ def test_adaptive_matches_upstream_all_keypoints(adaptive_dir, models_dir, seven
 
 
 def test_manifest_parts(adaptive_dir):
-    models = load_manifest(adaptive_dir)["models"]
+    models = read_manifest(adaptive_dir)["models"]
     for name in NAMES:
         conf = models[name]["config"]
         n = conf["n_layers"]

@@ -5,13 +5,12 @@ import shutil
 
 import pytest
 from imloc.core.errors import ModelError
-from imloc.export.manifest import empty_manifest, update_manifest
-from imloc.runtime.manifest import load_manifest, model_entry
+from imloc.runtime.manifest import empty_manifest, model_entry, read_manifest, update_manifest
 from imloc.tools.cli import main
 
 
 def test_fixture_manifest_is_complete(models_dir):
-    manifest = load_manifest(models_dir)
+    manifest = read_manifest(models_dir)
     for name, kind in [("xfeat", "extractor"), ("lighterglue", "matcher"), ("disk", "extractor"),
                        ("lightglue", "matcher")]:
         entry = model_entry(manifest, name)
@@ -25,7 +24,7 @@ def test_fixture_manifest_is_complete(models_dir):
 
 
 def copy_models(models_dir, tmp_path, names=("xfeat",)):
-    manifest = load_manifest(models_dir, verify=False)
+    manifest = read_manifest(models_dir, verify=False)
     manifest["models"] = {n: manifest["models"][n] for n in names}
     for n in names:
         shutil.copy(models_dir / manifest["models"][n]["file"], tmp_path)
@@ -35,17 +34,17 @@ def copy_models(models_dir, tmp_path, names=("xfeat",)):
 
 def test_tampered_graph_is_rejected(models_dir, tmp_path):
     manifest = copy_models(models_dir, tmp_path)
-    load_manifest(tmp_path)
+    read_manifest(tmp_path)
     graph = tmp_path / manifest["models"]["xfeat"]["file"]
     data = bytearray(graph.read_bytes())
     data[len(data) // 2] ^= 0xFF
     graph.write_bytes(bytes(data))
     with pytest.raises(ModelError, match="sha256"):
-        load_manifest(tmp_path)
-    load_manifest(tmp_path, verify=False)  # structure alone is fine
+        read_manifest(tmp_path)
+    read_manifest(tmp_path, verify=False)  # structure alone is fine
     graph.unlink()
     with pytest.raises(ModelError, match="missing"):
-        load_manifest(tmp_path)
+        read_manifest(tmp_path)
 
 
 @pytest.mark.parametrize(
@@ -60,12 +59,12 @@ def test_tampered_graph_is_rejected(models_dir, tmp_path):
 def test_bad_manifests_are_named(tmp_path, text, match):
     (tmp_path / "manifest.json").write_text(text)
     with pytest.raises(ModelError, match=match):
-        load_manifest(tmp_path)
+        read_manifest(tmp_path)
 
 
 def test_missing_manifest(tmp_path):
     with pytest.raises(ModelError, match="imloc export"):
-        load_manifest(tmp_path)
+        read_manifest(tmp_path)
 
 
 def test_update_keeps_other_entries(tmp_path):
@@ -73,7 +72,7 @@ def test_update_keeps_other_entries(tmp_path):
              "sha256": "0" * 64}
     update_manifest(tmp_path, {"r1": entry})
     update_manifest(tmp_path, {"r2": dict(entry, file="r2.onnx")})
-    manifest = load_manifest(tmp_path, verify=False)
+    manifest = read_manifest(tmp_path, verify=False)
     assert set(manifest["models"]) == {"r1", "r2"}
     assert manifest["format"] == empty_manifest()["format"]
     assert not list(tmp_path.glob("*.tmp"))
@@ -122,7 +121,7 @@ def test_cli_export_writes_graph_and_manifest(tmp_path, capsys):
 
     assert main(["export", "xfeat", "--num-keypoints", "512", "--no-pad", "--out", str(tmp_path)]) == 0
     assert "wrote" in capsys.readouterr().out
-    entry = model_entry(load_manifest(tmp_path), "xfeat")
+    entry = model_entry(read_manifest(tmp_path), "xfeat")
     assert entry["config"]["num_keypoints"] == 512 and entry["padded_convs"] == 0
     assert entry["outputs"][0]["shape"] == [1, 512, 2] and entry["inputs"][0]["shape"] == [1, 3, "H", "W"]
     assert entry["dynamic_axes"] == {"image": {"2": "H", "3": "W"}}

@@ -9,7 +9,7 @@ import pytest
 import torch
 from imloc.core.errors import ModelError
 from imloc.export.padding import misaligned_convs, pad_conv_channels
-from imloc.runtime.manifest import load_manifest
+from imloc.runtime.manifest import read_manifest
 from torch import nn
 
 
@@ -75,7 +75,7 @@ def test_exported_xfeat_has_only_aligned_convs_and_same_outputs(models_dir, seve
     from imloc.export.onnx_export import export_model
     from imloc.export.parity import load_rgb, to_input
 
-    entry = load_manifest(models_dir)["models"]["xfeat"]
+    entry = read_manifest(models_dir)["models"]["xfeat"]
     padded = onnx.load(str(models_dir / entry["file"]))
     assert entry["padded_convs"] > 0
     assert misaligned_convs(padded) == []

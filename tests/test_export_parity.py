@@ -14,7 +14,8 @@ from imloc.export.parity import (
     load_rgb,
     to_input,
 )
-from imloc.runtime.manifest import load_manifest, open_session
+from imloc.runtime.manifest import read_manifest
+from imloc.runtime.models import open_session
 
 FRAMES = ("frame-000000", "frame-000012")
 EXTRACTORS = {"xfeat": ReferenceXFeat, "disk": ReferenceDISK}
@@ -34,7 +35,7 @@ def extracted(models_dir, seven_scenes, name):
 
 @pytest.mark.parametrize("name", ["xfeat", "disk"])
 def test_extractor_matches_torch(models_dir, seven_scenes, name):
-    manifest = load_manifest(models_dir)
+    manifest = read_manifest(models_dir)
     conf = manifest["models"][name]["config"]
     reference = EXTRACTORS[name](None, conf["num_keypoints"])
     for image, out in zip(frames(seven_scenes)[:1], extracted(models_dir, seven_scenes, name)):
@@ -49,7 +50,7 @@ def test_extractor_matches_torch(models_dir, seven_scenes, name):
 
 
 def check_matcher(models_dir, seven_scenes, name, top):
-    manifest = load_manifest(models_dir)
+    manifest = read_manifest(models_dir)
     extractor = manifest["models"][name]["config"]["pairs_with"]
     feats = []
     for k, s, d in extracted(models_dir, seven_scenes, extractor):

@@ -24,9 +24,9 @@ from imloc.export.models.roma_export import (  # noqa: E402
     conv_channel_report,
     export_dense_matcher,
     float64_report,
-    ort_session,
     run_ort,
 )
+from imloc.runtime.models import create_session  # noqa: E402
 from roma_helpers import load_frames, random_state  # noqa: E402
 
 REDUCED = {
@@ -116,7 +116,7 @@ def test_onnx_parity_on_7scenes(checkpoints, seven_scenes, tmp_path):
     assert padded > 0
     assert conv_channel_report(path) == []
     assert float64_report(path) == []
-    got = run_ort(ort_session(path), images[:1], images[1:])
+    got = run_ort(create_session(path), images[:1], images[1:])
     with torch.no_grad():
         want = model({"query": torch.from_numpy(images[:1]), "refs": torch.from_numpy(images[1:])})
     for key in ("warp", "certainty", "warp_rev", "certainty_rev"):
@@ -188,7 +188,7 @@ def test_full_size_onnx_parity(seven_scenes, tmp_path):
     path = tmp_path / "roma.onnx"
     padded = export_dense_matcher(model, path, up, up)
     assert padded > 0 and conv_channel_report(path) == [] and float64_report(path) == []
-    got = run_ort(ort_session(path), images[:1], images[1:])
+    got = run_ort(create_session(path), images[:1], images[1:])
     with torch.no_grad():
         want = model({"query": torch.from_numpy(images[:1]), "refs": torch.from_numpy(images[1:])})
     diffs = {k: float(np.abs(got[k] - want[k].numpy()).max()) for k in got}
@@ -225,7 +225,7 @@ def test_full_size_registry_export(seven_scenes, tmp_path):
     Measured 8.4 min and 13.8 GB peak RSS on a shared 2-core machine (the export 4-7 min of it)."""
     import onnx
     from imloc.export.padding import misaligned_convs
-    from imloc.runtime.manifest import load_manifest, model_entry
+    from imloc.runtime.manifest import model_entry, read_manifest
     from imloc.tools.cli import main
 
     model = build_roma()
@@ -237,7 +237,7 @@ def test_full_size_registry_export(seven_scenes, tmp_path):
     out = tmp_path / "models"
     assert main(["export", "roma", "--weights", str(weights), "--out", str(out)]) == 0
 
-    entry = model_entry(load_manifest(out), "roma")  # also verifies the graph's sha256
+    entry = model_entry(read_manifest(out), "roma")  # also verifies the graph's sha256
     assert entry["kind"] == "dense_matcher" and entry["resolution"] == [864, 864] and entry["precision"] == "fp32"
     assert entry["config"]["coarse_res"] == [560, 560] and entry["config"]["upsample_res"] == [864, 864]
     assert entry["config"]["gp"]["solver"] == "cg" and entry["weights"] == "roma_outdoor.pth"
@@ -250,7 +250,7 @@ def test_full_size_registry_export(seven_scenes, tmp_path):
     del graph
 
     images = load_frames(seven_scenes, ["frame-000100", "frame-000125"], (864, 864))
-    got = run_ort(ort_session(path), images[:1], images[1:])
+    got = run_ort(create_session(path), images[:1], images[1:])
     model = load_roma(weights, dinov2)
     with torch.no_grad():
         want = model({"query": torch.from_numpy(images[:1]), "refs": torch.from_numpy(images[1:])})

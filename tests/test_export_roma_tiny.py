@@ -16,10 +16,10 @@ from imloc.export.models.roma_export import (  # noqa: E402
     conv_channel_report,
     export_dense_matcher,
     float64_report,
-    ort_session,
     run_ort,
 )
 from imloc.export.models.tiny_roma import build_tiny_roma, load_tiny_roma  # noqa: E402
+from imloc.runtime.models import create_session  # noqa: E402
 from roma_helpers import load_frames, random_state  # noqa: E402
 
 
@@ -96,7 +96,7 @@ def test_onnx_parity_on_7scenes(tiny_checkpoint, seven_scenes, tmp_path):
     assert conv_channel_report(onnx_path) == []  # the padded graph is checked against torch below
     assert float64_report(onnx_path) == []
 
-    got = run_ort(ort_session(onnx_path), images[:1], images[1:])
+    got = run_ort(create_session(onnx_path), images[:1], images[1:])
     with torch.no_grad():
         want = model({"query": torch.from_numpy(images[:1]), "refs": torch.from_numpy(images[1:])})
     reliable = argmax_reliable(model, images)
@@ -112,7 +112,7 @@ def test_onnx_parity_on_7scenes(tiny_checkpoint, seven_scenes, tmp_path):
     h, w = size
     assert np.allclose(got["warp"][0, 0, 0, :2], [-1 + 1 / w, -1 + 1 / h], atol=1e-6)
     # a different batch size runs through the same graph (B is dynamic)
-    one = run_ort(ort_session(onnx_path), images[:1], images[2:3])
+    one = run_ort(create_session(onnx_path), images[:1], images[2:3])
     assert np.abs(one["warp"][0] - got["warp"][1]).max() <= 1e-4
 
 
@@ -123,12 +123,12 @@ def test_registry_export_at_560(tiny_checkpoint, seven_scenes, tmp_path):
     as in test_onnx_parity_on_7scenes)."""
     import onnx
     from imloc.export.padding import misaligned_convs
-    from imloc.runtime.manifest import load_manifest, model_entry
+    from imloc.runtime.manifest import model_entry, read_manifest
     from imloc.tools.cli import main
 
     out = tmp_path / "models"
     assert main(["export", "tiny_roma", "--weights", str(tiny_checkpoint), "--out", str(out)]) == 0
-    entry = model_entry(load_manifest(out), "tiny_roma")
+    entry = model_entry(read_manifest(out), "tiny_roma")
     assert entry["kind"] == "dense_matcher" and entry["resolution"] == [560, 560] and entry["padded_convs"] > 0
     assert entry["config"]["internal_multiple"] == 32 and entry["config"]["exact_softmax"] is False
     assert [io["shape"] for io in entry["inputs"]] == [[1, 3, 560, 560], ["B", 3, 560, 560]]
@@ -137,7 +137,7 @@ def test_registry_export_at_560(tiny_checkpoint, seven_scenes, tmp_path):
 
     images = load_frames(seven_scenes, ["frame-000100", "frame-000110", "frame-000125"], (560, 560))
     model = load_tiny_roma(tiny_checkpoint)
-    got = run_ort(ort_session(path), images[:1], images[1:])
+    got = run_ort(create_session(path), images[:1], images[1:])
     with torch.no_grad():
         want = model({"query": torch.from_numpy(images[:1]), "refs": torch.from_numpy(images[1:])})
     reliable = argmax_reliable(model, images)

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 from imloc.export.onnx_export import export_model
 from imloc.export.parity import ReferenceXFeatStar, compare_match_sets, load_rgb, onnx_xfeat_star, to_input
-from imloc.runtime.manifest import load_manifest, open_session
+from imloc.runtime.manifest import read_manifest
+from imloc.runtime.models import open_session
 
 pytestmark = pytest.mark.slow  # two more exports and a torch XFeat* run: ~30 s on 2 cores
 
@@ -18,7 +19,7 @@ def dense_dir(tmp_path_factory):
 
 
 def test_xfeat_star_matches_upstream(dense_dir, seven_scenes):
-    manifest = load_manifest(dense_dir)
+    manifest = read_manifest(dense_dir)
     k = manifest["models"]["xfeat_dense"]["config"]["num_keypoints"]
     assert manifest["models"]["xfeat_dense"]["outputs"][0]["shape"] == [1, k, 2]
     ex, mt = (open_session(dense_dir, n, manifest) for n in ("xfeat_dense", "xfeat_dense_match"))

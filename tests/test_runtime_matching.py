@@ -1,12 +1,23 @@
 """Matching pipelines with stand-in models: coordinate frames, filtering, caching, dense sampling."""
 
+import re
 import threading
 
 import numpy as np
 import onnx
 import pytest
-from imloc.core.errors import ModelError
-from imloc.runtime.matching import DenseMatcher, SparseMatcher, build_matcher, rescale_xy, working_size
+from imloc.core.errors import InputError, ModelError
+from imloc.runtime.matching import (
+    DENSE_PIPELINES,
+    PIPELINES,
+    DenseMatcher,
+    Matcher,
+    SparseMatcher,
+    build_matcher,
+    matcher_models,
+    rescale_xy,
+    working_size,
+)
 from imloc.runtime.models import OnnxModel
 from onnx import TensorProto, helper, numpy_helper
 
@@ -94,7 +105,7 @@ def test_sparse_matches_in_query_and_stored_map_grids(glue):
     matcher.match(query, 0)
     assert maps.reads == 1 and ext.calls == 2  # map features cached: one map read, query + map extraction
     # both sides at the map images' working size (280), whatever the query's: one cache entry serves any query
-    assert matcher.is_cached(0, 280) and matcher.cache_bytes() > 0
+    assert matcher.working_max_size == 280 and matcher.is_cached(0) and matcher.cache_bytes() > 0
     matcher.match(matcher.extract_query(np.zeros((150, 200, 3), np.uint8)), 0)
     assert maps.reads == 1 and ext.calls == 3
 
@@ -240,3 +251,29 @@ def test_mutual_nn_strict_threshold_only_with_enough_strict_matches(strict, min_
     m = matcher.match(matcher.extract_query(np.ones((210, 280, 3), np.uint8)), 0)
     np.testing.assert_allclose(m.query_xy, FRACTIONS[kept] * [280, 210] - 0.5, atol=1e-4)
     np.testing.assert_allclose(m.confidence, TiltedExtractor.COS[kept], atol=1e-6)
+
+
+@pytest.mark.parametrize(("name", "bad"), [("xfeat+mnn", "min_certainty"), ("roma", "min_cossim"),
+                                           ("xfeat*", "batch_size")])
+def test_build_matcher_checks_options_before_loading(name, bad):
+    loaded = []
+    with pytest.raises(InputError, match=rf"unknown {re.escape(name)} matcher option config\.matching\.{bad}\b"):
+        build_matcher(name, loaded.append, FakeMaps(), {bad: 1}, "config.matching")
+    assert loaded == []  # no model touched
+    assert matcher_models(name) == [m for m in (*PIPELINES.get(name, ()), DENSE_PIPELINES.get(name)) if m]
+
+
+def test_one_interface_prefetch_and_warm_up(tmp_path):
+    """Sparse and dense matchers answer the same calls: after warm_up nothing is decoded again."""
+    sparse_maps, dense_maps = FakeMaps(), DenseMaps({0: 200, 1: 200, 2: 200})
+    matchers = [build_matcher("xfeat+mnn", lambda n: FakeExtractor(), sparse_maps, {"size_multiple": 1}),
+                DenseMatcher(OnnxModel(_dense_graph(tmp_path / "dense.onnx"), device="cpu"), dense_maps)]
+    for matcher, maps in zip(matchers, (sparse_maps, dense_maps)):
+        assert isinstance(matcher, Matcher) and matcher.dense == isinstance(matcher, DenseMatcher)
+        assert sorted(matcher.prefetch([0, 2])) == [0, 2] and maps.reads == 2
+        matcher.warm_up([0, 1, 2])
+        assert maps.reads == 5 and matcher.prefetch([0, 1, 2]) == {} and matcher.cache_bytes() > 0
+        query = matcher.extract_query(np.zeros((60, 80, 3), np.uint8))
+        many = matcher.match_many(query, [2, 0])
+        one = [matcher.match(query, i) for i in (2, 0)]
+        assert maps.reads == 5 and all(np.array_equal(a.map_xy, b.map_xy) for a, b in zip(many, one))

@@ -153,8 +153,7 @@ def test_export_without_names_is_what_the_defaults_use(room, dataset, tmp_path):
     """`imloc export` with no MODEL exports the default set; a folder holding only it packs and localizes."""
     import shutil
 
-    from imloc.export.manifest import update_manifest
-    from imloc.runtime.models import read_manifest
+    from imloc.runtime.manifest import read_manifest, update_manifest
     from imloc.tools.cmd_export import default_models
 
     listing, _, models = room

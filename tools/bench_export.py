@@ -76,7 +76,8 @@ def run(args: argparse.Namespace) -> int:
     from imloc.export import parity
     from imloc.export.onnx_export import export_model
     from imloc.export.registry import get_spec
-    from imloc.runtime.manifest import load_manifest, open_session
+    from imloc.runtime.manifest import read_manifest
+    from imloc.runtime.models import open_session
 
     names = [n for n in args.models.split(",") if n]
     for n in names:
@@ -92,13 +93,13 @@ def run(args: argparse.Namespace) -> int:
 
     tmp = tempfile.TemporaryDirectory(prefix="imloc-bench-export-")
     models_dir = Path(args.models_dir) if args.models_dir else Path(tmp.name)
-    have = set(load_manifest(models_dir)["models"]) if (models_dir / "manifest.json").exists() else set()
+    have = set(read_manifest(models_dir)["models"]) if (models_dir / "manifest.json").exists() else set()
     needed = set(names) | {get_spec(n).pairs_with for n in names if get_spec(n).kind == "matcher"}
     if needed & set(XFEAT_STAR):
         needed |= set(XFEAT_STAR)
     for n in tqdm(sorted(needed - have), desc="exporting", disable=not needed - have):
         export_model(n, models_dir, log=lambda m: None)
-    manifest = load_manifest(models_dir)
+    manifest = read_manifest(models_dir)
 
     results = []
     features: dict[str, list] = {}

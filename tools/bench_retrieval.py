@@ -137,12 +137,13 @@ def torch_reference_ms(name: str, image: np.ndarray, repeats: int = 5) -> float 
 
 def run(args: argparse.Namespace) -> int:
     from imloc.runtime.images import resize_image
-    from imloc.runtime.retrieval import Retriever, default_retrieval_name, read_models, retrieval_models
+    from imloc.runtime.manifest import read_manifest
+    from imloc.runtime.retrieval import Retriever, default_retrieval_name, retrieval_models
 
     data = Path(args.data)
     if not (data / "frames").is_dir():
         raise DatasetError(f"7-Scenes data not found at {data} (pass --data)")
-    manifest = read_models(args.models)
+    manifest = read_manifest(args.models)
     names = args.model or retrieval_models(manifest)
     if not names:
         raise ModelError(f"models folder {args.models} has no retrieval model (run `imloc export` first)")

@@ -173,10 +173,11 @@ def pack_map(scene_list: Path, out: Path, preset: str) -> Path:
 def ensure_descriptors(map_path: Path, models_dir: Path, device: str) -> None:
     from imloc.maps.container import open_map
     from imloc.runtime import retrieval
+    from imloc.runtime.manifest import read_manifest
 
     with open_map(map_path) as reader:
         have = set(reader.descriptor_sets)
-    name = retrieval.default_retrieval_name(retrieval.read_models(models_dir))
+    name = retrieval.default_retrieval_name(read_manifest(models_dir))
     if name not in have:
         retrieval.compute_map_descriptors(map_path, models_dir, name, progress=True, providers=device)
 

@@ -33,7 +33,7 @@ def missing_models(models_dir: Path, names: list[str]) -> list[str]:
     """`names` (RETRIEVAL for any retrieval model) that the models folder lacks, in order."""
     models = {}
     if (Path(models_dir) / "manifest.json").is_file():
-        from imloc.runtime.models import read_manifest
+        from imloc.runtime.manifest import read_manifest
 
         models = read_manifest(models_dir)["models"]
     have = set(models) | {n.replace("-", "_") for n in models}

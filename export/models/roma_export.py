@@ -62,19 +62,8 @@ def export_dense_matcher(matcher: nn.Module, path: str | Path, height: int, widt
     return changed
 
 
-def ort_session(path: str | Path, threads: int = 0):
-    import onnxruntime as ort
-
-    opts = ort.SessionOptions()
-    if threads:
-        opts.intra_op_num_threads = threads
-    try:
-        return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-    except Exception as e:  # ORT raises its own exception types
-        raise ModelError(f"ONNX Runtime cannot load {path}: {e}") from None
-
-
 def run_ort(session, query: np.ndarray, refs: np.ndarray) -> dict[str, np.ndarray]:
+    """Outputs of a dense-matcher `session` (`imloc.runtime.models.create_session`) by name."""
     outs = session.run(OUTPUT_NAMES, {"query": query.astype(np.float32), "refs": refs.astype(np.float32)})
     return dict(zip(OUTPUT_NAMES, outs))
 

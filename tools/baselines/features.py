@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 from imloc.core.errors import InputError
-from imloc.runtime.matching import FrameImageSource, Matches, SparseMatcher, build_matcher
+from imloc.runtime.matching import FrameImageSource, Matches, SparseMatcher, build_matcher, matcher_class
 
 # The baselines at their own best mutual-NN threshold, XFeat's 0.82: the product's strict 0.9 pairs cost the hloc-style
 # map points and recall (7-Scenes s50 recall 0.900 -> 0.817, docs/RESULTS.md "Matcher threshold")
@@ -18,10 +18,10 @@ BASELINE_MATCHING = {"min_cossim": 0.82, "strict_cossim": None}
 
 def build_frame_matcher(name: str, load, frames: list, conf: dict | None = None) -> SparseMatcher:
     """The runtime's matcher pipeline `name` over dataset frames. Only sparse pipelines keep keypoints."""
-    matcher = build_matcher(name, load, FrameImageSource(frames), {**BASELINE_MATCHING, **(conf or {})})
-    if not isinstance(matcher, SparseMatcher):
+    if matcher_class(name).dense:  # before any model is loaded
         raise InputError(f"the structure-based baselines need a sparse matcher (keypoints), not {name!r}")
-    return matcher
+    return build_matcher(name, load, FrameImageSource(frames), {**BASELINE_MATCHING, **(conf or {})},
+                         "baseline.matching")
 
 
 class KeypointIndex:
