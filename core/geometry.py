@@ -75,8 +75,27 @@ class Camera:
         return (0.0, 0.0, 0.0, 0.0)
 
     @property
+    def dist_coeffs(self) -> np.ndarray:
+        """`distortion` as the float64 vector OpenCV's functions take (the one place it is built)."""
+        return np.array(self.distortion, dtype=np.float64)
+
+    @property
     def has_distortion(self) -> bool:
         return any(v != 0 for v in self.distortion)
+
+    def undistort_points(self, xy: np.ndarray) -> np.ndarray:
+        """Pixels `xy [N, 2]` of this camera -> float64 pixels `[N, 2]` of `without_distortion()` (the pinhole
+        with the same K: what `cv2.remap` of the image with this camera's tables gives, i.e. what maps store)."""
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        if not self.has_distortion:
+            return xy.copy()
+        import cv2  # here, not at the top: the rest of core stays free of OpenCV
+
+        # OpenCV's default is a fixed 5 iterations: up to 0.4 px off in the corners at k1 = -0.25 (640x480, f 500);
+        # the image side (cv2.initUndistortRectifyMap) is exact, so iterate to convergence to match it
+        criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-9)
+        K = self.K
+        return cv2.undistortPoints(xy.reshape(-1, 1, 2), K, self.dist_coeffs, None, None, K, criteria).reshape(-1, 2)
 
     def without_distortion(self) -> Camera:
         """The PINHOLE camera with the same size, focal lengths and principal point (what undistortion maps to)."""

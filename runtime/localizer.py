@@ -16,7 +16,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import cv2
 import numpy as np
 from imloc.core.config import merge_conf
 from imloc.core.errors import InputError, MapFormatError, ModelError
@@ -328,7 +327,7 @@ class Localizer:
         from imloc.runtime.pose import estimate_absolute_pose
 
         if camera.has_distortion:  # the solvers are pinhole: undistort the query points once
-            p2d, camera = _undistort(p2d, camera)
+            p2d, camera = camera.undistort_points(p2d), camera.without_distortion()
         return estimate_absolute_pose(p2d, p3d, camera, w, self.ransac_options, backend=self.conf["ransac"]["backend"])
 
 
@@ -339,15 +338,3 @@ def inlier_spread(xy: np.ndarray, width: int, height: int) -> float:
     lo, hi = np.percentile(xy, [10, 90], axis=0)
     return float(min((hi[0] - lo[0]) / width, (hi[1] - lo[1]) / height))
 
-
-# OpenCV's default is a fixed 5 iterations: up to 0.4 px off in the corners at k1 = -0.25 (640x480, f 500); the map
-# side (cv2.initUndistortRectifyMap) is exact, so iterate to convergence to put both in the same pinhole.
-UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-9)
-
-
-def _undistort(xy: np.ndarray, camera: Camera) -> tuple[np.ndarray, Camera]:
-    """Query pixels of a distorted camera -> pixels of the pinhole with the same K (what the map stores)."""
-    K = camera.K
-    und = cv2.undistortPoints(xy.reshape(-1, 1, 2).astype(np.float64), K, np.asarray(camera.distortion, np.float64),
-                              None, None, K, UNDISTORT_CRITERIA)
-    return und.reshape(-1, 2), camera.without_distortion()

@@ -139,17 +139,16 @@ def test_query_undistortion_inverts_the_lens_exactly():
     default 5 iterations leave 0.4 px there) and for a query the localizer downscales first."""
     import cv2
     from imloc.runtime.images import resize_to_max_size
-    from imloc.runtime.localizer import _undistort
 
     cam = Camera("OPENCV", 640, 480, (500.0, 500.0, 319.5, 239.5, -0.25, 0.05, 0.001, -0.001))
     rng = np.random.default_rng(0)
     rays = np.c_[rng.uniform(-0.75, 0.75, (200, 2)), np.ones(200)]
-    xy = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), cam.K, np.array(cam.distortion))[0].reshape(-1, 2)
-    und, pin = _undistort(xy, cam)
+    xy = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), cam.K, cam.dist_coeffs)[0].reshape(-1, 2)
+    und = cam.undistort_points(xy)
     np.testing.assert_allclose(und, rays[:, :2] * 500.0 + [319.5, 239.5], atol=1e-6)
     _, small, scale = resize_to_max_size(np.zeros((480, 640, 3), np.uint8), cam, 320)
     assert small.model == "OPENCV" and small.distortion == cam.distortion
-    und_small, _ = _undistort((xy + 0.5) * scale - 0.5, small)
+    und_small = small.undistort_points((xy + 0.5) * scale - 0.5)
     np.testing.assert_allclose(und_small, (und + 0.5) * scale - 0.5, atol=1e-6)
 
 

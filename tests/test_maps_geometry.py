@@ -1,4 +1,5 @@
-"""Camera projection and unprojection (the pinhole part; pixel centres at integers), tested once here."""
+"""Camera projection, unprojection (the pinhole part; pixel centres at integers) and point undistortion, tested
+once here."""
 
 import numpy as np
 import pytest
@@ -42,3 +43,17 @@ def test_without_distortion_keeps_size_focal_and_principal_point():
     assert pin.model == "PINHOLE" and (pin.width, pin.height) == (cam.width, cam.height) and not pin.has_distortion
     np.testing.assert_array_equal(pin.K, cam.K)
     assert cam.has_distortion and cam.distortion == (-0.2, 0.05, 0.001, 0.0)
+
+
+def test_undistort_points():
+    cam = Camera("SIMPLE_RADIAL", 640, 480, (500.0, 319.5, 239.5, -0.1))
+    xy = np.array([[319.5, 239.5], [600.0, 400.0]])
+    und = cam.undistort_points(xy)
+    assert und.dtype == np.float64 and und.shape == (2, 2) and np.allclose(und[0], xy[0])
+    # re-distorting the undistorted point gives the original
+    c = np.array([319.5, 239.5])
+    x = (und[1] - c) / 500.0
+    np.testing.assert_allclose(x * (1 - 0.1 * (x**2).sum()) * 500.0 + c, xy[1], atol=1e-3)
+    np.testing.assert_array_equal(cam.dist_coeffs, [-0.1, 0.0, 0.0, 0.0])
+    pin = cam.without_distortion()
+    np.testing.assert_array_equal(pin.undistort_points(xy), xy)  # a pinhole camera: unchanged

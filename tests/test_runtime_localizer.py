@@ -3,8 +3,7 @@
 import numpy as np
 import pytest
 from imloc.core.errors import InputError
-from imloc.core.geometry import Camera
-from imloc.runtime.localizer import Prior, Result, _undistort, default_conf, merge_conf
+from imloc.runtime.localizer import Prior, Result, default_conf, merge_conf
 
 
 def test_merge_is_deep_and_strict():
@@ -42,17 +41,6 @@ def test_result_dict_and_center():
     d = r.to_dict()
     assert d["status"] == "low_inlier_support" and d["center"] == [-1.0, -2.0, -3.0]
     assert Result("no_retrieval_match").to_dict()["R"] is None
-
-
-def test_undistort_points():
-    cam = Camera("SIMPLE_RADIAL", 640, 480, (500.0, 319.5, 239.5, -0.1))
-    xy = np.array([[319.5, 239.5], [600.0, 400.0]])
-    und, pinhole = _undistort(xy, cam)
-    assert pinhole.model == "PINHOLE" and np.allclose(und[0], xy[0])
-    # re-distorting the undistorted point gives the original
-    c = np.array([319.5, 239.5])
-    x = (und[1] - c) / 500.0
-    np.testing.assert_allclose(x * (1 - 0.1 * (x**2).sum()) * 500.0 + c, xy[1], atol=1e-3)
 
 
 def test_inlier_spread_flags_huddled_inliers():

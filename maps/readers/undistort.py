@@ -25,16 +25,11 @@ from imloc.maps.readers.base import Dataset, Frame
 MAX_RECORDED_CAMERAS = 16  # distinct source cameras listed in the map's record (COLMAP may give one per image)
 
 
-def distortion_coefficients(camera: Camera) -> np.ndarray:
-    """OpenCV's (k1, k2, p1, p2) of `camera` as float64 (zeros for the pinhole models)."""
-    return np.array(camera.distortion, dtype=np.float64)
-
-
 @lru_cache(maxsize=8)
 def _remap_tables(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
     # Per camera, not per frame: a dataset has few cameras and the triangulation loads each image many times.
     return cv2.initUndistortRectifyMap(
-        camera.K, distortion_coefficients(camera), None, camera.K, (camera.width, camera.height), cv2.CV_32FC1
+        camera.K, camera.dist_coeffs, None, camera.K, (camera.width, camera.height), cv2.CV_32FC1
     )
 
 
