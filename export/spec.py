@@ -51,3 +51,20 @@ class ExportSpec:
 def image_example_inputs(conf: dict, resolution: tuple[int, int]) -> tuple[torch.Tensor, ...]:
     """Tracing input of a one-image graph: a random RGB image of `resolution` (h, w) in [0, 1]."""
     return (torch.rand(1, 3, *resolution),)
+
+
+def sparse_extractor_contract(size_multiple: int, keypoints: str, scores: str) -> dict:
+    """The `ExportSpec` fields every sparse extractor graph shares (xfeat, disk): image [1,3,H,W] (H, W dynamic,
+    multiples of `size_multiple`) -> keypoints [1,K,2], scores [1,K], descriptors [1,K,D] (K, D from the config);
+    `keypoints` and `scores` say what those outputs hold for this extractor."""
+    return dict(
+        kind="extractor",
+        example_inputs=image_example_inputs,
+        inputs=[IO("image", [1, 3, "H", "W"], "float32", f"RGB in [0, 1]; H and W multiples of {size_multiple}")],
+        outputs=[
+            IO("keypoints", [1, "{num_keypoints}", 2], "float32", keypoints),
+            IO("scores", [1, "{num_keypoints}"], "float32", scores),
+            IO("descriptors", [1, "{num_keypoints}", "{descriptor_dim}"], "float32", "L2-normalised descriptors"),
+        ],
+        dynamic_axes={"image": {2: "H", 3: "W"}},
+    )

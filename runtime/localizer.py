@@ -25,7 +25,7 @@ from imloc.runtime import lifting as lifting_mod
 from imloc.runtime.manifest import read_manifest
 from imloc.runtime.matching import MapImageSource, Matches, build_matcher
 from imloc.runtime.models import OnnxModel, load_model
-from imloc.runtime.status import LOCALIZER_STATUSES, Status
+from imloc.runtime.status import Status
 
 if TYPE_CHECKING:
     from imloc.runtime.lightglue_adaptive import AdaptiveLightGlue
@@ -66,7 +66,6 @@ default_conf = {
 REPROJ_ERROR_BY_DEPTH = {"triangulate": 4.0, "sensor": 8.0, "fused": 8.0}
 DEFAULT_REPROJ_ERROR = 8.0  # a map that does not say where its depth came from
 
-STATUSES = LOCALIZER_STATUSES  # Result.status is one of these (a str Enum: compare with the bare strings)
 STAGES = ("retrieval", "decode", "matching", "lifting", "ransac", "total")
 
 
@@ -87,7 +86,7 @@ class Prior:
 
 @dataclass
 class Result:
-    status: Status
+    status: Status  # one of status.LOCALIZER_STATUSES (a str Enum: compare with the bare strings)
     R: np.ndarray | None = None  # world-to-camera
     t: np.ndarray | None = None
     num_inliers: int = 0

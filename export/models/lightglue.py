@@ -249,12 +249,22 @@ MATCHER_AXES = {
 MATCHER_CONTRACT = dict(kind="matcher", example_inputs=example_inputs, inputs=MATCHER_INPUTS, outputs=MATCHER_OUTPUTS,
                         dynamic_axes=MATCHER_AXES)
 
-SPEC = ExportSpec(
-    name="lightglue",
-    build=lambda conf, weights: LightGlue(conf, weights).eval(),
-    default_conf=default_conf,
-    **MATCHER_CONTRACT,
-    shipped_weights=shipped_weights,
-    pairs_with="disk",
-    description="LightGlue for DISK (ICCV 2023), all layers, mutual check + threshold in the graph",
-)
+
+def matcher_spec(name: str, module: type, pairs_with: str, description: str, default_conf: dict | None = None,
+                 build=None, spec_type: type[ExportSpec] = ExportSpec, **fields) -> ExportSpec:
+    """The registry entry of a LightGlue-style matcher graph: `MATCHER_CONTRACT`, the weights `module` ships,
+    built as `module(conf, weights)` (or `build`) with `module.default_conf` (or `default_conf`)."""
+    return spec_type(
+        name=name,
+        build=build or (lambda conf, weights: module(conf, weights).eval()),
+        default_conf=module.default_conf if default_conf is None else default_conf,
+        **MATCHER_CONTRACT,
+        shipped_weights=module.shipped_weights,
+        pairs_with=pairs_with,
+        description=description,
+        **fields,
+    )
+
+
+SPEC = matcher_spec("lightglue", LightGlue, "disk",
+                    "LightGlue for DISK (ICCV 2023), all layers, mutual check + threshold in the graph")

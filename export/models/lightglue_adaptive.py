@@ -26,10 +26,10 @@ import torch.nn.functional as F
 from imloc.core.atomic import atomic_path
 from imloc.export.models import lighterglue, lightglue
 from imloc.export.models.lightglue import (
-    MATCHER_CONTRACT,
     MATCHER_OUTPUTS,
     cross_block,
     log_assignment,
+    matcher_spec,
     mutual_matches,
     normalize_keypoints,
     rotary,
@@ -236,16 +236,9 @@ class MultiGraphSpec(ExportSpec):
 
 
 def _spec(name: str, base: type, conf: dict, pairs_with: str, description: str) -> MultiGraphSpec:
-    return MultiGraphSpec(
-        name=name,
-        build=lambda c, w: base({k: v for k, v in c.items() if k not in ADAPTIVE_KEYS}, w).eval(),
-        default_conf=conf,
-        **MATCHER_CONTRACT,
-        shipped_weights=base.shipped_weights,
-        pairs_with=pairs_with,
-        description=description,
-        export_graphs=export_graphs,
-    )
+    return matcher_spec(name, base, pairs_with, description, default_conf=conf, spec_type=MultiGraphSpec,
+                        build=lambda c, w: base({k: v for k, v in c.items() if k not in ADAPTIVE_KEYS}, w).eval(),
+                        export_graphs=export_graphs)
 
 
 SPEC = _spec("lightglue_adaptive", lightglue.LightGlue, default_conf, "disk",
