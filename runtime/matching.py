@@ -438,14 +438,6 @@ def matcher_class(name: str) -> type[Matcher]:
     return XFeatStarMatcher if name == "xfeat*" else SparseMatcher
 
 
-def matcher_models(name: str) -> list[str]:
-    """Names of the models pipeline `name` loads (manifest entries), in load order."""
-    matcher_class(name)  # unknown name: ModelError
-    if name in DENSE_PIPELINES:
-        return [DENSE_PIPELINES[name]]
-    return [m for m in PIPELINES[name] if m]
-
-
 def build_matcher(name: str, load, maps, conf: dict | None = None, where: str = "matching") -> Matcher:
     """Matcher pipeline `name` over `maps`, with models from `load(model_name) -> OnnxModel`. `conf` is merged
     strictly with the class's `default_conf` first (an unknown or mistyped option is an InputError naming

@@ -8,13 +8,10 @@ import onnx
 import pytest
 from imloc.core.errors import InputError, ModelError
 from imloc.runtime.matching import (
-    DENSE_PIPELINES,
-    PIPELINES,
     DenseMatcher,
     Matcher,
     SparseMatcher,
     build_matcher,
-    matcher_models,
     rescale_xy,
     working_size,
 )
@@ -260,7 +257,6 @@ def test_build_matcher_checks_options_before_loading(name, bad):
     with pytest.raises(InputError, match=rf"unknown {re.escape(name)} matcher option config\.matching\.{bad}\b"):
         build_matcher(name, loaded.append, FakeMaps(), {bad: 1}, "config.matching")
     assert loaded == []  # no model touched
-    assert matcher_models(name) == [m for m in (*PIPELINES.get(name, ()), DENSE_PIPELINES.get(name)) if m]
 
 
 def test_one_interface_prefetch_and_warm_up(tmp_path):

@@ -45,9 +45,9 @@ def default_models() -> list[str]:
     from imloc.export.models.default_retrieval import DEFAULT_NAME
     from imloc.maps.depth.pipeline import default_conf as mapping_conf
     from imloc.runtime.localizer import default_conf as localizer_conf
-    from imloc.runtime.matching import PIPELINES
+    from imloc.tools.common import matcher_models
 
-    names = [m for matcher in (localizer_conf["matcher"], mapping_conf["matcher"]) for m in PIPELINES[matcher] if m]
+    names = [m for matcher in (localizer_conf["matcher"], mapping_conf["matcher"]) for m in matcher_models(matcher)]
     return list(dict.fromkeys([*names, DEFAULT_NAME]))
 
 
