@@ -21,7 +21,7 @@ class IO:
 @dataclass(frozen=True)
 class ExportSpec:
     name: str
-    kind: str  # extractor | matcher | dense_matcher | retrieval (docs/ARCHITECTURE.md)
+    kind: str  # extractor | matcher | dense_matcher | retrieval (docs/ARCHITECTURE.md "Model contracts")
     build: Callable[[dict, str | None], torch.nn.Module]  # (config, weights path or None) -> eval module
     default_conf: dict
     example_inputs: Callable[[dict, tuple[int, int]], tuple[torch.Tensor, ...]]  # (config, (H, W))

@@ -1,6 +1,6 @@
 """`models/manifest.json`, the one module that reads, validates and writes it (torch-free).
 
-Manifest format (docs/ARCHITECTURE.md, "Export"):
+Manifest format (docs/COMPONENTS.md, "Export"):
     {"format": "imloc-models", "version": 1, "models": {NAME: ENTRY, ...}}
 ENTRY: kind, file, opset, inputs, outputs (name, shape, dtype, meaning), resolution [H, W], config,
 sha256 (of the .onnx file), weights_sha256, package_version, precision, padded.

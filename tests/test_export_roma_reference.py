@@ -87,7 +87,7 @@ def test_tiny_roma_matches_reference(seven_scenes, tmp_path):
 def test_full_roma_matches_reference(seven_scenes, tmp_path):
     """Full-size architecture (ViT-L/14, 5 refiners) at RoMa's resolution, one reference run, two variants of
     ours: the exact solve (Cholesky, as romatch) must match to float precision; the exported CG solve within
-    the GP-solve error documented in docs/ARCHITECTURE.md."""
+    the GP-solve error table in docs/RESULTS.md."""
     python = reference_python()
     assert python
     coarse, up = (int(v) for v in os.environ.get("IMLOC_ROMA_REF_RES", "560,864").split(","))

@@ -169,7 +169,7 @@ def _measure_fill(seven_scenes, all_frames, fill):
 
 @pytest.mark.slow
 def test_hole_fill_choice(seven_scenes, all_frames):
-    """The measurement behind the default fill (docs/ARCHITECTURE.md).
+    """The measurement behind the default fill (docs/COMPONENTS.md, "Formats", 7scenes).
     Run with `pytest -m slow tests/test_readers_7scenes.py -k hole_fill -s` to print the numbers."""
     stats = {fill: _measure_fill(seven_scenes, all_frames, fill) for fill in ("nearest", "splat")}
     for fill, st in stats.items():

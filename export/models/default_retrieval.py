@@ -7,7 +7,7 @@ part of each channel separately (XFeat descriptors are signed; a plain GeM would
 "mean" takes the signed square root of the channel mean. Each cell's vector is L2-normalised, cells are
 concatenated, the result L2-normalised. With the default conf: (1 + 4) cells x 128 = 640 dims.
 
-Measured on 7-Scenes redkitchen (`imloc bench retrieval`): see docs/ARCHITECTURE.md, "Retrieval".
+Measured on 7-Scenes redkitchen (`imloc bench retrieval`): see docs/RESULTS.md, the retrieval table.
 """
 
 from __future__ import annotations

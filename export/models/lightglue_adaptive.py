@@ -9,7 +9,7 @@ fixed-depth graph computes for the same points.
 
 Manifest: one entry per graph (`NAME.encoder`, `NAME.layer{i}`, `NAME.assign{i}`, config `part_of: NAME`)
 and a parent entry `NAME` (kind matcher) whose file is a small JSON plan and whose config lists the parts
-and the adaptive settings (docs/ARCHITECTURE.md, "Adaptive LightGlue").
+and the adaptive settings (docs/COMPONENTS.md, "Adaptive LightGlue").
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ transformer coordinate decoder, five conv refiners with local correlation, optio
 Checkpoints: `roma_outdoor.pth` / `roma_indoor.pth` (the matcher without DINOv2, key layout
 `encoder.cnn.layers.*`, `decoder.*`) plus `dinov2_vitl14_pretrain.pth`. Numbers follow romatch's
 `RegressionMatcher.match` in symmetric mode; the forward is rewritten for a query against B map images
-(query features and GP solve once, both directions in one batch). See docs/ARCHITECTURE.md "RoMa export".
+(query features and GP solve once, both directions in one batch). See docs/COMPONENTS.md "RoMa export".
 """
 
 from __future__ import annotations

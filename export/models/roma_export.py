@@ -2,7 +2,7 @@
 registry entries (`TINY_ROMA_SPEC`, `ROMA_SPEC` for `imloc export`).
 
 `query [1,3,H,W]`, `refs [B,3,H,W]` (B dynamic), RGB in [0, 1] -> `warp [B,H,W,4]`, `certainty [B,H,W]`,
-`warp_rev [B,H,W,4]`, `certainty_rev [B,H,W]` (see docs/ARCHITECTURE.md, "RoMa export").
+`warp_rev [B,H,W,4]`, `certainty_rev [B,H,W]` (see docs/COMPONENTS.md, "RoMa export").
 """
 
 from __future__ import annotations
