@@ -29,6 +29,8 @@ from imloc.runtime.status import Status
 
 if TYPE_CHECKING:
     from imloc.runtime.lightglue_adaptive import AdaptiveLightGlue
+    from imloc.runtime.rig import RigResult
+    from imloc.runtime.tracking import TrackResult
 
 default_conf = {
     "device": "auto",  # auto | cpu | cuda | tensorrt | openvino | coreml | directml
@@ -328,6 +330,45 @@ class Localizer:
         if camera.has_distortion:  # the solvers are pinhole: undistort the query points once
             p2d, camera = camera.undistort_points(p2d), camera.without_distortion()
         return estimate_absolute_pose(p2d, p3d, camera, w, self.ransac_options, backend=self.conf["ransac"]["backend"])
+
+    # -- camera rigs and streams (imloc.runtime.rig, imloc.runtime.tracking) -----------------------------
+    def localize_rig(self, images: list, cameras: list[Camera], rig_from_cameras: list,
+                     prior: Prior | None = None) -> RigResult:
+        """World-to-rig pose of one rig exposure: images [C], cameras [C], rig_from_cameras [C] (4x4 or (R, t),
+        camera -> rig); one generalized LO-RANSAC over every camera's correspondences (`imloc.runtime.rig`)."""
+        from imloc.runtime.rig import localize_rig
+
+        return localize_rig(self, images, cameras, rig_from_cameras, prior)
+
+    def track(self, image: np.ndarray | str | os.PathLike, camera: Camera, motion=None) -> TrackResult:
+        """Pose of the next frame of a stream: map images chosen by frustum overlap with the pose predicted from
+        the previous one (and `motion`, this camera from the previous one: 4x4 or (R, t), e.g. from VIO), no
+        retrieval; global localization when there is no previous pose or tracking is lost (`imloc.runtime.tracking`).
+        One stream per Localizer (not thread-safe across streams); `start_tracking()` starts a new one."""
+        if self.__dict__.get("_tracker") is None:
+            self.start_tracking()
+        return self._tracker.track(image, camera, motion)
+
+    def start_tracking(self, conf: dict | None = None) -> None:
+        """Start a new stream (the next `track` localizes globally), with tracking options `conf`
+        (`imloc.runtime.tracking.default_conf`, merged strictly)."""
+        from imloc.runtime.tracking import Tracker
+
+        self._tracker = Tracker(self, conf)
+
+    def _match_selected(self, image: np.ndarray, indices: list[int]) -> tuple[list[Matches], dict, dict[str, float]]:
+        """Decode and match a prepared query against map images `indices`: (matches, depths, stage seconds)."""
+        t0 = time.perf_counter()
+        query_max = self.matcher.working_max_size if isinstance(self.matcher, SparseMatcher) else None
+        rgbs = {i: self.maps.rgb(i) for i in indices if not self.matcher.is_cached(i, query_max)}
+        depths = {i: self.maps.depth(i) for i in indices}
+        t1 = time.perf_counter()
+        query = self.matcher.extract_query(image)
+        if isinstance(self.matcher, DenseMatcher):
+            matches = self.matcher.match_many(query, indices, rgbs)
+        else:
+            matches = [self.matcher.match(query, i, rgbs.get(i)) for i in indices]
+        return matches, depths, {"decode": t1 - t0, "matching": time.perf_counter() - t1}
 
 
 def inlier_spread(xy: np.ndarray, width: int, height: int) -> float:

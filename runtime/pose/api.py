@@ -27,16 +27,38 @@ def estimate_absolute_pose(
     weights: np.ndarray | None = None,
     options: RansacOptions | dict | None = None,
     backend: str = "numpy",
+    initial_pose: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> PoseResult:
     """Robust world-to-camera pose from 2D-3D matches.
 
     points2d [N, 2] pixels, points3d [N, 3] world, camera: `Camera` (pinhole part used) or a 3x3 K,
     weights [N] match confidences in [0, 1] or None (all 1). backend: numpy | opencl | poselib
-    (PoseLib has no per-match weights: they are ignored there).
+    (PoseLib has no per-match weights: they are ignored there). initial_pose (R [3, 3], t [3]): a predicted
+    world-to-camera pose scored as the loop's first model (numpy / opencl; PoseLib ignores it).
     """
     return _estimate(
         [points2d], [points3d], [camera], [(np.eye(3), np.zeros(3))],
-        None if weights is None else [weights], options, backend, generalized=False,
+        None if weights is None else [weights], options, backend, generalized=False, initial=initial_pose,
+    )
+
+
+def refine_absolute_pose(
+    points2d: np.ndarray,
+    points3d: np.ndarray,
+    camera: Camera | np.ndarray,
+    initial_pose: tuple[np.ndarray, np.ndarray],
+    weights: np.ndarray | None = None,
+    options: RansacOptions | dict | None = None,
+    backend: str = "numpy",
+) -> PoseResult:
+    """World-to-camera pose by local optimisation only, from `initial_pose` (R [3, 3], t [3]) predicted close
+    to the truth (a tracker's): no minimal samples, the LO-RANSAC loop's truncated-loss LM with a shrinking
+    threshold, then its final Cauchy refinement. Shapes as `estimate_absolute_pose`; inputs are validated
+    the same way. PoseLib has no such mode: backend poselib runs the numpy kernels."""
+    return _estimate(
+        [points2d], [points3d], [camera], [(np.eye(3), np.zeros(3))],
+        None if weights is None else [weights], options, backend, generalized=False, initial=initial_pose,
+        sampling=False,
     )
 
 
@@ -48,19 +70,25 @@ def estimate_generalized_absolute_pose(
     weights: Sequence[np.ndarray | None] | None = None,
     options: RansacOptions | dict | None = None,
     backend: str = "numpy",
+    initial_pose: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> PoseResult:
     """Robust world-to-rig pose of a calibrated camera rig.
 
     Camera k sees points2d_list[k] [N_k, 2] (pixels) of points3d_list[k] [N_k, 3]; rig_poses[k] = (R_k, t_k)
     maps rig to camera k (x_k = R_k x_rig + t_k). Returns the rig pose (R, t): x_rig = R X + t; inliers are
-    over the concatenation of all cameras' points, in order.
+    over the concatenation of all cameras' points, in order. Confidence weights, per-camera pixel thresholds
+    (max_reproj_error over each camera's focal length), the local optimisation and the final refinement are the
+    single-camera loop's. initial_pose: a predicted world-to-rig (R, t) seeding the loop, as in
+    `estimate_absolute_pose`.
     """
-    return _estimate(points2d_list, points3d_list, cameras, rig_poses, weights, options, backend, generalized=True)
+    return _estimate(points2d_list, points3d_list, cameras, rig_poses, weights, options, backend, generalized=True,
+                     initial=initial_pose)
 
 
 def _estimate(points2d_list, points3d_list, cameras, rig_poses, weights, options, backend: str,
-              generalized: bool) -> PoseResult:
-    """Validation, conversion to focal-normalised correspondences and dispatch; P3P unless `generalized`."""
+              generalized: bool, initial=None, sampling: bool = True) -> PoseResult:
+    """Validation, conversion to focal-normalised correspondences and dispatch; P3P unless `generalized`.
+    `initial` (R, t) seeds the loop; without `sampling` only the local optimisation from it runs."""
     t_start = time.perf_counter()
     opt = _options(options)
     if backend not in BACKENDS:
@@ -105,7 +133,15 @@ def _estimate(points2d_list, points3d_list, cameras, rig_poses, weights, options
     if status is not None:
         return PoseResult(None, None, np.zeros(n, dtype=bool), float("inf"), 0, status, backend=backend,
                           time_s=time.perf_counter() - t_start)
-    if backend == "poselib":
+    if initial is not None:
+        R0, t0 = _rig_pose(initial, 0, "initial pose")
+        initial = (R0, t0 + R0 @ origin)  # into the centred frame: R (X' + o) + t
+    if not sampling:
+        from imloc.runtime.pose.ransac import refine_from_pose
+
+        with single_threaded_blas():
+            res = refine_from_pose(data, initial, opt, get_kernels("numpy" if backend == "poselib" else backend))
+    elif backend == "poselib":
         from imloc.runtime.pose.poselib_backend import estimate_with_poselib
 
         p2 = [_points(p, 2, "points2d") for p in points2d_list]
@@ -117,7 +153,7 @@ def _estimate(points2d_list, points3d_list, cameras, rig_poses, weights, options
         else:
             estimator = AbsolutePoseEstimator(data, kernels.p3p)
         with single_threaded_blas():
-            res = run_ransac(estimator, opt, kernels)
+            res = run_ransac(estimator, opt, kernels, initial)
     if res.t is not None:
         res.t = res.t - res.R @ origin  # back to the caller's world frame
     res.time_s = time.perf_counter() - t_start
@@ -174,15 +210,16 @@ def _weights(w, n: int) -> np.ndarray:
     return w
 
 
-def _rig_pose(pose, k: int) -> tuple[np.ndarray, np.ndarray]:
+def _rig_pose(pose, k: int, what: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    what = what or f"rig pose {k}"
     try:
         R, t = (np.asarray(v, dtype=np.float64) for v in pose)
     except (TypeError, ValueError):
-        raise InputError(f"rig pose {k} must be a pair (R [3, 3], t [3])") from None
+        raise InputError(f"{what} must be a pair (R [3, 3], t [3])") from None
     if R.shape != (3, 3) or t.shape != (3,) or not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
-        raise InputError(f"rig pose {k} must be a finite pair (R [3, 3], t [3])")
+        raise InputError(f"{what} must be a finite pair (R [3, 3], t [3])")
     if np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
-        raise InputError(f"rig pose {k}: R is not a rotation matrix")
+        raise InputError(f"{what}: R is not a rotation matrix")
     return R, t
 
 

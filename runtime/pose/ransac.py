@@ -1,6 +1,7 @@
 """The one LO-RANSAC loop (PoseLib's structure, in batches): sample minimal sets, solve, score on a
 subsample with confidence-weighted MSAC, locally optimise every new best model, stop adaptively, then
-refine on all inliers with a Cauchy loss."""
+refine on all inliers with a Cauchy loss. An initial pose (a tracker's prediction) can seed the loop as its
+first model, or replace sampling altogether (`refine_from_pose`: local optimisation and the final stage only)."""
 
 from __future__ import annotations
 
@@ -26,14 +27,34 @@ def required_iterations(inlier_ratio: float, opt: RansacOptions) -> float:
     return opt.dyn_num_trials_mult * math.log(1.0 - opt.success_prob) / math.log1p(-p_good)
 
 
-def run_ransac(estimator, opt: RansacOptions, kernels: Kernels) -> PoseResult:
-    """Robust pose of `estimator.data` (a `Correspondences`). The estimator provides `generate(samples)`."""
+def _scoring_subset(data: Correspondences, opt: RansacOptions, rng: np.random.Generator) -> Correspondences:
+    n = len(data)
+    return data.subset(rng.choice(n, opt.max_score_points, replace=False)) if n > opt.max_score_points else data
+
+
+def _local_optimisation(R, t, score, count, sub: Correspondences, opt: RansacOptions, kernels: Kernels,
+                        scales: tuple[float, ...] = (1.0,)):
+    """Truncated-loss LM of (R, t) on the scoring subsample, at each threshold scale in turn (coarse to fine);
+    kept only where it lowers the MSAC score. Returns (R, t, score, count)."""
+    R_lo, t_lo = R, t
+    for s in scales:
+        R_lo, t_lo, _ = refine_pose(R_lo, t_lo, sub, kernels.normal_equations, "truncated", sub.thr2 * s * s,
+                                    opt.lo_iterations)
+    s_lo, c_lo = kernels.score_hypotheses(R_lo[None], t_lo[None], sub)
+    if s_lo[0] < score:
+        return R_lo, t_lo, float(s_lo[0]), int(c_lo[0])
+    return R, t, score, count
+
+
+def run_ransac(estimator, opt: RansacOptions, kernels: Kernels, initial: tuple | None = None) -> PoseResult:
+    """Robust pose of `estimator.data` (a `Correspondences`). The estimator provides `generate(samples)`.
+    `initial` (R [3, 3], t [3]), in the data's frame: scored (and locally optimised) before any sample."""
     t_start = time.perf_counter()
     timings = {"solve": 0.0, "score": 0.0, "lo": 0.0, "final": 0.0}
     data: Correspondences = estimator.data
     n = len(data)
     rng = np.random.default_rng(opt.seed)
-    sub = data.subset(rng.choice(n, opt.max_score_points, replace=False)) if n > opt.max_score_points else data
+    sub = _scoring_subset(data, opt, rng)
     n_sub = len(sub)
     prefilter_order = rng.permutation(n_sub)
     use_prefilter = 0 < opt.prefilter_points < n_sub
@@ -42,6 +63,16 @@ def run_ransac(estimator, opt: RansacOptions, kernels: Kernels) -> PoseResult:
 
     best_R, best_t, best_score, best_count = None, None, math.inf, 0
     iterations, needed, batch_index = 0, math.inf, 0
+    if initial is not None:
+        t0 = time.perf_counter()
+        R0, t0_ = (np.asarray(v, dtype=np.float64) for v in initial)
+        s0, c0 = kernels.score_hypotheses(R0[None], t0_[None], sub)
+        best_R, best_t, best_score, best_count = R0, t0_, float(s0[0]), int(c0[0])
+        if opt.lo_iterations > 0:
+            best_R, best_t, best_score, best_count = _local_optimisation(best_R, best_t, best_score, best_count,
+                                                                         sub, opt, kernels)
+        needed = _needed(best_R, best_t, best_count, sub, opt, kernels)
+        timings["lo"] += time.perf_counter() - t0
     while iterations < opt.max_iterations:
         count = min(opt.batch_size, opt.max_iterations - iterations)
         if iterations >= opt.min_iterations:
@@ -70,20 +101,42 @@ def run_ransac(estimator, opt: RansacOptions, kernels: Kernels) -> PoseResult:
             best_R, best_t, best_score, best_count = R[j], t[j], float(scores[j]), int(counts[j])
             if opt.lo_iterations > 0:
                 t0 = time.perf_counter()
-                R_lo, t_lo, _ = refine_pose(
-                    best_R, best_t, sub, kernels.normal_equations, "truncated", sub.thr2, opt.lo_iterations
-                )
-                s_lo, c_lo = kernels.score_hypotheses(R_lo[None], t_lo[None], sub)
-                if s_lo[0] < best_score:
-                    best_R, best_t, best_score, best_count = R_lo, t_lo, float(s_lo[0]), int(c_lo[0])
+                best_R, best_t, best_score, best_count = _local_optimisation(best_R, best_t, best_score,
+                                                                             best_count, sub, opt, kernels)
                 timings["lo"] += time.perf_counter() - t0
-            if opt.weighted_sampling:
-                inl = kernels.squared_residuals(best_R, best_t, sub) < sub.thr2
-                needed = required_iterations(float(sub.w[inl].sum() / sub.w.sum()), opt)
-            else:
-                needed = required_iterations(best_count / n_sub, opt)
+            needed = _needed(best_R, best_t, best_count, sub, opt, kernels)
         if iterations >= max(opt.min_iterations, needed):
             break
+    return _finish(best_R, best_t, best_score, data, sub, opt, kernels, timings, iterations, t_start)
+
+
+def refine_from_pose(data: Correspondences, initial: tuple, opt: RansacOptions, kernels: Kernels,
+                     scales: tuple[float, ...] = (4.0, 2.0, 1.0)) -> PoseResult:
+    """No sampling: the truncated-loss local optimisation from `initial` (R, t), with the inlier threshold
+    shrinking through `scales` (a prediction a few thresholds off still pulls in), then the final stage.
+    A wrong prediction ends in too few inliers (status no_consensus), for the caller to fall back."""
+    t_start = time.perf_counter()
+    timings = {"solve": 0.0, "score": 0.0, "lo": 0.0, "final": 0.0}
+    sub = _scoring_subset(data, opt, np.random.default_rng(opt.seed))
+    R0, t0_ = (np.asarray(v, dtype=np.float64) for v in initial)
+    t0 = time.perf_counter()
+    s0, c0 = kernels.score_hypotheses(R0[None], t0_[None], sub)
+    R, t, score, _ = _local_optimisation(R0, t0_, float(s0[0]), int(c0[0]), sub, opt, kernels, scales)
+    timings["lo"] = time.perf_counter() - t0
+    return _finish(R, t, score, data, sub, opt, kernels, timings, 0, t_start)
+
+
+def _needed(R, t, count: int, sub: Correspondences, opt: RansacOptions, kernels: Kernels) -> float:
+    if opt.weighted_sampling:
+        inl = kernels.squared_residuals(R, t, sub) < sub.thr2
+        return required_iterations(float(sub.w[inl].sum() / sub.w.sum()), opt)
+    return required_iterations(count / len(sub), opt)
+
+
+def _finish(best_R, best_t, best_score: float, data: Correspondences, sub: Correspondences, opt: RansacOptions,
+            kernels: Kernels, timings: dict, iterations: int, t_start: float) -> PoseResult:
+    """Final Cauchy refinement on all inliers of the best model and the verdict."""
+    n = len(data)
 
     def result(status: Status, R=None, t=None, inliers=None, score=math.inf) -> PoseResult:
         timings["total"] = time.perf_counter() - t_start
