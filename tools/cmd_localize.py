@@ -5,6 +5,14 @@ length with the focal-plane resolution, or the 35 mm equivalent focal length); a
 and its queries (`--format`, `--split`); or the folder the images of an hloc query list are relative to
 (`--queries list.txt`, lines `name MODEL width height params...`, COLMAP convention).
 
+`--rigs`: PATH is a rig list or a kapture with `sensors/rigs.txt`; each rig exposure (the cameras of one rig at one
+timestamp) is localized as one query (`Localizer.localize_rig`) and the results are per rig, world-to-rig. A rig list
+has one line per camera, the lines sharing a RIG name forming one exposure:
+    RIG IMAGE MODEL WIDTH HEIGHT PARAMS... QW QX QY QZ TX TY TZ
+IMAGE relative to the list's folder, COLMAP camera model and parameters, (q, t) camera_from_rig (x_cam = R(q) x_rig
++ t, as kapture's rigs.txt). `--sequence`: the queries, in the order given (datasets: by name, i.e. time), are one
+stream for `Localizer.track` (map images chosen by overlap with the previous pose; global localization when lost).
+
 Writes hloc results (`name qw qx qy qz tx ty tz`, world-to-camera) for the localized queries only, to --out
 (default: stdout); per-query status, inliers, retrieved images and stage times go to a JSON sidecar
 (`OUT.json` or `--status-json`). Exit status: 0 when every query image was read, localized or not (the
@@ -48,6 +56,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--limit", type=int, default=None, help="localize only the first N queries")
     p.add_argument("--warm-up", action="store_true",
                    help="extract every map image's features before the first query (time reported in the sidecar)")
+    p.add_argument("--rigs", action="store_true",
+                   help="PATH is a rig list or a kapture with sensors/rigs.txt: one pose per rig exposure")
+    p.add_argument("--sequence", action="store_true",
+                   help="the queries in order are one stream: track from the previous pose, global when lost")
+    p.add_argument("--tracking", default=None, help="with --sequence: tracking options (JSON; imloc.runtime.tracking)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -107,6 +120,105 @@ def query_jobs(args: argparse.Namespace) -> list[tuple[str, Path, object]]:
     return [(q.name, q.image_path, q.camera) for q in dataset.queries]
 
 
+def read_rig_list(path: Path) -> list[tuple[str, list[tuple[Path, object]], list[np.ndarray]]]:
+    """A rig list -> [(rig name, [(image path, Camera)], [rig_from_camera 4x4])] in first-appearance order."""
+    from imloc.core.geometry import CAMERA_MODELS
+    from imloc.maps.readers.base import camera_from_colmap, rigid_from_qt
+
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"rig list {path} not found")
+    rigs: dict[str, tuple[list, list]] = {}
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        fields = line.split()
+        if not fields or fields[0].startswith("#"):
+            continue
+        where = f"{path.name} line {number}"
+        if len(fields) < 5 or fields[2] not in CAMERA_MODELS:
+            raise InputError(f"{where}: expected 'RIG IMAGE MODEL WIDTH HEIGHT PARAMS... QW QX QY QZ TX TY TZ'"
+                             + (f"; unknown camera model {fields[2]!r}" if len(fields) >= 5 else ""))
+        expected = 5 + len(CAMERA_MODELS[fields[2]]) + 7
+        if len(fields) != expected:
+            raise InputError(f"{where}: {fields[2]} needs {expected} fields (parameters then 7 pose values), "
+                             f"got {len(fields)}")
+        try:
+            camera = camera_from_colmap(fields[2], int(fields[3]), int(fields[4]),
+                                        tuple(float(x) for x in fields[5:-7]))
+            R, t = rigid_from_qt(fields[-7:], f"{where} (camera_from_rig)")
+        except ValueError:
+            raise InputError(f"{where}: width/height must be integers and parameters numbers") from None
+        except ImlocError as e:
+            raise InputError(f"{where}: {e}") from None
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R.T, -R.T @ t  # rig_from_camera
+        images, calib = rigs.setdefault(fields[0], ([], []))
+        images.append((path.parent / fields[1], camera))
+        calib.append(T)
+    if not rigs:
+        raise InputError(f"rig list {path} holds no cameras")
+    return [(name, images, calib) for name, (images, calib) in rigs.items()]
+
+
+def rig_jobs(args: argparse.Namespace) -> list[tuple[str, list[tuple[Path, object]], list[np.ndarray]]]:
+    if len(args.path) != 1:
+        raise InputError(f"--rigs takes one rig list or kapture folder, got {len(args.path)} paths")
+    path = args.path[0]
+    if path.is_dir():
+        if args.format not in ("auto", "kapture"):
+            raise InputError(f"--rigs reads kapture folders or rig lists, not --format {args.format}")
+        from imloc.maps.readers.kapture import read_kapture_rigs
+
+        rigs = read_kapture_rigs(path, args.split)
+        if not rigs:
+            raise DatasetError(f"kapture {path} has no query records to group into rigs" +
+                               ("" if args.split else " (pass --split?)"))
+        return [(r.name, [(f.image_path, f.camera) for f in r.frames], r.rig_from_cameras) for r in rigs]
+    return read_rig_list(path)
+
+
+def run_rigs(args: argparse.Namespace) -> int:
+    from imloc.core.jsonio import emit_json
+    from imloc.runtime.images import read_query
+    from imloc.runtime.localizer import Localizer
+    from imloc.tools.evaluation.results import format_result_line, write_results
+    from tqdm import tqdm
+
+    jobs = rig_jobs(args)[: args.limit]
+    localizer = Localizer(args.map, args.models, config_from_args(args))
+    max_pixels = localizer.conf["image"]["max_pixels"]
+    results: dict[str, dict] = {}
+    counts: Counter = Counter()
+    for name, cams, calib in tqdm(jobs, desc="localize rigs", unit="rig", disable=args.quiet, file=sys.stderr):
+        try:
+            loaded = [read_query(p, c, max_pixels) for p, c in cams]
+            res = localizer.localize_rig([im for im, _ in loaded], [c for _, c in loaded], calib).to_dict()
+        except InputError as e:
+            res = {"status": "invalid_input", "message": str(e), "R": None, "t": None}
+            print(f"imloc localize: rig {name}: {e}", file=sys.stderr)
+        res["images"] = [str(p) for p, _ in cams]
+        results[name] = res
+        counts[res["status"]] += 1
+    poses = {n: (np.array(r["R"]), np.array(r["t"])) for n, r in results.items() if r["status"] == "ok"}
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        write_results(args.out, poses)
+    else:
+        for name, (R, t) in poses.items():
+            print(format_result_line(name, R, t))
+    sidecar = args.status_json or (args.out.with_name(args.out.name + ".json") if args.out else None)
+    summary = {"num_rigs": len(jobs), "num_localized": len(poses), "num_invalid_input": counts["invalid_input"],
+               "statuses": dict(counts)}
+    if sidecar is not None:
+        try:
+            emit_json({"map": str(args.map), "models": str(args.models), "results": str(args.out or "-"),
+                       "config": localizer.conf, "summary": summary, "rigs": results}, sidecar, echo=False, indent=1)
+        except OSError as e:
+            raise ImlocError(f"cannot write {sidecar}: {e}") from None
+    print(f"localized {len(poses)}/{len(jobs)} rigs ({counts['invalid_input']} invalid input) -> "
+          f"{args.out or 'stdout'}", file=sys.stdout if args.out else sys.stderr)
+    return 1 if counts["invalid_input"] else 0
+
+
 def run(args: argparse.Namespace) -> int:
     import time
 
@@ -118,8 +230,18 @@ def run(args: argparse.Namespace) -> int:
 
     if args.workers < 1:
         raise InputError(f"--workers must be at least 1, got {args.workers}")
+    if args.sequence and args.workers != 1:
+        raise InputError("--sequence localizes one frame after the other: --workers must be 1")
+    if args.tracking and not args.sequence:
+        raise InputError("--tracking applies to --sequence only")
+    if args.rigs:
+        if args.sequence:
+            raise InputError("--rigs and --sequence do not combine (rig streams are not supported)")
+        return run_rigs(args)
     jobs = query_jobs(args)[: args.limit]
     localizer = Localizer(args.map, args.models, config_from_args(args))
+    if args.sequence:
+        localizer.start_tracking(load_config(args.tracking))
     warm_s = None
     if args.warm_up:
         t0 = time.perf_counter()
@@ -137,7 +259,7 @@ def run(args: argparse.Namespace) -> int:
         name, path, camera = job
         try:
             image, camera = read_query(path, camera, max_pixels)
-            res = localizer.localize(image, camera).to_dict()
+            res = (localizer.track(image, camera) if args.sequence else localizer.localize(image, camera)).to_dict()
         except InputError as e:  # one bad image must not abort a whole run; bad input goes to stderr
             res = {"status": "invalid_input", "message": str(e), "R": None, "t": None}
             with lock:
@@ -170,6 +292,8 @@ def run(args: argparse.Namespace) -> int:
         "warm_up_s": warm_s,
         "stages_median_s": {s: float(np.median([t[s] for t in timed])) if timed else None for s in STAGES},
     }
+    if args.sequence:
+        summary["served_without_retrieval"] = sum(bool(r.get("served_without_retrieval")) for r in ordered.values())
     report = {"map": str(args.map), "models": str(args.models), "results": str(args.out or "-"),
               "config": localizer.conf, "retrieval_model": localizer.retrieval_model, "summary": summary,
               "queries": ordered}

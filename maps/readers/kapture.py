@@ -20,10 +20,16 @@ Layouts and splits:
   records without a pose are queries (without ground truth).
 - `PATH/mapping/sensors/...` + `PATH/query/sensors/...` (kapture-localization's layout): mapping
   and queries from the two kaptures; `split` must be None.
+
+Rig queries (`read_kapture_rigs`): the query records of one timestamp whose cameras belong to one rig of
+`rigs.txt` (the top rig, for nested ones) form one rig query named `TIMESTAMP/RIG`, with each camera's
+rig_from_camera and, when trajectories.txt has the rig (or its cameras) at that timestamp, the world-to-rig
+ground truth. A query camera in no rig is a rig of one (`TIMESTAMP/CAMERA`).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
@@ -231,3 +237,65 @@ def read_kapture(root: Path, split: str | None = None) -> Dataset:
     if unposed:
         raise DatasetError(f"mapping image {unposed[0]} has no pose in trajectories.txt (directly or through a rig)")
     return Dataset(root.name, "kapture", root, sort_frames(mapping), sort_frames(queries), list(GENERIC_THRESHOLDS))
+
+
+@dataclass
+class RigQuery:
+    """One rig exposure: `frames` [C] (their own intrinsics), `rig_from_cameras` [C] 4x4, world-to-rig ground
+    truth `R`, `t` (None when unknown)."""
+
+    name: str
+    frames: list[Frame]
+    rig_from_cameras: list[np.ndarray]
+    R: np.ndarray | None = None
+    t: np.ndarray | None = None
+
+
+def _top_rig(k: _Kapture, sensor: str) -> tuple[str, np.ndarray] | None:
+    """(top rig id, sensor_from_rig 4x4) through nested rigs; None for a sensor in no rig."""
+    if sensor not in k.rig_of:
+        return None
+    rig, T = k.rig_of[sensor]
+    for _ in range(MAX_RIG_DEPTH):
+        if rig not in k.rig_of:
+            return rig, T
+        parent, T_parent = k.rig_of[rig]
+        rig, T = parent, T @ T_parent
+    raise DatasetError(f"sensors/rigs.txt: rigs nested deeper than {MAX_RIG_DEPTH} levels (a cycle?) at {sensor}")
+
+
+def _check_rig_sensors(k: _Kapture) -> None:
+    rigs = {rig for rig, _ in k.rig_of.values()}
+    for sensor in k.rig_of:
+        if sensor not in k.cameras and sensor not in k.depth_sensors and sensor not in rigs:
+            raise DatasetError(f"sensors/rigs.txt: sensor {sensor} is neither in sensors/sensors.txt nor a rig")
+
+
+def read_kapture_rigs(root: Path, split: str | None = None) -> list[RigQuery]:
+    """The queries of `read_kapture(root, split)` grouped into rig exposures (timestamp, top rig), in time order."""
+    root = Path(root)
+    dataset = read_kapture(root, split)
+    query_names = {f.name for f in dataset.queries}
+    frames = {f.name: f for f in dataset.queries}
+    split_layout = (root / "mapping" / "sensors").is_dir() and not (root / "sensors").is_dir()
+    if split_layout and not (root / "query" / "sensors").is_dir():
+        return []
+    k = _Kapture(root / "query" if split_layout else root)
+    _check_rig_sensors(k)
+    groups: dict[tuple[int, str], list[tuple[Frame, np.ndarray]]] = {}
+    for timestamp, camera_id, rel in k.records:
+        if rel not in query_names:
+            continue
+        top = _top_rig(k, camera_id)
+        rig, cam_from_rig = top if top is not None else (camera_id, np.eye(4))
+        groups.setdefault((timestamp, rig), []).append((frames[rel], np.linalg.inv(cam_from_rig)))
+    out = []
+    for (timestamp, rig), members in sorted(groups.items()):
+        pose = k.pose(timestamp, rig)
+        if pose is None:  # the rig pose from a camera's: rig_from_world = rig_from_camera @ camera_from_world
+            f, rig_from_cam = members[0]
+            if f.has_pose:
+                pose = rig_from_cam @ _se3(f.R, f.t)
+        R, t = (pose[:3, :3].copy(), pose[:3, 3].copy()) if pose is not None else (None, None)
+        out.append(RigQuery(f"{timestamp}/{rig}", [f for f, _ in members], [T for _, T in members], R, t))
+    return out
