@@ -22,6 +22,7 @@ from imloc.core.config import merge_conf
 from imloc.core.geometry import Camera, camera_center
 from imloc.runtime import lifting as lifting_mod
 from imloc.runtime.localizer import Result, inlier_spread
+from imloc.runtime.matching import SparseMatcher
 from imloc.runtime.rig import rigid_pair
 from imloc.runtime.status import Status
 
@@ -29,9 +30,15 @@ if TYPE_CHECKING:
     from imloc.runtime.localizer import Localizer
 
 default_conf = {
-    "num_images": 3,  # map images matched per tracked frame (global localization matches retrieval.topk)
+    # map images matched per tracked frame (global localization matches retrieval.topk = 5); 7-Scenes s25 micro, every
+    # 10th frame: 2 keeps the error and recall of 3 at 0.28 instead of 0.38 CPU-s per frame (notes/rigs.md)
+    "num_images": 2,
     "min_overlap": 0.1,  # below this predicted overlap a map image is not matched; none left: tracking lost
     "grid": [16, 12],  # depth samples per map image (columns, rows) for the overlap test
+    # query keypoints matched against a map image: only those inside the predicted footprint of that image (the
+    # bounding box of its depth samples projected into the predicted view, grown by guide_margin of the image
+    # side); the mutual-NN cost is query x map keypoints. 0: off (every query keypoint)
+    "guide_margin": 0.15,
     "pose": "lo",  # lo: local optimisation from the prediction, seeded LO-RANSAC if that fails | ransac: seeded always
     "ransac_min_iterations": 200,  # the seeded LO-RANSAC's (the prediction is a good first model)
     "max_motion_error_m": 0.10,  # pose vs motion-predicted pose beyond either bound: tracking lost (with a motion)
@@ -107,11 +114,13 @@ class Tracker:
             self._samples, self._axes = samples, np.array(axes)
         return self._samples
 
-    def overlaps(self, R: np.ndarray, t: np.ndarray, camera: Camera) -> np.ndarray:
-        """Predicted overlap [N map images] in [0, 1] of a view (R, t, camera) with each map image."""
+    def overlaps(self, R: np.ndarray, t: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+        """Predicted overlap [N map images] in [0, 1] of a view (R, t, camera) with each map image, and the
+        footprints [N, 4] (x0, y0, x1, y1: bounding box of each map image's samples inside the view)."""
         samples = self._map_samples()
         K = camera.K
         out = np.zeros(len(samples))
+        boxes = np.zeros((len(samples), 4))
         for i, X in enumerate(samples):
             if len(X) == 0:
                 continue
@@ -122,13 +131,37 @@ class Tracker:
             v = K[1, 1] * Xc[:, 1] / np.where(front, z, 1.0) + K[1, 2]
             inside = front & (u >= -0.5) & (u < camera.width - 0.5) & (v >= -0.5) & (v < camera.height - 0.5)
             out[i] = inside.mean()
+            if inside.any():
+                boxes[i] = u[inside].min(), v[inside].min(), u[inside].max(), v[inside].max()
         # a surface seen from another side or at a grazing angle hardly matches: weigh by the axes' cosine
-        return out * np.clip(self._axes @ R[2], 0.0, 1.0)
+        return out * np.clip(self._axes @ R[2], 0.0, 1.0), boxes
 
-    def select(self, R: np.ndarray, t: np.ndarray, camera: Camera) -> list[tuple[int, float]]:
-        ov = self.overlaps(R, t, camera)
-        order = np.argsort(-ov, kind="stable")[: int(self.conf["num_images"])]
-        return [(int(i), float(ov[i])) for i in order if ov[i] >= self.conf["min_overlap"]]
+    def select(self, R: np.ndarray, t: np.ndarray, camera: Camera) -> tuple[list[tuple[int, float]], np.ndarray]:
+        """[(map image, overlap)] best first, at most num_images, and their footprints [len, 4]."""
+        ov, boxes = self.overlaps(R, t, camera)
+        order = [int(i) for i in np.argsort(-ov, kind="stable")[: int(self.conf["num_images"])]
+                 if ov[i] >= self.conf["min_overlap"]]
+        return [(i, float(ov[i])) for i in order], boxes[order]
+
+    def _match(self, image: np.ndarray, camera: Camera, indices: list[int], boxes: np.ndarray):
+        """`Localizer._match_selected`, each map image matched only by the query keypoints in its footprint."""
+        margin = float(self.conf["guide_margin"])
+        matcher = self.loc.matcher
+        # only the mutual-NN matcher selects query rows by "valid" before matching (LightGlue filters after it)
+        if not margin or type(matcher) is not SparseMatcher or matcher.matcher is not None:
+            return self.loc._match_selected(image, indices)
+        t0 = time.perf_counter()
+        depths = {i: self.loc.maps.depth(i) for i in indices}
+        t1 = time.perf_counter()
+        query = matcher.extract_query(image)
+        xy = query["keypoints"]
+        grow = margin * max(camera.width, camera.height)
+        matches = []
+        for i, (x0, y0, x1, y1) in zip(indices, boxes):
+            inside = ((xy[:, 0] >= x0 - grow) & (xy[:, 0] <= x1 + grow)
+                      & (xy[:, 1] >= y0 - grow) & (xy[:, 1] <= y1 + grow))
+            matches.append(matcher.match(query | {"valid": query["valid"] & inside}, i))
+        return matches, depths, {"decode": t1 - t0, "matching": time.perf_counter() - t1}
 
     # -- one frame ------------------------------------------------------------------------------------
     def track(self, image: np.ndarray | str | os.PathLike, camera: Camera, motion=None) -> TrackResult:
@@ -144,12 +177,12 @@ class Tracker:
         prepared, cam = loc._prepare(image, camera)
         times = {"selection": 0.0, "retrieval": 0.0, "decode": 0.0, "matching": 0.0, "lifting": 0.0, "ransac": 0.0}
         t0 = time.perf_counter()
-        selected = self.select(*predicted, cam)
+        selected, boxes = self.select(*predicted, cam)
         times["selection"] = time.perf_counter() - t0
         if not selected:
             return self._global(image, camera, "no_overlap", t_start, times)
         indices = [i for i, _ in selected]
-        matches, depths, stage = loc._match_selected(prepared, indices)
+        matches, depths, stage = self._match(prepared, cam, indices, boxes)
         times.update(stage)
         t0 = time.perf_counter()
         p2d, p3d, w, owner = loc._lift(indices, matches, depths)
