@@ -187,9 +187,10 @@ def _write_kapture(root, names, cameras, rig_from, extra_rig_line: str = ""):
     sensors, rigs, records = ["# sensor_id, name, sensor_type, [sensor_params]+"], ["# rig, sensor, qw..tz"], []
     for k, (name, cam, T) in enumerate(zip(names, cameras, rig_from)):
         fx, fy, cx, cy = cam.params
-        sensors.append(f"cam{k}, cam{k}, camera, PINHOLE, {cam.width}, {cam.height}, {fx}, {fy}, {cx + 0.5}, {cy + 0.5}")
+        sensors.append(f"cam{k}, cam{k}, camera, PINHOLE, {cam.width}, {cam.height}, {fx}, {fy}, {cx + 0.5}, "
+                       f"{cy + 0.5}")
         C = np.linalg.inv(T)  # kapture's rigs.txt holds sensor_from_rig
-        rigs.append("rig, cam%d, " % k + ", ".join(f"{v:.12g}" for v in [*rotmat_to_qvec(C[:3, :3]), *C[:3, 3]]))
+        rigs.append(f"rig, cam{k}, " + ", ".join(f"{v:.12g}" for v in [*rotmat_to_qvec(C[:3, :3]), *C[:3, 3]]))
         records.append(f"5, cam{k}, {name}")
         (root / "sensors" / "records_data" / name).write_bytes((root.parent / name).read_bytes())
     (root / "sensors" / "sensors.txt").write_text("\n".join(sensors) + "\n")
