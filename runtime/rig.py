@@ -18,7 +18,7 @@ import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 from imloc.core.errors import InputError
@@ -81,6 +81,21 @@ def check_rig(images: Sequence, cameras: Sequence, rig_from_cameras: Sequence) -
             raise InputError(f"localize_rig: cameras[{k}] must be an imloc.core.geometry.Camera, "
                              f"got {type(cam).__name__}")
     return [invert(*rigid_pair(T, f"rig_from_cameras[{k}]")) for k, T in enumerate(rig_from_cameras)]
+
+
+class _CameraSet(NamedTuple):
+    """One camera's lifted correspondences: p2d [N, 2] in the prepared image, p3d [N, 3], w [N], owner [N] (index
+    into `indices`, the map images it matched), and the pinhole points/camera the solver gets."""
+
+    k: int
+    camera: Camera
+    p2d: np.ndarray
+    p3d: np.ndarray
+    w: np.ndarray
+    owner: np.ndarray
+    indices: list[int]
+    p2d_solver: np.ndarray
+    camera_solver: Camera
 
 
 @dataclass
@@ -155,7 +170,7 @@ def localize_rig(loc: Localizer, images: Sequence, cameras: Sequence[Camera], ri
     times = dict.fromkeys(STAGES, 0.0)
     t_start = time.perf_counter()
     evidence = [CameraEvidence(k) for k in range(len(images))]
-    per_cam = []  # (k, camera, p2d, p3d, w, owner, indices)
+    per_cam: list[_CameraSet] = []
     merged: dict[int, float] = {}
     for k, (image, camera) in enumerate(zip(images, cameras)):
         try:
@@ -183,10 +198,10 @@ def localize_rig(loc: Localizer, images: Sequence, cameras: Sequence[Camera], ri
             p2d_solver, camera_solver = _undistort(p2d, camera)
         else:
             p2d_solver, camera_solver = p2d, camera.without_distortion() if camera.has_distortion else camera
-        per_cam.append((k, camera, p2d, p3d, w, owner, indices, p2d_solver, camera_solver))
+        per_cam.append(_CameraSet(k, camera, p2d, p3d, w, owner, indices, p2d_solver, camera_solver))
 
     retrieved_all = sorted(((loc.names[i], s) for i, s in merged.items()), key=lambda x: -x[1])
-    n_total = sum(len(c[2]) for c in per_cam)
+    n_total = sum(len(c.p2d) for c in per_cam)
     base = {"retrieved": retrieved_all, "cameras": evidence, "num_correspondences": n_total}
     if not merged:
         times["total"] = time.perf_counter() - t_start
@@ -196,13 +211,13 @@ def localize_rig(loc: Localizer, images: Sequence, cameras: Sequence[Camera], ri
         times["total"] = time.perf_counter() - t_start
         return RigResult(Status.TOO_FEW_MATCHES, times=times, message=f"{n_total} lifted correspondences", **base)
 
-    active = [c for c in per_cam if len(c[2])]
+    active = [c for c in per_cam if len(c.p2d)]
     t0 = time.perf_counter()
     if len(active) == 1:  # P3P on the one camera, composed with its calibration
-        k, _, _, p3d, w, _, _, p2s, cams = active[0]
-        pose = loc._estimate(p2s, p3d, w, cams)
+        c = active[0]
+        pose = loc._estimate(c.p2d_solver, c.p3d, c.w, c.camera_solver)
         if pose.R is not None:
-            Rk, tk = cam_from_rig[k]
+            Rk, tk = cam_from_rig[c.k]
             pose.R, pose.t = Rk.T @ pose.R, Rk.T @ (pose.t - tk)
         solver = "p3p"
     else:
@@ -213,19 +228,19 @@ def localize_rig(loc: Localizer, images: Sequence, cameras: Sequence[Camera], ri
         opt = loc.ransac_options
         opt = replace(opt, max_iterations=max(opt.min_iterations, int(opt.max_iterations * GP3P_ITERATION_SHARE)))
         pose = estimate_generalized_absolute_pose(
-            [c[7] for c in active], [c[3] for c in active], [c[8] for c in active],
-            [cam_from_rig[c[0]] for c in active], [c[4] for c in active], opt, backend=loc.conf["ransac"]["backend"])
+            [c.p2d_solver for c in active], [c.p3d for c in active], [c.camera_solver for c in active],
+            [cam_from_rig[c.k] for c in active], [c.w for c in active], opt, backend=loc.conf["ransac"]["backend"])
         solver = "gp3p"
     times["ransac"] = time.perf_counter() - t0
     inliers = np.asarray(pose.inliers, dtype=bool) if pose.inliers is not None else np.zeros(n_total, bool)
     offset, spreads = 0, []
-    for k, camera, p2d, _, _, owner, indices, _, _ in active:
-        inl = inliers[offset: offset + len(p2d)]
-        offset += len(p2d)
-        ev = evidence[k]
+    for c in active:  # the solver's inliers are over the active cameras' points, in order
+        inl = inliers[offset: offset + len(c.p2d)]
+        offset += len(c.p2d)
+        ev = evidence[c.k]
         ev.num_inliers = int(inl.sum())
-        ev.inliers_per_image = {loc.names[i]: int(inl[owner == j].sum()) for j, i in enumerate(indices)}
-        ev.inlier_spread = inlier_spread(p2d[inl], camera.width, camera.height)
+        ev.inliers_per_image = {loc.names[i]: int(inl[c.owner == j].sum()) for j, i in enumerate(c.indices)}
+        ev.inlier_spread = inlier_spread(c.p2d[inl], c.camera.width, c.camera.height)
         spreads.append(ev.inlier_spread)
     if pose.R is not None:
         for k, ev in enumerate(evidence):
