@@ -130,14 +130,25 @@ def test_overlap_prefers_map_images_seen_from_the_predicted_view(loc, dataset):
     assert ov[loc.names.index("frame-0004")] < 0.05
 
 
-def test_cli_sequence(room, tmp_path):
+def test_cli_sequence(room, dataset, tmp_path):
+    from imloc.core.geometry import rotmat_to_qvec
+
+    q = dataset.queries[:3]
+    motion = tmp_path / "motion.txt"  # ground-truth relative motion, as a device's VIO would give it
+    lines = ["# NAME QW QX QY QZ TX TY TZ (current_from_previous)"]
+    for prev, cur in zip(q, q[1:]):
+        Rm = cur.R @ prev.R.T
+        lines.append(f"{cur.name} " + " ".join(f"{v:.12g}" for v in [*rotmat_to_qvec(Rm), *(cur.t - Rm @ prev.t)]))
+    motion.write_text("\n".join(lines) + "\n")
     out = tmp_path / "seq.txt"
-    rc = main(["localize", str(room[0]), "--format", "list", "--sequence", "--map", str(room[1]), "--models",
-               str(room[2]), "--out", str(out), "--limit", "3", "--quiet"])
+    common = ["--format", "list", "--sequence", "--map", str(room[1]), "--models", str(room[2]), "--quiet"]
+    rc = main(["localize", str(room[0]), *common, "--motion", str(motion), "--out", str(out), "--limit", "3"])
     assert rc == 0
     report = json.loads((tmp_path / "seq.txt.json").read_text())
     modes = [r["mode"] for r in report["queries"].values()]
-    assert modes[0] == "global" and len(modes) == 3
-    assert report["summary"]["served_without_retrieval"] == sum(m == "track" for m in modes)
-    assert main(["localize", str(room[0]), "--format", "list", "--sequence", "--workers", "2", "--map", str(room[1]),
-                 "--models", str(room[2]), "--quiet"]) == 2
+    assert modes == ["global", "track", "track"]
+    assert report["summary"]["served_without_retrieval"] == 2
+    assert len(out.read_text().splitlines()) == 3
+    assert main(["localize", str(room[0]), *common, "--workers", "2"]) == 2
+    motion.write_text(lines[1].rsplit(" ", 7)[0] + " 2 0 0 0 0 0 0\n")  # not a unit quaternion
+    assert main(["localize", str(room[0]), *common, "--motion", str(motion)]) == 2

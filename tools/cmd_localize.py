@@ -11,7 +11,9 @@ has one line per camera, the lines sharing a RIG name forming one exposure:
     RIG IMAGE MODEL WIDTH HEIGHT PARAMS... QW QX QY QZ TX TY TZ
 IMAGE relative to the list's folder, COLMAP camera model and parameters, (q, t) camera_from_rig (x_cam = R(q) x_rig
 + t, as kapture's rigs.txt). `--sequence`: the queries, in the order given (datasets: by name, i.e. time), are one
-stream for `Localizer.track` (map images chosen by overlap with the previous pose; global localization when lost).
+stream for `Localizer.track` (map images chosen by overlap with the previous pose; global localization when lost);
+`--motion FILE` gives the device's relative motion per frame, lines `NAME QW QX QY QZ TX TY TZ` (this frame's camera
+from the previous frame's: x_cur = R(q) x_prev + t; a frame without a line is predicted at the previous pose).
 
 Writes hloc results (`name qw qx qy qz tx ty tz`, world-to-camera) for the localized queries only, to --out
 (default: stdout); per-query status, inliers, retrieved images and stage times go to a JSON sidecar
@@ -61,6 +63,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sequence", action="store_true",
                    help="the queries in order are one stream: track from the previous pose, global when lost")
     p.add_argument("--tracking", default=None, help="with --sequence: tracking options (JSON; imloc.runtime.tracking)")
+    p.add_argument("--motion", type=Path, default=None,
+                   help="with --sequence: relative motion per frame, lines 'NAME QW QX QY QZ TX TY TZ' (e.g. from VIO)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -159,6 +163,27 @@ def read_rig_list(path: Path) -> list[tuple[str, list[tuple[Path, object]], list
     return [(name, images, calib) for name, (images, calib) in rigs.items()]
 
 
+def read_motions(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """A motion file -> {frame name: (R, t)} current_from_previous camera."""
+    from imloc.maps.readers.base import rigid_from_qt
+
+    if not path.is_file():
+        raise InputError(f"motion file {path} not found")
+    out = {}
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        fields = line.split()
+        if not fields or fields[0].startswith("#"):
+            continue
+        where = f"{path.name} line {number}"
+        if len(fields) != 8:
+            raise InputError(f"{where}: expected 'NAME QW QX QY QZ TX TY TZ', got {len(fields)} fields")
+        try:
+            out[fields[0]] = rigid_from_qt(fields[1:], where)
+        except ImlocError as e:
+            raise InputError(str(e)) from None
+    return out
+
+
 def rig_jobs(args: argparse.Namespace) -> list[tuple[str, list[tuple[Path, object]], list[np.ndarray]]]:
     if len(args.path) != 1:
         raise InputError(f"--rigs takes one rig list or kapture folder, got {len(args.path)} paths")
@@ -232,8 +257,9 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--workers must be at least 1, got {args.workers}")
     if args.sequence and args.workers != 1:
         raise InputError("--sequence localizes one frame after the other: --workers must be 1")
-    if args.tracking and not args.sequence:
-        raise InputError("--tracking applies to --sequence only")
+    if (args.tracking or args.motion) and not args.sequence:
+        raise InputError("--tracking and --motion apply to --sequence only")
+    motions = read_motions(args.motion) if args.motion else {}
     if args.rigs:
         if args.sequence:
             raise InputError("--rigs and --sequence do not combine (rig streams are not supported)")
@@ -259,7 +285,8 @@ def run(args: argparse.Namespace) -> int:
         name, path, camera = job
         try:
             image, camera = read_query(path, camera, max_pixels)
-            res = (localizer.track(image, camera) if args.sequence else localizer.localize(image, camera)).to_dict()
+            res = (localizer.track(image, camera, motions.get(name)) if args.sequence
+                   else localizer.localize(image, camera)).to_dict()
         except InputError as e:  # one bad image must not abort a whole run; bad input goes to stderr
             res = {"status": "invalid_input", "message": str(e), "R": None, "t": None}
             with lock:
