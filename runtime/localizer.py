@@ -356,20 +356,6 @@ class Localizer:
 
         self._tracker = Tracker(self, conf)
 
-    def _match_selected(self, image: np.ndarray, indices: list[int]) -> tuple[list[Matches], dict, dict[str, float]]:
-        """Decode and match a prepared query against map images `indices`: (matches, depths, stage seconds)."""
-        t0 = time.perf_counter()
-        query_max = self.matcher.working_max_size if isinstance(self.matcher, SparseMatcher) else None
-        rgbs = {i: self.maps.rgb(i) for i in indices if not self.matcher.is_cached(i, query_max)}
-        depths = {i: self.maps.depth(i) for i in indices}
-        t1 = time.perf_counter()
-        query = self.matcher.extract_query(image)
-        if isinstance(self.matcher, DenseMatcher):
-            matches = self.matcher.match_many(query, indices, rgbs)
-        else:
-            matches = [self.matcher.match(query, i, rgbs.get(i)) for i in indices]
-        return matches, depths, {"decode": t1 - t0, "matching": time.perf_counter() - t1}
-
 
 def inlier_spread(xy: np.ndarray, width: int, height: int) -> float:
     """min over x and y of the 10-90 % percentile range of `xy [N, 2]`, as a fraction of the image side."""

@@ -160,11 +160,21 @@ class RigResult:
         }
 
 
+def match_images(loc: Localizer, image: np.ndarray, indices: list[int]) -> tuple[list, dict, dict[str, float]]:
+    """`Localizer._match` of a prepared image against map images `indices` with their depths:
+    (matches, depths by index, {"decode": s, "matching": s})."""
+    t0 = time.perf_counter()
+    depths = {i: loc.maps.depth(i) for i in indices}
+    t1 = time.perf_counter()
+    matches, decode_s = loc._match(image, indices)
+    return matches, depths, {"decode": t1 - t0 + decode_s, "matching": time.perf_counter() - t1 - decode_s}
+
+
 def localize_rig(loc: Localizer, images: Sequence, cameras: Sequence[Camera], rig_from_cameras: Sequence,
                  prior: Prior | None = None) -> RigResult:
     """World-to-rig pose of images [C] (H x W x 3 arrays or paths) seen by cameras [C] with calibration
     rig_from_cameras [C] (4x4 or (R, t)). The prior, if any, restricts every camera's retrieval."""
-    from imloc.runtime.localizer import STAGES, _undistort, inlier_spread
+    from imloc.runtime.localizer import STAGES, inlier_spread
 
     cam_from_rig = check_rig(images, cameras, rig_from_cameras)
     times = dict.fromkeys(STAGES, 0.0)
@@ -186,7 +196,7 @@ def localize_rig(loc: Localizer, images: Sequence, cameras: Sequence[Camera], ri
         if not retrieved:
             continue
         indices = [i for i, _ in retrieved]
-        matches, depths, stage = loc._match_selected(image, indices)
+        matches, depths, stage = match_images(loc, image, indices)
         for key, v in stage.items():
             times[key] += v
         t0 = time.perf_counter()
@@ -194,10 +204,10 @@ def localize_rig(loc: Localizer, images: Sequence, cameras: Sequence[Camera], ri
         times["lifting"] += time.perf_counter() - t0
         evidence[k].num_correspondences = len(p2d)
         evidence[k].correspondences_per_image = {loc.names[i]: int((owner == j).sum()) for j, i in enumerate(indices)}
-        if camera.has_distortion and len(p2d):  # the solvers are pinhole
-            p2d_solver, camera_solver = _undistort(p2d, camera)
+        if camera.has_distortion:  # the solvers are pinhole: undistort the query points once
+            p2d_solver, camera_solver = camera.undistort_points(p2d), camera.without_distortion()
         else:
-            p2d_solver, camera_solver = p2d, camera.without_distortion() if camera.has_distortion else camera
+            p2d_solver, camera_solver = p2d, camera
         per_cam.append(_CameraSet(k, camera, p2d, p3d, w, owner, indices, p2d_solver, camera_solver))
 
     retrieved_all = sorted(((loc.names[i], s) for i, s in merged.items()), key=lambda x: -x[1])

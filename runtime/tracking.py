@@ -23,7 +23,7 @@ from imloc.core.geometry import Camera, camera_center
 from imloc.runtime import lifting as lifting_mod
 from imloc.runtime.localizer import Result, inlier_spread
 from imloc.runtime.matching import SparseMatcher
-from imloc.runtime.rig import rigid_pair
+from imloc.runtime.rig import match_images, rigid_pair
 from imloc.runtime.status import Status
 
 if TYPE_CHECKING:
@@ -144,14 +144,15 @@ class Tracker:
         return [(i, float(ov[i])) for i in order], boxes[order]
 
     def _match(self, image: np.ndarray, camera: Camera, indices: list[int], boxes: np.ndarray):
-        """`Localizer._match_selected`, each map image matched only by the query keypoints in its footprint."""
+        """`rig.match_images`, each map image matched only by the query keypoints in its footprint."""
         margin = float(self.conf["guide_margin"])
         matcher = self.loc.matcher
         # only the mutual-NN matcher selects query rows by "valid" before matching (LightGlue filters after it)
         if not margin or type(matcher) is not SparseMatcher or matcher.matcher is not None:
-            return self.loc._match_selected(image, indices)
+            return match_images(self.loc, image, indices)
         t0 = time.perf_counter()
         depths = {i: self.loc.maps.depth(i) for i in indices}
+        images = matcher.prefetch(indices)
         t1 = time.perf_counter()
         query = matcher.extract_query(image)
         xy = query["keypoints"]
@@ -160,7 +161,7 @@ class Tracker:
         for i, (x0, y0, x1, y1) in zip(indices, boxes):
             inside = ((xy[:, 0] >= x0 - grow) & (xy[:, 0] <= x1 + grow)
                       & (xy[:, 1] >= y0 - grow) & (xy[:, 1] <= y1 + grow))
-            matches.append(matcher.match(query | {"valid": query["valid"] & inside}, i))
+            matches.append(matcher.match(query | {"valid": query["valid"] & inside}, i, images.get(i)))
         return matches, depths, {"decode": t1 - t0, "matching": time.perf_counter() - t1}
 
     # -- one frame ------------------------------------------------------------------------------------
@@ -220,11 +221,10 @@ class Tracker:
     def _estimate(self, p2d, p3d, w, camera: Camera, predicted):
         from dataclasses import replace
 
-        from imloc.runtime.localizer import _undistort
         from imloc.runtime.pose import estimate_absolute_pose, refine_absolute_pose
 
-        if camera.has_distortion:
-            p2d, camera = _undistort(p2d, camera)
+        if camera.has_distortion:  # the solvers are pinhole
+            p2d, camera = camera.undistort_points(p2d), camera.without_distortion()
         backend = self.loc.conf["ransac"]["backend"]
         if self.conf["pose"] == "lo":
             pose = refine_absolute_pose(p2d, p3d, camera, predicted, w, self.loc.ransac_options, backend)
