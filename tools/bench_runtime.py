@@ -69,6 +69,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--gap-every", type=int, default=0, help="track: after every M-th frame drop --gap-frames")
     p.add_argument("--gap-frames", type=int, default=3)
     p.add_argument("--tracking", default=None, help="track: tracking options (JSON; imloc.runtime.tracking)")
+    p.add_argument("--compare-global", action="store_true",
+                   help="track: also localize each frame globally right after tracking it (paired latencies)")
     p.add_argument("--rig-offset", type=int, default=10, help="rig: second camera = frame k + this")
     p.add_argument("--synthetic", action="store_true", help="rig: the synthetic room instead of 7-Scenes")
     p.add_argument("--rig-cameras", type=int, default=3, help="rig --synthetic: cameras per rig (2-4)")
@@ -314,6 +316,12 @@ def _track_rows(localizer, queries, args) -> tuple[list[dict], dict]:
                      "times": res.times, "cpu_s": cpu_s, "served_without_retrieval": res.served_without_retrieval,
                      "mode": res.mode, "lost_reason": res.lost_reason, "forced": forced,
                      "selected": [n_ for n_, _ in res.selected]})
+        if args.compare_global:  # the same frame, a moment later: the pair sees (nearly) the same load
+            cpu0 = time.process_time()
+            g = localizer.localize(image, q.camera)
+            eg = _errors(g.R, g.t, q.R, q.t) if g.success else (np.inf, np.inf)
+            rows[-1]["global"] = {"status": g.status, "trans_m": eg[0], "rot_deg": eg[1], "total_s": g.times["total"],
+                                  "cpu_s": time.process_time() - cpu0}
         prev = q
     losses = [r for r in rows if r["lost_reason"] and r["lost_reason"] != "no_previous_pose"]
     forced_rows = [r for r in rows if r["forced"]]
@@ -334,6 +342,16 @@ def _track_rows(localizer, queries, args) -> tuple[list[dict], dict]:
             "tracked_after_forced": sum(rows[k + 1]["mode"] == "track" for k, r in enumerate(rows[:-1]) if r["forced"]),
         },
     }
+    if args.compare_global and rows:
+        g = [r["global"] for r in rows]
+        gt, gr = np.array([x["trans_m"] for x in g]), np.array([x["rot_deg"] for x in g])
+        extra["global_same_frames"] = {
+            "median_trans_m": float(np.median(gt)), "median_rot_deg": float(np.median(gr)), "recall": _recall(gt, gr),
+            "median_total_s": _median([x["total_s"] for x in g]), "cpu_s_per_query": _median([x["cpu_s"] for x in g]),
+            # per frame: global's wall time over track's, then the median over frames
+            "median_latency_ratio_global_over_track": _median([x["total_s"] / r["times"]["total"]
+                                                               for x, r in zip(g, rows)]),
+        }
     return rows, extra
 
 
