@@ -10,6 +10,14 @@ must see at least `min_overlap` of them, look within `max_view_angle_deg` of the
 shared points under a median parallax of at least `min_parallax_deg` (a too short baseline fixes no depth).
 Candidates rank by overlap x min(1, parallax / `good_parallax_deg`) (depth error shrinks as parallax grows),
 times the descriptor cosine similarity when descriptors are given.
+
+Candidates come from a spatial index (`method="index"`, the default): a uniform grid over the camera centres
+with cells of `max_distance` (default `DISTANCE_FACTOR` x the far sampling depth), so each image scores only the
+views in the 27 cells around its own whose centre lies within `max_distance` and whose axis passes the angle test:
+O(N x neighbours) instead of O(N^2). The cut-off is a locality assumption: a view farther than that sees the
+sampled volume at under 1/2.7 of the target's scale (fine matching fails there anyway); on every scene of the
+project no selected view lies beyond 0.37 x far (2.73 x at a misfit depth range), and `method="exact"` (all
+views, the original quadratic scan) gives the same lists there (tests/test_mapping_covisibility_index.py).
 """
 
 from __future__ import annotations
@@ -29,7 +37,14 @@ default_conf = {
     "max_view_angle_deg": 70.0,
     "min_parallax_deg": 1.0,
     "good_parallax_deg": 8.0,  # ranking: overlap x min(1, parallax / this); depth error falls with parallax
+    "method": "index",  # index: candidates from a grid over camera centres (sub-quadratic); exact: all views
+    "max_distance": None,  # index: candidate centres within this of the target's; None: DISTANCE_FACTOR x far
 }
+# Index radius = this x the far sampled depth (7-Scenes: 20 m, the whole room). A view farther away is >= 2.7 x far
+# from every sampled point (corner rays <= 1.3 x far), so it sees them at under 1/2.7 of the target's scale. On the
+# project's scenes (7-Scenes s25, castle, templeRing, mic, the synthetic room) no selected view lies beyond
+# 0.37 x far at their own depth range, 2.73 x far at a misfit one (castle at the 0.5-8 m fallback).
+DISTANCE_FACTOR = 4.0
 # Sampled depths span scene depth / 4 .. x 4: on 7-Scenes (1.27 m from the poses) that is 0.32-5.1 m, the room
 DEPTH_RANGE_FACTOR = 4.0
 FALLBACK_DEPTH_RANGE = (0.5, 8.0)  # neither poses nor a probe give the depth: the indoor range this module assumed
@@ -83,14 +98,24 @@ def covisible_images(cameras: list[Camera], poses: list[tuple[np.ndarray, np.nda
     axes = Rs[:, 2, :]  # optical axes in the world
     cos_view = np.cos(np.radians(conf["max_view_angle_deg"]))
     min_par = np.radians(conf["min_parallax_deg"])
-    Ks = np.array([c.K for c in cameras])
-    sizes = np.array([(c.width, c.height) for c in cameras], np.float64)
+    Ks = np.array([c.K for c in cameras]).reshape(n, 3, 3)
+    sizes = np.array([(c.width, c.height) for c in cameras], np.float64).reshape(n, 2)
+    if conf["method"] == "exact":
+        find = _AllViews(axes, cos_view)
+    elif conf["method"] == "index":
+        radius = conf["max_distance"]
+        radius = DISTANCE_FACTOR * far if radius is None else float(radius)
+        if not (np.isfinite(radius) and radius > 0):
+            raise InputError(f"covisibility max_distance must be positive, got {conf['max_distance']}")
+        find = ViewIndex(centers, axes, radius, cos_view)
+    else:
+        raise InputError(f"covisibility method must be 'index' or 'exact', got {conf['method']!r}")
     out: dict[int, list[int]] = {}
     for i in range(n) if targets is None else targets:
+        cand = find(i)
         pts = view_points(cameras[i], Rs[i], ts[i], conf)
         ri = pts - centers[i]
         ri /= np.linalg.norm(ri, axis=1, keepdims=True)
-        cand = np.nonzero((axes @ axes[i] >= cos_view) & (np.arange(n) != i))[0]
         x = np.einsum("cij,sj->csi", Rs[cand], pts) + ts[cand][:, None]  # [C, S, 3] in each candidate
         z = np.maximum(x[..., 2], 1e-9)
         px = Ks[cand, 0, 0][:, None] * x[..., 0] / z + Ks[cand, 0, 2][:, None]
@@ -105,11 +130,47 @@ def covisible_images(cameras: list[Camera], poses: list[tuple[np.ndarray, np.nda
             warnings.simplefilter("ignore", RuntimeWarning)
             parallax = np.nanmedian(np.where(vis, angle, np.nan), axis=1) if len(cand) else np.zeros(0)
         good = (overlap >= conf["min_overlap"]) & (np.nan_to_num(parallax) >= min_par)
-        scores = np.zeros(n)
         gain = np.minimum(1.0, np.nan_to_num(parallax) / np.radians(conf["good_parallax_deg"]))
-        scores[cand[good]] = (overlap * gain)[good]
+        scores = np.where(good, overlap * gain, 0.0)  # [C]; views outside `cand` score 0
         if descriptors is not None:
-            scores *= np.clip(descriptors @ descriptors[i], 0, None)
-        order = np.argsort(-scores, kind="stable")
-        out[i] = [int(j) for j in order[: conf["max_covisible"]] if scores[j] > 0]
+            scores *= np.clip(descriptors[cand] @ descriptors[i], 0, None)
+        order = np.argsort(-scores, kind="stable")  # cand ascends, so ties keep index order
+        out[i] = [int(cand[j]) for j in order[: conf["max_covisible"]] if scores[j] > 0]
     return out
+
+
+class _AllViews:
+    """Candidates of the exact method: every other view whose axis passes the angle test (O(N) per image)."""
+
+    def __init__(self, axes: np.ndarray, cos_view: float):
+        self.axes, self.cos_view = axes, cos_view
+
+    def __call__(self, i: int) -> np.ndarray:
+        return np.nonzero((self.axes @ self.axes[i] >= self.cos_view) & (np.arange(len(self.axes)) != i))[0]
+
+
+class ViewIndex:
+    """Views near a view: a uniform grid over camera centres (cells of `radius`), then the viewing-direction test.
+
+    centers [N, 3], axes [N, 3] unit optical axes (world). `index(i)` -> ascending int64 indices j != i with
+    |c_j - c_i| <= radius and axis_j . axis_i >= cos_view, from the 27 cells around c_i only (`self(i)`).
+    """
+
+    def __init__(self, centers: np.ndarray, axes: np.ndarray, radius: float, cos_view: float):
+        self.centers, self.axes, self.radius, self.cos_view = centers, axes, float(radius), cos_view
+        cells = np.floor(centers / self.radius).astype(np.int64)
+        self.cells = cells
+        # cell key -> member indices: sorted-cell index (np.unique) instead of a per-image Python loop
+        keys, inverse = np.unique(cells, axis=0, return_inverse=True)
+        order = np.argsort(inverse.reshape(-1), kind="stable")  # members of a cell in ascending index order
+        bounds = np.searchsorted(inverse.reshape(-1)[order], np.arange(len(keys) + 1))
+        self._members = {tuple(k): order[bounds[c] : bounds[c + 1]] for c, k in enumerate(keys.tolist())}
+        self._offsets = [(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)]
+
+    def __call__(self, i: int) -> np.ndarray:
+        x, y, z = self.cells[i].tolist()
+        empty = np.zeros(0, np.int64)
+        near = np.sort(np.concatenate([self._members.get((x + a, y + b, z + c), empty) for a, b, c in self._offsets]))
+        d2 = ((self.centers[near] - self.centers[i]) ** 2).sum(axis=1)
+        keep = (d2 <= self.radius**2) & (self.axes[near] @ self.axes[i] >= self.cos_view) & (near != i)
+        return near[keep]

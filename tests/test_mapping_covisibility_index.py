@@ -1,0 +1,142 @@
+"""Covisible-view selection through the spatial index gives the lists of the original quadratic scan.
+
+`_reference` below is the selection as it was before the index (kept verbatim as the oracle): every scene here,
+the real ones included, must select exactly the same views, best first, with and without descriptors.
+"""
+
+import warnings
+
+import numpy as np
+import pytest
+from imloc.core.config import merge_conf
+from imloc.core.errors import InputError
+from imloc.core.geometry import Camera, camera_center
+from imloc.maps.depth import covisibility as covis
+from imloc.maps.depth.covisibility import ViewIndex, covisible_images
+from imloc.maps.readers import read_dataset
+from imloc.tools.synthetic import look_rotation
+
+CAM = Camera("PINHOLE", 640, 480, (525.0, 525.0, 319.5, 239.5))
+
+
+def _reference(cameras, poses, conf=None, descriptors=None, targets=None):
+    """The brute-force selection of maps/depth/covisibility.py before the index (O(N^2)), unchanged."""
+    conf = merge_conf({k: v for k, v in covis.default_conf.items() if k not in ("method", "max_distance")}, conf)
+    n = len(cameras)
+    Rs = np.array([np.asarray(R, np.float64) for R, _ in poses]).reshape(n, 3, 3)
+    ts = np.array([np.asarray(t, np.float64) for _, t in poses]).reshape(n, 3)
+    centers = np.array([camera_center(R, t) for R, t in zip(Rs, ts)]).reshape(n, 3)
+    if conf["depth_range"] is None:
+        conf["depth_range"] = covis.depth_range_from_poses(Rs, ts) or covis.FALLBACK_DEPTH_RANGE
+    axes = Rs[:, 2, :]
+    cos_view = np.cos(np.radians(conf["max_view_angle_deg"]))
+    min_par = np.radians(conf["min_parallax_deg"])
+    Ks = np.array([c.K for c in cameras])
+    sizes = np.array([(c.width, c.height) for c in cameras], np.float64)
+    out = {}
+    for i in range(n) if targets is None else targets:
+        pts = covis.view_points(cameras[i], Rs[i], ts[i], conf)
+        ri = pts - centers[i]
+        ri /= np.linalg.norm(ri, axis=1, keepdims=True)
+        cand = np.nonzero((axes @ axes[i] >= cos_view) & (np.arange(n) != i))[0]
+        x = np.einsum("cij,sj->csi", Rs[cand], pts) + ts[cand][:, None]
+        z = np.maximum(x[..., 2], 1e-9)
+        px = Ks[cand, 0, 0][:, None] * x[..., 0] / z + Ks[cand, 0, 2][:, None]
+        py = Ks[cand, 1, 1][:, None] * x[..., 1] / z + Ks[cand, 1, 2][:, None]
+        vis = (x[..., 2] > 0) & (px >= -0.5) & (py >= -0.5)
+        vis &= (px <= sizes[cand, :1] - 0.5) & (py <= sizes[cand, 1:] - 0.5)
+        overlap = vis.mean(axis=1)
+        rj = pts[None] - centers[cand][:, None]
+        rj /= np.linalg.norm(rj, axis=2, keepdims=True)
+        angle = np.arccos(np.clip(np.einsum("si,csi->cs", ri, rj), -1, 1))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            parallax = np.nanmedian(np.where(vis, angle, np.nan), axis=1) if len(cand) else np.zeros(0)
+        good = (overlap >= conf["min_overlap"]) & (np.nan_to_num(parallax) >= min_par)
+        scores = np.zeros(n)
+        gain = np.minimum(1.0, np.nan_to_num(parallax) / np.radians(conf["good_parallax_deg"]))
+        scores[cand[good]] = (overlap * gain)[good]
+        if descriptors is not None:
+            scores *= np.clip(descriptors @ descriptors[i], 0, None)
+        order = np.argsort(-scores, kind="stable")
+        out[i] = [int(j) for j in order[: conf["max_covisible"]] if scores[j] > 0]
+    return out
+
+
+def _pose(center, forward):
+    R = look_rotation(np.asarray(forward, float))
+    return R, -R @ np.asarray(center, float)
+
+
+def _street(n=120, step=1.0, seed=0):
+    """A long street: cameras every `step` m along x facing the facades (+y, every 5th -y), yaw within ~10 deg:
+    no view looks down the street, which the occlusion-free overlap would count as covisible."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(n):
+        yaw = rng.normal(0, 0.15) + (np.pi if k % 5 == 0 else 0.0)
+        out.append(_pose([k * step, 0, 1.5], [np.sin(yaw), np.cos(yaw), rng.normal(0, 0.05)]))
+    return out
+
+
+def _descriptors(n, seed=1):
+    d = np.random.default_rng(seed).normal(size=(n, 16)) + 2.0  # mostly positive cosines
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+@pytest.mark.parametrize("conf", [{}, {"max_covisible": 50}, {"min_overlap": 0.3, "max_view_angle_deg": 40.0}])
+def test_index_equals_the_quadratic_scan_on_a_street(conf):
+    """A street 120 m long against a 20 m radius (depth 1.25-5 m): the index prunes, the lists stay the same."""
+    poses = _street()
+    conf = {"depth_range": (1.25, 5.0), **conf}
+    ref = _reference([CAM] * len(poses), poses, conf)
+    assert covisible_images([CAM] * len(poses), poses, conf) == ref
+    assert covisible_images([CAM] * len(poses), poses, {**conf, "method": "exact"}) == ref
+    assert sum(map(len, ref.values())) > len(poses)  # the scene has covisible views to find
+    desc = _descriptors(len(poses))
+    assert covisible_images([CAM] * len(poses), poses, conf, desc) == _reference([CAM] * len(poses), poses, conf, desc)
+    # the index really prunes: far fewer candidates than the angle test alone lets through
+    centers = np.array([camera_center(R, t) for R, t in poses])
+    axes = np.array([R[2] for R, _ in poses])
+    index = ViewIndex(centers, axes, 20.0, np.cos(np.radians(70)))
+    assert max(len(index(i)) for i in range(len(poses))) <= 41
+
+
+def test_view_index_finds_exactly_the_views_within_radius_and_angle():
+    rng = np.random.default_rng(3)
+    centers = rng.uniform(-50, 50, size=(2000, 3)) * [1, 1, 0.05]
+    axes = rng.normal(size=(2000, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    index = ViewIndex(centers, axes, 7.5, np.cos(np.radians(60)))
+    for i in range(0, 2000, 97):
+        brute = np.nonzero((np.linalg.norm(centers - centers[i], axis=1) <= 7.5) & (axes @ axes[i] >= 0.5)
+                           & (np.arange(2000) != i))[0]
+        np.testing.assert_array_equal(index(i), brute)
+
+
+def test_method_and_radius_validated():
+    with pytest.raises(InputError, match="method"):
+        covisible_images([CAM] * 3, _street(3), {"method": "kdtree"})
+    with pytest.raises(InputError, match="max_distance"):
+        covisible_images([CAM] * 3, _street(3), {"max_distance": -1.0})
+
+
+def _frames(path, fmt, split=None):
+    ds = read_dataset(path, fmt, split)
+    return [f.camera for f in ds.mapping], [(f.R, f.t) for f in ds.mapping]
+
+
+def _check_real(cams, poses):
+    for conf in ({}, {"max_covisible": 50}, {"depth_range": (0.5, 8.0)}):
+        ref = _reference(cams, poses, conf)
+        assert covisible_images(cams, poses, conf) == ref, conf
+    desc = _descriptors(len(cams))
+    assert covisible_images(cams, poses, {}, desc) == _reference(cams, poses, {}, desc)
+
+
+def test_index_equals_the_quadratic_scan_on_7scenes(seven_scenes):
+    _check_real(*_frames(seven_scenes, "7scenes", "s25"))
+
+
+def test_index_equals_the_quadratic_scan_on_the_exact_pose_sets(exact_pose_set):
+    _check_real(*_frames(exact_pose_set, "list"))
