@@ -421,6 +421,18 @@ class MapReader:
         ds = self._descriptor_set(name)
         return self._blob(ds["offset"], ds["nbytes"], bytes.fromhex(ds["blake2b"]), f"descriptor set {name!r}")
 
+    def descriptor_view(self, name: str) -> np.ndarray:
+        """Descriptor set `name` as stored: read-only float16 [num_images, dim] on the memory map (no copy; its
+        checksum is verified first). Large maps search it in chunks instead of holding a float32 copy."""
+        ds = self._descriptor_set(name)
+        if self.num_images == 0:
+            return np.zeros((0, ds["dim"]), "<f2")
+        view = memoryview(self._mm)[ds["offset"] : ds["offset"] + ds["nbytes"]]
+        if digest(view) != bytes.fromhex(ds["blake2b"]):
+            view.release()
+            raise self._fail(f"checksum mismatch in descriptor set {name!r} (corrupted data)")
+        return np.frombuffer(view, "<f2").reshape(self.num_images, ds["dim"])
+
     def descriptors(self, name: str) -> np.ndarray:
         """Global descriptors of set `name`: float32 [num_images, dim]."""
         ds = self._descriptor_set(name)
@@ -548,27 +560,47 @@ class MapWriter:
         if base is not None:
             self.meta.update({k: v for k, v in base.meta.items() if k != "descriptor_sets"})
             for i in range(base.num_images):
-                rec = base.records[i]
-                im = base.image(i)
-                if im.name in self._name_set:
-                    raise MapFormatError(f"{base.path}: duplicate image name {im.name!r}")
-                has_depth = bool(rec["has_depth"])
-                self._entries.append(
-                    _Entry(
-                        im.name, im.camera, np.array(rec["qvec"]), np.array(rec["tvec"]), im.rgb_size,
-                        (int(rec["rgb_offset"]), int(rec["rgb_nbytes"]), bytes(rec["rgb_digest"])), im.depth_size,
-                        (int(rec["depth_offset"]), int(rec["depth_nbytes"]), bytes(rec["depth_digest"]))
-                        if has_depth else None,
-                        int(rec["depth_bits"]) if has_depth else 8,
-                        base._depth_range(rec),
-                    )
-                )  # fmt: skip
-                self._name_set.add(im.name)
+                self._keep(base, i)
             for name, ds in base.meta["descriptor_sets"].items():
                 span = (ds["offset"], ds["nbytes"], bytes.fromhex(ds["blake2b"]))
                 self._descriptors[name] = {"dim": ds["dim"], "info": ds.get("info", {}), "span": span}
         if meta:
             self.meta.update(meta)
+
+    def _keep(self, base: MapReader, i: int) -> None:
+        """Append image `i` of `base` as it is stored: record fields copied, blobs as spans (never re-encoded)."""
+        rec = base.records[i]
+        im = base.image(i)
+        if im.name in self._name_set:
+            raise MapFormatError(f"{base.path}: duplicate image name {im.name!r}")
+        has_depth = bool(rec["has_depth"])
+        self._entries.append(
+            _Entry(
+                im.name, im.camera, np.array(rec["qvec"]), np.array(rec["tvec"]), im.rgb_size,
+                (int(rec["rgb_offset"]), int(rec["rgb_nbytes"]), bytes(rec["rgb_digest"])), im.depth_size,
+                (int(rec["depth_offset"]), int(rec["depth_nbytes"]), bytes(rec["depth_digest"]))
+                if has_depth else None,
+                int(rec["depth_bits"]) if has_depth else 8,
+                base._depth_range(rec),
+            )
+        )  # fmt: skip
+        self._name_set.add(im.name)
+
+    @staticmethod
+    def subset(path: str | os.PathLike, base: MapReader, indices: Sequence[int], meta: dict | None = None) -> MapWriter:
+        """A writer for a new map at `path` holding images `indices` of `base` (in that order) with their rows
+        of every descriptor set: records and blobs copied exactly (a tile of a larger map, imloc.maps.tiles)."""
+        writer = MapWriter(path, meta={k: v for k, v in base.meta.items() if k != "descriptor_sets"})
+        writer.base = base
+        indices = [int(i) for i in indices]
+        for i in indices:
+            writer._keep(base, base._index(i))
+        for name, ds in base.meta["descriptor_sets"].items():
+            rows = base.descriptor_view(name)[indices] if base.num_images else np.zeros((0, ds["dim"]), "<f2")
+            writer._descriptors[name] = {"dim": ds["dim"], "info": ds.get("info", {}), "data": rows.astype("<f2")}
+        if meta:
+            writer.meta.update(meta)
+        return writer
 
     @staticmethod
     def edit(path: str | os.PathLike) -> MapWriter:

@@ -23,6 +23,8 @@ from imloc.core.errors import InputError, MapFormatError, ModelError
 from imloc.core.geometry import Camera, camera_center
 from imloc.runtime import images as images_mod
 from imloc.runtime import lifting as lifting_mod
+from imloc.runtime import search as search_mod
+from imloc.runtime import tiles as tiles_mod
 from imloc.runtime.matching import DENSE_PIPELINES, DenseMatcher, MapImageSource, Matches, SparseMatcher, build_matcher
 from imloc.runtime.models import OnnxModel, open_model, read_manifest
 from imloc.runtime.status import LOCALIZER_STATUSES, Status
@@ -39,7 +41,9 @@ default_conf = {
         # 10 loses to 5 on 7-Scenes s25 (full +0.10 cm, micro +0.15 cm paired) and templeRing, ties castle and mic
         # (docs/RESULTS.md, "What closed the gap"): past 5 the extra images add more wrong matches than support
         "topk": 5,
+        "search": dict(search_mod.default_conf),  # exact below search.min_images descriptors, an index above
     },
+    "tiles": dict(tiles_mod.default_conf),  # a tile set (imloc tile): tiles kept open
     "matcher": "xfeat+mnn",  # most accurate and fastest on 7-Scenes s25 micro (docs/ARCHITECTURE.md, Runtime)
     "matching": {},  # options of the matcher class (SparseMatcher / DenseMatcher default_conf)
     "lifting": dict(lifting_mod.default_conf),
@@ -129,19 +133,26 @@ class Result:
 
 
 class Localizer:
-    """Localize query images against one map with one models folder. Safe to share between threads."""
+    """Localize query images against one map with one models folder. Safe to share between threads.
+
+    `map_path`: a `.imloc` map, or a tile set's index (`imloc tile`, tiles.json): its tiles open lazily, only
+    those a prior's radius touches when a prior is given (`self.tiles`, runtime/tiles.py)."""
 
     def __init__(self, map_path: str | os.PathLike, models_dir: str | os.PathLike, config: dict | None = None):
         self.conf = merge_conf(default_conf, config, open_keys=("matching",))
         from imloc.maps.container import open_map
 
         self.map_path, self.models_dir = Path(map_path), Path(models_dir)
-        self.reader = open_map(self.map_path)
-        self.maps = MapImageSource(self.reader)
-        self.names = [im.name for im in self.reader.images]
+        is_tiles = tiles_mod.is_tile_index(self.map_path)
+        self.tiles = tiles_mod.TileSet(self.map_path, self.conf["tiles"]) if is_tiles else None
+        self.reader = self.tiles if is_tiles else open_map(self.map_path)
+        self.maps = tiles_mod.TileImageSource(self.reader) if is_tiles else MapImageSource(self.reader)
+        self.names = self.reader.names if is_tiles else [im.name for im in self.reader.images]  # tiles: lazy
         if not self.names:
             raise MapFormatError(f"map {self.map_path} holds no images")
-        self.centers = np.array([camera_center(im.R, im.t) for im in self.reader.images], dtype=np.float64)
+        # a tile set computes the centres per tile, for the tiles a prior touches
+        self.centers = None if is_tiles else np.array([camera_center(im.R, im.t) for im in self.reader.images],
+                                                      dtype=np.float64)
         self._manifest = read_manifest(self.models_dir)
         from imloc.runtime.pose import RansacOptions
 
@@ -192,10 +203,29 @@ class Localizer:
                                  f"{self.models_dir} --retrieval {name}` adds them)")
         self.retriever = Retriever(self.models_dir, name, providers=self.conf["device"], threads=self.conf["threads"])
         self.retrieval_model = name
-        self.map_descriptors = np.asarray(self.reader.descriptors(name), dtype=np.float32)
-        if self.map_descriptors.shape != (len(self.names), self.retriever.dim):
-            raise MapFormatError(f"map {self.map_path}: {name} descriptors have shape {self.map_descriptors.shape}, "
+        if self.tiles is not None:  # read from every tile at the first query without a prior (_search)
+            self.map_descriptors = None
+            shape = (len(self.names), self.tiles.index["descriptor_sets"][name])
+        else:
+            self.map_descriptors = self._read_descriptors()
+            shape = self.map_descriptors.shape
+        if shape != (len(self.names), self.retriever.dim):
+            raise MapFormatError(f"map {self.map_path}: {name} descriptors have shape {shape}, "
                                  f"expected ({len(self.names)}, {self.retriever.dim})")
+        self._searcher = None
+
+    def _read_descriptors(self) -> np.ndarray:
+        """float32 [N, D]; from search.min_images on, the float16 set as stored (memory-mapped for a map file)."""
+        if len(self.names) >= self.conf["retrieval"]["search"]["min_images"]:
+            return self.reader.descriptor_view(self.retrieval_model)
+        return np.asarray(self.reader.descriptors(self.retrieval_model), dtype=np.float32)
+
+    def _search(self) -> search_mod.DescriptorSearch:
+        if self._searcher is None:
+            if self.map_descriptors is None:
+                self.map_descriptors = self._read_descriptors()
+            self._searcher = search_mod.DescriptorSearch(self.map_descriptors, self.conf["retrieval"]["search"])
+        return self._searcher
 
     def _init_matcher(self) -> None:
         name = self.conf["matcher"]
@@ -293,11 +323,17 @@ class Localizer:
         if prior is not None:
             if not isinstance(prior, Prior):
                 raise InputError(f"prior must be an imloc.runtime.localizer.Prior, got {type(prior).__name__}")
+            if self.tiles is not None:  # only the tiles the radius touches are opened
+                rows, descs = self.tiles.prior_candidates(self.retrieval_model, prior.position, prior.radius)
+                if not len(rows):
+                    return []
+                idx, scores = retrieve(self.retriever.describe(image), descs, int(self.conf["retrieval"]["topk"]))
+                return [(int(rows[i]), float(s)) for i, s in zip(idx, scores)]
             candidates = pose_prior_mask(self.centers, np.asarray(prior.position), prior.radius)
             if not candidates.any():
                 return []
         q = self.retriever.describe(image)
-        idx, scores = retrieve(q, self.map_descriptors, int(self.conf["retrieval"]["topk"]), candidates)
+        idx, scores = self._search().search(q, int(self.conf["retrieval"]["topk"]), candidates)
         return [(int(i), float(s)) for i, s in zip(idx, scores)]
 
     def _lift(self, indices: list[int], matches: list[Matches], depths: dict[int, np.ndarray]):

@@ -17,10 +17,12 @@ from imloc.tools import (
     cmd_localize,
     cmd_pack,
     cmd_plot,
+    cmd_tile,
 )
 
 # Subcommand modules, in the order `imloc --help` lists them.
-COMMANDS = [cmd_export, cmd_pack, cmd_info, cmd_describe, cmd_localize, cmd_eval, cmd_bench, cmd_demo, cmd_plot]
+COMMANDS = [cmd_export, cmd_pack, cmd_info, cmd_describe, cmd_localize, cmd_eval, cmd_bench, cmd_demo, cmd_plot,
+            cmd_tile]
 
 
 class OneLineParser(argparse.ArgumentParser):
