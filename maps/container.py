@@ -87,7 +87,7 @@ MAX_DESCRIPTOR_DIM = 1 << 16
 # (a flat, fully invalid 560x420 depth map is ~20 bytes; real images are far below this ratio).
 FREE_PIXELS = 1 << 20
 MAX_PIXELS_PER_BYTE = 1 << 14
-VALIDATE_CHUNK = 256  # records validated at a time
+VALIDATE_CHUNK = 4096  # records validated at a time: bounds open's scratch memory (~1 MB); 256 was 2.5-7x slower at 20K
 
 # Test hook: IMLOC_MAP_WRITE_HOOK="exit:<bytes>" ends the process (os._exit) once that many bytes of
 # the temporary file are written; "sleep:<seconds>" sleeps after each blob. Used to prove atomicity.

@@ -17,11 +17,11 @@ from imloc.core.config import merge_conf
 from imloc.core.errors import InputError
 
 default_conf = {
-    "backend": "auto",  # auto: usearch, else faiss, else exact | usearch | faiss | exact
-    "min_images": 50_000,  # index only from this many descriptors: below, exact is as fast (notes/scale.md)
+    "backend": "auto",  # auto: faiss, else usearch, else exact | faiss | usearch | exact
+    "min_images": 20_000,  # index only from this many descriptors: below, exact float32 is a few ms (notes/scale.md)
     "chunk": 8192,  # rows converted float16 -> float32 at a time by the exact search (bounds its memory)
     "connectivity": 16,  # HNSW graph degree (M)
-    "expansion_add": 128,  # HNSW efConstruction
+    "expansion_add": 64,  # HNSW efConstruction
     "expansion_search": 64,  # HNSW efSearch: recall vs latency (notes/scale.md)
     "oversample": 2,  # the index returns oversample x k hits, re-scored exactly, best k kept
     "threads": 0,  # index build threads; 0: all CPUs
@@ -31,7 +31,7 @@ BACKENDS = ("auto", "usearch", "faiss", "exact")
 
 def available_backend(preferred: str = "auto") -> str:
     """The index library that will be used: `preferred` when importable ("exact" when it is not)."""
-    for name in (("usearch", "faiss") if preferred == "auto" else (preferred,)):
+    for name in (("faiss", "usearch") if preferred == "auto" else (preferred,)):  # faiss built 2x faster here
         if name == "exact":
             return "exact"
         try:

@@ -60,6 +60,7 @@ class TileSet:
         self._lock = threading.RLock()
         self.opened_tiles: set[int] = set()  # every tile opened so far
         self.opened_bytes = 0  # sum of the sizes of the tiles opened (each counted once)
+        self._centers: dict[int, np.ndarray] = {}  # per tile opened: [n_k, 3], kept (24 bytes an image)
         self._lo = np.array([t["centers_min"] for t in self.tiles], np.float64).reshape(-1, 3)
         self._hi = np.array([t["centers_max"] for t in self.tiles], np.float64).reshape(-1, 3)
 
@@ -108,8 +109,11 @@ class TileSet:
 
     def centers(self, k: int) -> np.ndarray:
         """Camera centres [n_k, 3] of tile `k`'s images (computed as the single-map localizer does)."""
-        reader = self.tile(k)
-        return np.array([camera_center(im.R, im.t) for im in reader.images], np.float64).reshape(-1, 3)
+        if k not in self._centers:
+            reader = self.tile(k)
+            self._centers[k] = np.array([camera_center(im.R, im.t) for im in reader.images],
+                                        np.float64).reshape(-1, 3)
+        return self._centers[k]
 
     def prior_candidates(self, name: str, position: Sequence[float], radius: float
                          ) -> tuple[np.ndarray, np.ndarray]:
@@ -123,7 +127,8 @@ class TileSet:
             if mask.any():
                 local = np.nonzero(mask)[0]
                 idx.append(local + self._starts[k])
-                desc.append(np.asarray(self.tile(k).descriptors(name), np.float32)[local])
+                with self._lock:  # the view lives on the tile's memory map: copy the rows while it is open
+                    desc.append(np.asarray(self.tile(k).descriptor_view(name)[local], np.float32))
         dim = self.index["descriptor_sets"].get(name, 0)
         if not idx:
             return np.zeros(0, np.int64), np.zeros((0, dim), np.float32)

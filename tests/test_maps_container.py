@@ -167,7 +167,7 @@ def test_open_memory_is_flat_in_image_count(tmp_path, frames):
     f = frames[0]
     enc = builder.encode_arrays(f.name, f.camera, f.R, f.t, f.image, f.depth, SMALL)
     peaks = []
-    for n in (300, 3000):
+    for n in (C.VALIDATE_CHUNK, 4 * C.VALIDATE_CHUNK):  # flat once records are validated a chunk at a time
         w = C.MapWriter(tmp_path / f"n{n}.imloc")
         for i in range(n):
             enc.name = f"img{i:05d}"

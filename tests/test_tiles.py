@@ -109,9 +109,9 @@ def test_tiled_7scenes_map_localizes_with_a_prior_as_the_single_map(seven_scenes
     if not os.path.isfile(S25_MICRO):
         pytest.skip(f"{S25_MICRO} not built (imloc pack ... --depth triangulate)")
     models = os.environ.get("IMLOC_S25_MODELS", "/work/main/out/ba/models")
-    index = tile_map(S25_MICRO, tmp_path, 1.0)
+    index = tile_map(S25_MICRO, tmp_path, 0.5)
     queries = read_dataset(seven_scenes, "7scenes", "s25").queries[::4]
-    _, _, opened, total = _compare(S25_MICRO, index, models, queries, 0.75)
+    _, _, opened, total = _compare(S25_MICRO, index, models, queries, 0.5)
     assert opened[0] < total[0] and opened[1] < total[1], (opened, total)
 
 

@@ -14,11 +14,12 @@ from imloc.tools import (
     bench_ransac,
     bench_retrieval,
     bench_runtime,
+    bench_scale,
 )
 
 # In the order `imloc bench --help` lists them.
 BENCHMARKS = [bench_ransac, bench_export, bench_map, bench_runtime, bench_depth, bench_accuracy, bench_ablation,
-              bench_retrieval]
+              bench_retrieval, bench_scale]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
