@@ -239,3 +239,6 @@ class _Lazy(Sequence):
         if isinstance(i, slice):
             return [self._get(j) for j in range(*i.indices(len(self)))]
         return self._get(i)
+
+    def __iter__(self):
+        return (self._get(j) for j in range(len(self)))

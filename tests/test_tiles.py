@@ -168,6 +168,6 @@ def test_bad_tile_sets_fail_with_one_line(tiled_room, tmp_path, capsys):
     (folder / "tiles.json").write_text(json.dumps(index))
     with TileSet(folder / "tiles.json") as ts, pytest.raises(MapFormatError, match="stale index"):
         ts.tile(0)
-    assert main(["tile", str(tiled_room.parent / index["tiles"][0]["file"]), "--size", "-3m", "--out",
+    assert main(["tile", str(tiled_room.parent / index["tiles"][0]["file"]), "--size", "0m", "--out",
                  str(tmp_path / "x")]) == 2
     assert "tile size" in capsys.readouterr().err
