@@ -587,16 +587,19 @@ class MapWriter:
         self._name_set.add(im.name)
 
     @staticmethod
-    def subset(path: str | os.PathLike, base: MapReader, indices: Sequence[int], meta: dict | None = None) -> MapWriter:
+    def subset(path: str | os.PathLike, base: MapReader, indices: Sequence[int], meta: dict | None = None,
+               views: dict[str, np.ndarray] | None = None) -> MapWriter:
         """A writer for a new map at `path` holding images `indices` of `base` (in that order) with their rows
-        of every descriptor set: records and blobs copied exactly (a tile of a larger map, imloc.maps.tiles)."""
+        of every descriptor set: records and blobs copied exactly (a tile of a larger map, imloc.maps.tiles).
+        `views`: {set: base.descriptor_view(set)} already checked, so many subsets hash each set once."""
         writer = MapWriter(path, meta={k: v for k, v in base.meta.items() if k != "descriptor_sets"})
         writer.base = base
         indices = [int(i) for i in indices]
         for i in indices:
             writer._keep(base, base._index(i))
         for name, ds in base.meta["descriptor_sets"].items():
-            rows = base.descriptor_view(name)[indices] if base.num_images else np.zeros((0, ds["dim"]), "<f2")
+            view = views[name] if views is not None else base.descriptor_view(name)
+            rows = view[indices] if base.num_images else np.zeros((0, ds["dim"]), "<f2")
             writer._descriptors[name] = {"dim": ds["dim"], "info": ds.get("info", {}), "data": rows.astype("<f2")}
         if meta:
             writer.meta.update(meta)

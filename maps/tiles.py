@@ -101,14 +101,17 @@ def tile_map(map_path: str | os.PathLike, out_dir: str | os.PathLike, size: floa
         cells = cells_of(centers, size, ground)
         keys, inverse = np.unique(cells, axis=0, return_inverse=True)
         inverse = inverse.reshape(-1)
+        views = {n: reader.descriptor_view(n) for n in reader.descriptor_sets}  # checksums verified once
+        order = np.argsort(inverse, kind="stable")  # members of each cell, in the source map's order
+        bounds = np.searchsorted(inverse[order], np.arange(len(keys) + 1))
         tiles = []
         for c, cell in enumerate(keys):
-            members = np.nonzero(inverse == c)[0]  # ascending: the source map's order
+            members = order[bounds[c] : bounds[c + 1]]
             path = out / tile_file_name(cell)
             meta = {"created": dict(reader.meta.get("created") or {},
                                     tile={"source": Path(map_path).name, "cell": cell.tolist(), "size": size,
                                           "axes": list(ground)})}
-            MapWriter.subset(path, reader, members, meta).commit()
+            MapWriter.subset(path, reader, members, meta, views).commit()
             with open_map(path) as tile:
                 tiles.append(_tile_entry(path, cell, size, tile))
         index = {
@@ -119,6 +122,7 @@ def tile_map(map_path: str | os.PathLike, out_dir: str | os.PathLike, size: floa
             "descriptor_sets": {n: reader.meta["descriptor_sets"][n]["dim"] for n in reader.descriptor_sets},
             "num_images": int(reader.num_images), "tiles": tiles,
         }
+        views = None  # release the memory map before the reader closes
     return write_index(out / INDEX_NAME, index)
 
 
