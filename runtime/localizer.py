@@ -41,8 +41,8 @@ default_conf = {
         # 10 loses to 5 on 7-Scenes s25 (full +0.10 cm, micro +0.15 cm paired) and templeRing, ties castle and mic
         # (docs/RESULTS.md, "What closed the gap"): past 5 the extra images add more wrong matches than support
         "topk": 5,
-        "search": dict(search_mod.default_conf),  # exact below search.min_images descriptors, an index above
     },
+    "search": dict(search_mod.default_conf),  # retrieval's top-K: exact below search.min_images, an index above
     "tiles": dict(tiles_mod.default_conf),  # a tile set (imloc tile): tiles kept open
     "matcher": "xfeat+mnn",  # most accurate and fastest on 7-Scenes s25 micro (docs/ARCHITECTURE.md, Runtime)
     "matching": {},  # options of the matcher class (SparseMatcher / DenseMatcher default_conf)
@@ -216,7 +216,7 @@ class Localizer:
 
     def _read_descriptors(self) -> np.ndarray:
         """float32 [N, D]; from search.min_images on, the float16 set as stored (memory-mapped for a map file)."""
-        if len(self.names) >= self.conf["retrieval"]["search"]["min_images"]:
+        if len(self.names) >= self.conf["search"]["min_images"]:
             return self.reader.descriptor_view(self.retrieval_model)
         return np.asarray(self.reader.descriptors(self.retrieval_model), dtype=np.float32)
 
@@ -224,7 +224,7 @@ class Localizer:
         if self._searcher is None:
             if self.map_descriptors is None:
                 self.map_descriptors = self._read_descriptors()
-            self._searcher = search_mod.DescriptorSearch(self.map_descriptors, self.conf["retrieval"]["search"])
+            self._searcher = search_mod.DescriptorSearch(self.map_descriptors, self.conf["search"])
         return self._searcher
 
     def _init_matcher(self) -> None:

@@ -76,7 +76,7 @@ class DescriptorSearch:
     """
 
     def __init__(self, descriptors: np.ndarray, conf: dict | None = None, index_path: str | os.PathLike | None = None):
-        self.conf = merge_conf(default_conf, conf, "retrieval.search", name="search")
+        self.conf = merge_conf(default_conf, conf, "search", name="search")
         if self.conf["backend"] not in BACKENDS:
             raise InputError(f"search backend must be one of {', '.join(BACKENDS)}, got {self.conf['backend']!r}")
         if descriptors.ndim != 2:
