@@ -45,6 +45,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--covis-sizes", default="1000,10000,100000", help="pose counts for covisible selection")
     p.add_argument("--covis-sample", type=int, default=200, help="targets timed where the full run is too long")
     p.add_argument("--backends", default="faiss,usearch", help="index libraries to measure (installed ones)")
+    p.add_argument("--skip", default="", help="parts to skip, comma-separated: retrieval, tiles, covisibility")
     p.add_argument("--tile-size", type=float, default=200.0, help="tile side in metres")
     p.add_argument("--workdir", default=None, help="folder for the synthetic maps (default: a temporary one)")
     p.add_argument("--json", default=None, metavar="FILE", help="also write the JSON here")
@@ -210,13 +211,20 @@ def measure_covisibility(sizes: list[int], spacing: float, sample: int) -> list[
         cams = [CAMERA] * n
         conf = {"depth_range": (1.0, 12.0)}  # street-side depths: index radius 4 x 12 = 48 m
         row = {"poses": n, "depth_range": conf["depth_range"]}
+        from imloc.maps.depth.covisibility import DISTANCE_FACTOR, ViewIndex
+
+        t = time.perf_counter()
+        ViewIndex(centers, np.array([R[2] for R, _ in poses]), DISTANCE_FACTOR * conf["depth_range"][1],
+                  np.cos(np.radians(70.0)))
+        row["index_build_s"] = time.perf_counter() - t  # part of every index run below
         for method in ("index", "exact") if n <= 10_000 else ("index",):  # the scan at 100K: hours
             full = n <= 1000 or (method == "index" and n <= 10_000)
             targets = None if full else list(np.linspace(0, n - 1, sample).round().astype(int))
             t = time.perf_counter()
             sel = covisible_images(cams, poses, {**conf, "method": method}, targets=targets)
             s = time.perf_counter() - t
-            row[method] = {"seconds": s if full else s / sample * n, "projected": not full,
+            build = row["index_build_s"] if method == "index" else 0.0  # projected: build once + per target x n
+            row[method] = {"seconds": s if full else build + (s - build) / sample * n, "projected": not full,
                            "targets_timed": n if full else sample,
                            "mean_selected": float(np.mean([len(v) for v in sel.values()]))}
             if not full:
@@ -286,19 +294,24 @@ def run(args: argparse.Namespace) -> int:
         result["open_s"] = opens[str(args.images)]["open_s"]
         result["open_rss_bytes"] = opens[str(args.images)]["open_rss_bytes"]
         result["file_bytes"] = result["pack"]["file_bytes"]
-        backends = [b for b in args.backends.split(",") if b]
-        retrieval = measure_retrieval(main, args.images, args.spacing, args.queries, backends)
-        result["retrieval"] = retrieval
-        chosen = next((b for b in backends if "top10_s" in retrieval.get(b, {})), search.available_backend("auto"))
-        result["retrieval_top10_s"] = {"exact": retrieval["exact"]["top10_s"],
-                                       "index": retrieval.get(chosen, {}).get("top10_s")}
-        result["index_backend"] = chosen
-        result["index_recall_at_10"] = retrieval.get(chosen, {}).get("recall_at_10")
-        print("bench scale: retrieval done", file=sys.stderr)
-        result["tiles"] = measure_tiles(main, work / "tiles", args.tile_size, args.images, args.spacing)
-        print("bench scale: tiles done", file=sys.stderr)
-        covis = [int(s) for s in args.covis_sizes.split(",") if s]
-        result["covisibility"] = measure_covisibility(covis, args.spacing, args.covis_sample)
+        skip = set(args.skip.split(","))
+        if "retrieval" not in skip:
+            backends = [b for b in args.backends.split(",") if b]
+            retrieval = measure_retrieval(main, args.images, args.spacing, args.queries, backends)
+            result["retrieval"] = retrieval
+            chosen = next((b for b in backends if "top10_s" in retrieval.get(b, {})),
+                          search.available_backend("auto"))
+            result["retrieval_top10_s"] = {"exact": retrieval["exact"]["top10_s"],
+                                           "index": retrieval.get(chosen, {}).get("top10_s")}
+            result["index_backend"] = chosen
+            result["index_recall_at_10"] = retrieval.get(chosen, {}).get("recall_at_10")
+            print("bench scale: retrieval done", file=sys.stderr)
+        if "tiles" not in skip:
+            result["tiles"] = measure_tiles(main, work / "tiles", args.tile_size, args.images, args.spacing)
+            print("bench scale: tiles done", file=sys.stderr)
+        if "covisibility" not in skip:
+            covis = [int(s) for s in args.covis_sizes.split(",") if s]
+            result["covisibility"] = measure_covisibility(covis, args.spacing, args.covis_sample)
         result["load_average_end"] = list(os.getloadavg())
     finally:
         if work_ctx is not None:
