@@ -11,6 +11,7 @@ hold the best estimate (or None when there is none); only `status == "ok"` is a 
 from __future__ import annotations
 
 import os
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -213,19 +214,21 @@ class Localizer:
             raise MapFormatError(f"map {self.map_path}: {name} descriptors have shape {shape}, "
                                  f"expected ({len(self.names)}, {self.retriever.dim})")
         self._searcher = None
+        self._search_lock = threading.Lock()  # one search (and index build) however many threads query
 
     def _read_descriptors(self) -> np.ndarray:
-        """float32 [N, D]; from search.min_images on, the float16 set as stored (memory-mapped for a map file)."""
+        """[N, D]: float32 below search.min_images images, else the float16 set as stored (memory-mapped)."""
         if len(self.names) >= self.conf["search"]["min_images"]:
             return self.reader.descriptor_view(self.retrieval_model)
         return np.asarray(self.reader.descriptors(self.retrieval_model), dtype=np.float32)
 
     def _search(self) -> search_mod.DescriptorSearch:
-        if self._searcher is None:
-            if self.map_descriptors is None:
-                self.map_descriptors = self._read_descriptors()
-            self._searcher = search_mod.DescriptorSearch(self.map_descriptors, self.conf["search"])
-        return self._searcher
+        with self._search_lock:
+            if self._searcher is None:
+                if self.map_descriptors is None:
+                    self.map_descriptors = self._read_descriptors()
+                self._searcher = search_mod.DescriptorSearch(self.map_descriptors, self.conf["search"])
+            return self._searcher
 
     def _init_matcher(self) -> None:
         name = self.conf["matcher"]

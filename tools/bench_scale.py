@@ -45,7 +45,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--covis-sizes", default="1000,10000,100000", help="pose counts for covisible selection")
     p.add_argument("--covis-sample", type=int, default=200, help="targets timed where the full run is too long")
     p.add_argument("--backends", default="faiss,usearch", help="index libraries to measure (installed ones)")
-    p.add_argument("--skip", default="", help="parts to skip, comma-separated: retrieval, tiles, covisibility")
+    p.add_argument("--skip", default="", help="parts to skip, comma-separated: pack (and so open, retrieval, "
+                   "tiles), retrieval, tiles, covisibility")
     p.add_argument("--tile-size", type=float, default=200.0, help="tile side in metres")
     p.add_argument("--workdir", default=None, help="folder for the synthetic maps (default: a temporary one)")
     p.add_argument("--json", default=None, metavar="FILE", help="also write the JSON here")
@@ -223,12 +224,19 @@ def measure_covisibility(sizes: list[int], spacing: float, sample: int) -> list[
             t = time.perf_counter()
             sel = covisible_images(cams, poses, {**conf, "method": method}, targets=targets)
             s = time.perf_counter() - t
-            build = row["index_build_s"] if method == "index" else 0.0  # projected: build once + per target x n
-            row[method] = {"seconds": s if full else build + (s - build) / sample * n, "projected": not full,
+            projected = s
+            if not full:  # setup (arrays, grid: once) + per target x n; per target from a second, doubled sample
+                more = list(np.linspace(0, n - 1, 2 * sample).round().astype(int))
+                t = time.perf_counter()
+                covisible_images(cams, poses, {**conf, "method": method}, targets=more)
+                per_target = max(0.0, (time.perf_counter() - t - s) / (len(more) - len(targets)))
+                projected = max(0.0, s - per_target * len(targets)) + per_target * n
+            row[method] = {"seconds": projected, "projected": not full,
                            "targets_timed": n if full else sample,
                            "mean_selected": float(np.mean([len(v) for v in sel.values()]))}
             if not full:
                 row[method]["seconds_timed"] = s
+                row[method]["per_target_s"] = per_target
             row[method]["lists"] = sel
         if "exact" not in row:
             row["index"].pop("lists")
@@ -279,9 +287,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         result = {"num_images": args.images, "cpus": os.cpu_count(), "load_average": list(os.getloadavg()),
                   "descriptor_dim": DIM, "spacing_m": args.spacing}
+        skip = set(args.skip.split(","))
         sizes = sorted({int(s) for s in args.open_sizes.split(",") if s} | {args.images})
         opens = {}
-        for n in sizes:
+        for n in sizes if "pack" not in skip else []:
             path = work / f"synthetic-{n}.imloc"
             packed = pack_synthetic(path, n, args.spacing)
             opens[str(n)] = {**measure_open(path), "file_bytes": packed["file_bytes"]}
@@ -290,11 +299,13 @@ def run(args: argparse.Namespace) -> int:
             print(f"bench scale: {n} images packed in {packed['seconds']:.1f} s, opened in "
                   f"{opens[str(n)]['open_s'] * 1e3:.1f} ms", file=sys.stderr)
         main = work / f"synthetic-{args.images}.imloc"
-        result["open"] = opens
-        result["open_s"] = opens[str(args.images)]["open_s"]
-        result["open_rss_bytes"] = opens[str(args.images)]["open_rss_bytes"]
-        result["file_bytes"] = result["pack"]["file_bytes"]
-        skip = set(args.skip.split(","))
+        if "pack" not in skip:
+            result["open"] = opens
+            result["open_s"] = opens[str(args.images)]["open_s"]
+            result["open_rss_bytes"] = opens[str(args.images)]["open_rss_bytes"]
+            result["file_bytes"] = result["pack"]["file_bytes"]
+        else:  # retrieval and tiles need the map
+            skip |= {"retrieval", "tiles"}
         if "retrieval" not in skip:
             backends = [b for b in args.backends.split(",") if b]
             retrieval = measure_retrieval(main, args.images, args.spacing, args.queries, backends)
