@@ -171,3 +171,11 @@ def test_bad_tile_sets_fail_with_one_line(tiled_room, tmp_path, capsys):
     assert main(["tile", str(tiled_room.parent / index["tiles"][0]["file"]), "--size", "0m", "--out",
                  str(tmp_path / "x")]) == 2
     assert "tile size" in capsys.readouterr().err
+
+
+def test_localize_cli_takes_a_tile_index(room, tiled_room, tmp_path):
+    listing, _, models = room
+    out = tmp_path / "results.txt"
+    assert main(["localize", str(listing), "--format", "list", "--map", str(tiled_room), "--models", str(models),
+                 "--limit", "1", "--quiet", "--out", str(out)]) == 0
+    assert len(out.read_text().split("\n")[0].split()) == 8  # name qw qx qy qz tx ty tz
