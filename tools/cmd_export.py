@@ -37,6 +37,17 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="RoMa: the DINOv2 ViT-L/14 checkpoint (default: dinov2_vitl14_pretrain.pth beside --weights)")
     p.add_argument("--fp16", action="store_true", help="float16 weights and compute, float32 inputs/outputs")
     p.add_argument("--no-pad", action="store_true", help="do not pad convolution channels to multiples of 8")
+    p.add_argument("--int8", action="store_true",
+                   help="also write MODEL_int8.onnx: static int8 (onnxruntime.quantization) of the fp32 graph in --out "
+                        "(exported first when missing), calibrated on --calibration")
+    p.add_argument("--calibration", default=None, metavar="DATA",
+                   help="--int8: calibration images: an .imloc map (its images) or a dataset (its mapping frames)")
+    p.add_argument("--format", default="auto", help="--int8: dataset format of --calibration (default auto)")
+    p.add_argument("--split", default=None, help="--int8: dataset split of --calibration (e.g. s25)")
+    p.add_argument("--calibration-images", type=int, default=32, metavar="N", help="--int8: at most N images")
+    p.add_argument("--quant-format", choices=("qdq", "qoperator"), default="qdq",
+                   help="--int8: QDQ pairs or QLinear operators (QDQ measured faster here, see notes/footprint.md)")
+    p.add_argument("--per-tensor", action="store_true", help="--int8: one weight scale per tensor, not per channel")
     p.set_defaults(func=run)
 
 
@@ -73,10 +84,15 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--num-keypoints must be positive")
     for name in names:
         registry.get_spec(name)  # unknown names fail before any export starts
+    if args.int8:
+        check_int8_args(args)
 
     from imloc.export.onnx_export import export_model
 
     for i, name in enumerate(names):
+        if args.int8 and has_fp32(args.out, name) and args.weights is None:
+            print(f"({i + 1}/{len(names)}) {name}: fp32 graph already in {args.out}, quantizing it", flush=True)
+            continue
         spec = registry.get_spec(name)
         conf = {}
         if args.num_keypoints is not None:
@@ -93,5 +109,40 @@ def run(args: argparse.Namespace) -> int:
         print(f"({i + 1}/{len(names)}) exporting {name}", flush=True)
         export_model(name, args.out, conf=conf, weights=weights, resolution=args.resolution, fp16=args.fp16,
                      pad=not args.no_pad, log=lambda m: print("  " + m, flush=True))
+    if args.int8:
+        quantize_all(args, names)
     print(f"manifest: {args.out}/manifest.json")
     return 0
+
+
+def check_int8_args(args: argparse.Namespace) -> None:
+    """Bad --int8 options fail before any export starts."""
+    if args.fp16:
+        raise InputError("--int8 and --fp16 are separate variants: export them in two runs")
+    if args.calibration is None:
+        raise InputError("--int8 needs --calibration DATA: map images to calibrate activation ranges on "
+                         "(an .imloc map, or a dataset with --format/--split)")
+    if not Path(args.calibration).exists():
+        raise InputError(f"--calibration: not found: {args.calibration}")
+    if args.calibration_images < 1:
+        raise InputError("--calibration-images must be at least 1")
+
+
+def has_fp32(out: str | Path, name: str) -> bool:
+    """An fp32 entry `name` whose graph is present in the folder (its sha256 is checked when quantizing)."""
+    from imloc.runtime.manifest import MANIFEST_NAME, load_manifest
+
+    if not (Path(out) / MANIFEST_NAME).is_file():
+        return False
+    entry = load_manifest(out, verify=False)["models"].get(name)
+    return bool(entry) and entry.get("precision", "fp32") == "fp32" and (Path(out) / entry["file"]).is_file()
+
+
+def quantize_all(args: argparse.Namespace, names: list[str]) -> None:
+    from imloc.export.quantize import calibration_images, quantize_model
+
+    images = calibration_images(args.calibration, args.format, args.split, args.calibration_images)
+    source = f"{args.calibration}" + (f" (split {args.split})" if args.split else "")
+    conf = {"format": args.quant_format, "per_channel": not args.per_tensor, "max_images": args.calibration_images}
+    for name in names:
+        quantize_model(args.out, name, images, conf, source=source, log=lambda m: print("  " + m, flush=True))
