@@ -33,6 +33,10 @@ if TYPE_CHECKING:
 default_conf = {
     "device": "auto",  # auto | cpu | cuda | tensorrt | openvino | coreml | directml
     "threads": 0,  # ONNX Runtime intra-op threads per session; 0 = its default
+    # graph variant of the extractor and retrieval models, picked by the manifest's `precision` record: fp32 | int8
+    # (`imloc export --int8`) | fp16 (`imloc export --fp16`). fp32 stays the default: on this 2-core AVX2 CPU int8
+    # is not faster end to end (notes/footprint.md)
+    "precision": "fp32",
     "image": dict(images_mod.default_conf),
     "retrieval": {
         "model": None,  # descriptor set / model name; None = the only (or first) one map and models share
@@ -155,7 +159,8 @@ class Localizer:
 
     # -- set-up ----------------------------------------------------------------------------------------
     def _load(self, name: str) -> OnnxModel | AdaptiveLightGlue:
-        """Model `name` from the manifest read (and sha256-verified) once at start-up."""
+        """Model `name` (its `precision` variant) from the manifest read (and sha256-verified) once at start-up."""
+        name = precision_variant(self._manifest, name, self.conf["precision"], self.models_dir)
         if name not in self._manifest["models"]:
             raise ModelError(f"models folder {self.models_dir} has no model {name!r} (needed by matcher "
                              f"{self.conf['matcher']}); it has: {', '.join(sorted(self._manifest['models']))}")
@@ -188,7 +193,8 @@ class Localizer:
             raise MapFormatError(f"map {self.map_path} has no descriptors for retrieval model {name!r}; "
                                  f"it has: {', '.join(sets) or 'none'} (`imloc describe {self.map_path} --models "
                                  f"{self.models_dir} --retrieval {name}` adds them)")
-        self.retriever = Retriever(self.models_dir, name, providers=self.conf["device"], threads=self.conf["threads"])
+        variant = precision_variant(self._manifest, name, self.conf["precision"], self.models_dir)
+        self.retriever = Retriever(self.models_dir, variant, providers=self.conf["device"], threads=self.conf["threads"])
         self.retrieval_model = name
         self.map_descriptors = np.asarray(self.reader.descriptors(name), dtype=np.float32)
         if self.map_descriptors.shape != (len(self.names), self.retriever.dim):
@@ -328,6 +334,26 @@ class Localizer:
         if camera.has_distortion:  # the solvers are pinhole: undistort the query points once
             p2d, camera = camera.undistort_points(p2d), camera.without_distortion()
         return estimate_absolute_pose(p2d, p3d, camera, w, self.ransac_options, backend=self.conf["ransac"]["backend"])
+
+
+PRECISIONS = ("fp32", "int8", "fp16")
+PRECISION_FLAGS = {"int8": "--int8 --calibration MAP", "fp16": "--fp16"}
+
+
+def precision_variant(manifest: dict, name: str, precision: str, models_dir: str | os.PathLike = "models") -> str:
+    """Manifest entry of model `name` at `precision`: `name` itself for fp32 (or an entry without a precision
+    record, e.g. a matcher, when it is not fp32 and the model has no variants), else the entry whose record says
+    `precision` and `base: name` (or is named `name_<precision>`). ModelError naming the export command if none."""
+    if precision not in PRECISIONS:
+        raise InputError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+    models = manifest["models"]
+    if precision == "fp32" or name not in models or models[name].get("kind") not in ("extractor", "retrieval"):
+        return name  # matchers have one graph: the variants cover extractors and retrieval models
+    for other, entry in models.items():
+        if entry.get("precision") == precision and (entry.get("base") == name or other == f"{name}_{precision}"):
+            return other
+    raise ModelError(f"models folder {models_dir} has no {precision} graph of {name!r}; make one with "
+                     f"`imloc export {name} {PRECISION_FLAGS[precision]} --out {models_dir}` (or set precision fp32)")
 
 
 def inlier_spread(xy: np.ndarray, width: int, height: int) -> float:

@@ -10,6 +10,7 @@ from imloc.tools import (
     bench_accuracy,
     bench_depth,
     bench_export,
+    bench_footprint,
     bench_map,
     bench_ransac,
     bench_retrieval,
@@ -18,7 +19,7 @@ from imloc.tools import (
 
 # In the order `imloc bench --help` lists them.
 BENCHMARKS = [bench_ransac, bench_export, bench_map, bench_runtime, bench_depth, bench_accuracy, bench_ablation,
-              bench_retrieval]
+              bench_retrieval, bench_footprint]
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -1,0 +1,208 @@
+"""`imloc bench footprint DATA --map MAP --models DIR [--precision fp32 int8 ...] [--json FILE]`: what localization
+costs a device: cold start, steady latency, peak memory, model and map bytes, per model precision.
+
+Every measurement runs in a fresh Python process, so imports, session creation and arenas are paid as on a device:
+- `api` child, per precision and thread count (`--threads`, default 1 and 2): imports the localize path, opens the
+  map, creates the Localizer's sessions, localizes the queries in order without warm-up (the first one extracts its
+  map images' features on the way). Reported: the cold-start split (interpreter, import, map open, sessions, first
+  query; `first_pose_s` from the spawn to the first pose), the median steady per-query latency (queries after the
+  first), the child's peak resident memory (`ru_maxrss` from `wait4`), RSS growth while the sessions are created
+  (`model_rss_bytes`), map bytes read per query (RGB and depth blobs), and accuracy against the ground truth.
+- `cli` child (unless `--no-cli`): `imloc localize ... --limit 1` and the whole query set, as a user runs it:
+  wall time to exit and peak resident memory.
+The JSON holds, per precision, at least `peak_rss_bytes`, `first_pose_s`, `query_s: {"1": .., "2": ..}` and
+`model_bytes` (extractor + retrieval graph files); `load_avg` says how busy the machine was.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from imloc.core.errors import ImlocError, InputError
+
+PRECISIONS = ("fp32", "int8", "fp16")
+THRESHOLDS = [(0.02, 2.0), (0.05, 5.0), (0.10, 10.0)]
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("footprint", help="cold start, latency, peak memory, model/map bytes per model precision",
+                       description=__doc__)
+    p.add_argument("data", type=Path, help="dataset with the queries (e.g. ../shared/data/7scenes-redkitchen)")
+    p.add_argument("--format", default="auto", help="dataset format (default auto)")
+    p.add_argument("--split", default=None, help="dataset split (e.g. s25)")
+    p.add_argument("--map", required=True, type=Path, help="map file (.imloc)")
+    p.add_argument("--models", required=True, type=Path, help="models folder")
+    p.add_argument("--precision", nargs="+", default=["fp32"], choices=PRECISIONS,
+                   help="model precisions to measure (each needs its graphs in --models: imloc export --int8/--fp16)")
+    p.add_argument("--threads", nargs="+", type=int, default=[1, 2], help="ONNX Runtime threads per session")
+    p.add_argument("--limit", type=int, default=None, help="only the first N queries")
+    p.add_argument("--config", default=None, help="extra Localizer config (JSON text or .json file)")
+    p.add_argument("--no-cli", action="store_true", help="skip the `imloc localize` children")
+    p.add_argument("--json", default=None, metavar="FILE", help="also write the JSON to FILE")
+    p.set_defaults(func=run)
+
+
+# Run in a fresh interpreter (python -c CHILD ARGS_JSON); prints one JSON line. Wall-clock stamps (time.time) are
+# compared with the parent's spawn stamp; durations use perf_counter.
+CHILD = r"""
+import json, sys, time
+wall_start = time.time()
+t0 = time.perf_counter()
+args = json.loads(sys.argv[1])
+
+def rss():
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * __import__("os").sysconf("SC_PAGE_SIZE")
+
+rss0 = rss()
+from imloc.core.geometry import Camera
+from imloc.maps.container import open_map
+from imloc.runtime.images import read_query
+from imloc.runtime.localizer import Localizer
+t1 = time.perf_counter()
+with open_map(args["map"]) as reader:
+    n_images = len(reader.images)
+t2 = time.perf_counter()
+rss1 = rss()
+loc = Localizer(args["map"], args["models"], args["config"])
+t3 = time.perf_counter()
+rss2 = rss()
+touched = [0]
+blob = loc.reader._blob
+def counting_blob(offset, nbytes, expected, what):
+    touched[0] += nbytes
+    return blob(offset, nbytes, expected, what)
+loc.reader._blob = counting_blob  # map bytes read per query (RGB and depth blobs; the TOC is read at open)
+queries, first_wall, first_s = [], None, None
+for name, path, camera in args["queries"]:
+    touched[0] = 0
+    q0 = time.perf_counter()
+    res = loc.localize(*read_query(path, Camera.from_dict(camera)))
+    dt = time.perf_counter() - q0
+    if first_wall is None:
+        first_wall, first_s = time.time(), dt
+    queries.append({"name": name, "s": dt, "map_bytes": touched[0], "status": str(res.status),
+                    "R": None if res.R is None else res.R.tolist(), "t": None if res.t is None else res.t.tolist()})
+models = {"extractor": str(loc.matcher.extractor.path), "retrieval": str(loc.retriever.model.path)}
+print(json.dumps({"wall_start": wall_start, "import_s": t1 - t0, "map_open_s": t2 - t1, "sessions_s": t3 - t2,
+                  "first_query_s": first_s, "first_pose_wall": first_wall, "rss_after_import": rss1,
+                  "model_rss_bytes": rss2 - rss1, "rss_start": rss0, "models": models, "map_images": n_images,
+                  "queries": queries}))
+"""
+
+
+def _spawn(cmd: list[str], env: dict | None = None) -> tuple[float, int, str, str, float]:
+    """Run `cmd`; (spawn wall stamp, child's peak RSS in bytes (ru_maxrss of wait4), stdout, stderr, wall s)."""
+    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
+        spawn = time.time()
+        proc = subprocess.Popen(cmd, stdout=out, stderr=err, env=env)
+        _, status, usage = os.wait4(proc.pid, 0)
+        wall = time.time() - spawn
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        out.seek(0)
+        err.seek(0)
+        stdout, stderr = out.read(), err.read()
+    if proc.returncode != 0:
+        last = (stderr.strip().splitlines() or ["no output"])[-1]
+        raise ImlocError(f"footprint child {' '.join(cmd[:3])}... failed ({proc.returncode}): {last}")
+    return spawn, int(usage.ru_maxrss) * 1024, stdout, stderr, wall  # ru_maxrss is in KiB on Linux
+
+
+def api_child(map_path: Path, models: Path, config: dict, queries: list) -> dict:
+    payload = json.dumps({"map": str(map_path), "models": str(models), "config": config, "queries": queries})
+    spawn, peak, stdout, _, wall = _spawn([sys.executable, "-c", CHILD, payload])
+    child = json.loads(stdout.strip().splitlines()[-1])
+    steady = [q["s"] for q in child["queries"][1:]]
+    return {
+        "peak_rss_bytes": peak,
+        "first_pose_s": child["first_pose_wall"] - spawn,
+        "cold_start": {"interpreter_s": child["wall_start"] - spawn, "import_s": child["import_s"],
+                       "map_open_s": child["map_open_s"], "sessions_s": child["sessions_s"],
+                       "first_query_s": child["first_query_s"]},
+        "query_s": float(np.median(steady)) if steady else None,
+        "query_p90_s": float(np.percentile(steady, 90)) if steady else None,
+        "rss_after_import_bytes": child["rss_after_import"],
+        "model_rss_bytes": child["model_rss_bytes"],
+        "map_bytes_per_query": {"first": child["queries"][0]["map_bytes"],
+                                "median": float(np.median([q["map_bytes"] for q in child["queries"]]))},
+        "map_images": child["map_images"],
+        "models": child["models"],
+        "wall_s": wall,
+        "queries": child["queries"],
+    }
+
+
+def cli_child(args: argparse.Namespace, config: dict, limit: int | None) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [sys.executable, "-m", "imloc.tools.cli", "localize", str(args.data), "--format", args.format,
+               "--map", str(args.map), "--models", str(args.models), "--config", json.dumps(config), "--quiet",
+               "--out", str(Path(tmp) / "results.txt")]
+        cmd += (["--split", args.split] if args.split else []) + (["--limit", str(limit)] if limit else [])
+        _, peak, _, _, wall = _spawn(cmd)
+    return {"wall_s": wall, "peak_rss_bytes": peak, "queries": limit}
+
+
+def accuracy(queries: list[dict], ground_truth: list) -> dict:
+    from imloc.tools.evaluation.metrics import compute_errors, summarize
+
+    est = {q["name"]: (np.array(q["R"]), np.array(q["t"])) for q in queries if q["status"] == "ok"}
+    return summarize(compute_errors(est, ground_truth), THRESHOLDS)
+
+
+def run(args: argparse.Namespace) -> int:
+    from imloc.core.jsonio import emit_json
+    from imloc.maps.readers import read_dataset
+    from imloc.tools.cmd_localize import load_config
+
+    if any(t < 1 for t in args.threads):
+        raise InputError(f"--threads must be positive, got {args.threads}")
+    for path in (args.map, args.models):
+        if not path.exists():
+            raise InputError(f"not found: {path}")
+    dataset = read_dataset(args.data, args.format, args.split)
+    frames = [q for q in dataset.queries if q.has_pose][: args.limit]
+    if not frames:
+        raise InputError(f"dataset {args.data} has no posed queries" + ("" if args.split else " (pass --split?)"))
+    queries = [(q.name, str(q.image_path), q.camera.to_dict()) for q in frames]
+    ground_truth = [(q.name, q.R, q.t) for q in frames]
+    base = load_config(args.config)
+    report = {"map": str(args.map), "map_bytes": args.map.stat().st_size, "models": str(args.models),
+              "queries": len(queries), "load_avg": list(os.getloadavg()), "cpu_count": os.cpu_count(),
+              "precisions": {}}
+    for precision in args.precision:
+        rows = {}
+        for threads in args.threads:
+            print(f"[{precision}] {threads} thread(s): {len(queries)} queries in a fresh process", file=sys.stderr)
+            rows[threads] = api_child(args.map, args.models, {**base, "precision": precision, "threads": threads},
+                                      queries)
+        main = rows[max(args.threads)]
+        models = main.pop("models")
+        entry = {
+            "peak_rss_bytes": max(r["peak_rss_bytes"] for r in rows.values()),
+            "first_pose_s": main["first_pose_s"],
+            "query_s": {str(t): r["query_s"] for t, r in rows.items()},
+            "model_bytes": sum(Path(p).stat().st_size for p in models.values()),
+            "model_files": {k: {"file": Path(p).name, "bytes": Path(p).stat().st_size} for k, p in models.items()},
+            "accuracy": accuracy(main["queries"], ground_truth),
+            "per_threads": {str(t): {k: v for k, v in r.items() if k not in ("queries", "models")}
+                            for t, r in rows.items()},
+        }
+        poses = [rows[t]["queries"] for t in args.threads]
+        entry["same_poses_across_threads"] = all(
+            [(q["R"], q["t"]) for q in p] == [(q["R"], q["t"]) for q in poses[0]] for p in poses)
+        if not args.no_cli:
+            print(f"[{precision}] imloc localize: first query, then all queries", file=sys.stderr)
+            cfg = {**base, "precision": precision}
+            entry["cli"] = {"first": cli_child(args, cfg, 1), "all": cli_child(args, cfg, args.limit)}
+        report["precisions"][precision] = entry
+    report["load_avg_end"] = list(os.getloadavg())
+    emit_json(report, args.json)
+    return 0
