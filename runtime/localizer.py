@@ -194,7 +194,8 @@ class Localizer:
                                  f"it has: {', '.join(sets) or 'none'} (`imloc describe {self.map_path} --models "
                                  f"{self.models_dir} --retrieval {name}` adds them)")
         variant = precision_variant(self._manifest, name, self.conf["precision"], self.models_dir)
-        self.retriever = Retriever(self.models_dir, variant, providers=self.conf["device"], threads=self.conf["threads"])
+        self.retriever = Retriever(self.models_dir, variant, providers=self.conf["device"],
+                                   threads=self.conf["threads"])
         self.retrieval_model = name
         self.map_descriptors = np.asarray(self.reader.descriptors(name), dtype=np.float32)
         if self.map_descriptors.shape != (len(self.names), self.retriever.dim):

@@ -50,12 +50,18 @@ def select_providers(device: str = "auto", available: list[str] | None = None) -
     return [name] if name == "CPUExecutionProvider" else [name, "CPUExecutionProvider"]
 
 
-def session_options(threads: int | None = None, inter_threads: int = 1, spinning: bool = False):
+def session_options(threads: int | None = None, inter_threads: int = 1, spinning: bool = False,
+                    shared_arena: bool = True):
     """The ONNX Runtime options every session of the project uses on CPU (see `imloc bench export`): full graph
     optimisation, sequential execution, intra-op threads = all cores unless given, denormals flushed on the pool
     threads (`imloc.runtime.denormals` does the calling thread), and no spin-waiting workers: they burn the cores
     other sessions and threads need (measured: LighterGlue 1024 keypoints on a loaded 2-core machine 3.7 s
-    spinning vs 2.3 s not; on an idle machine it makes no difference)."""
+    spinning vs 2.3 s not; on an idle machine it makes no difference).
+
+    Memory (`imloc bench footprint`, notes/footprint.md): all CPU sessions of the process share ONE arena
+    (`session.use_env_allocators`, registered once) instead of one arena each, which kept every model's peak
+    activations resident; memory patterns are off (they pre-plan one block per run on top of the arena). Together
+    on s25 micro, 10 queries: peak RSS 314 -> 240 MB, poses bit-identical."""
     options = ort.SessionOptions()
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
@@ -64,7 +70,81 @@ def session_options(threads: int | None = None, inter_threads: int = 1, spinning
     options.log_severity_level = 3  # warnings about unused initializers etc. are noise for users
     options.add_session_config_entry("session.set_denormal_as_zero", "1")
     options.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
+    if shared_arena:
+        _register_shared_cpu_arena()
+        options.add_session_config_entry("session.use_env_allocators", "1")
+        options.enable_mem_pattern = False
     return options
+
+
+_SHARED_ARENA = []
+
+
+def _register_shared_cpu_arena() -> None:
+    """One CPU arena in the ONNX Runtime environment for every session that opts in (once per process)."""
+    if not _SHARED_ARENA:
+        info = ort.OrtMemoryInfo("Cpu", ort.OrtAllocatorType.ORT_ARENA_ALLOCATOR, 0, ort.OrtMemType.DEFAULT)
+        try:  # OrtArenaCfg(max_mem 0 = unlimited, extend strategy 0 = next power of two, defaults)
+            ort.create_and_register_allocator(info, ort.OrtArenaCfg(0, 0, -1, -1))
+        except Exception as e:  # already registered (a race, or another library): share that one
+            if "already" not in str(e).lower():
+                raise
+        _SHARED_ARENA.append(info)
+
+
+def optimized_graph_cache(path: str | os.PathLike, providers: list[str] | None) -> Path | None:
+    """Where the CPU-optimised form of the graph at `path` is cached (ONNX Runtime's `optimized_model_filepath`):
+    the user cache, keyed by the graph file (path, size, mtime), the ORT version and this CPU (the NCHWc layout it
+    picks is hardware-specific). Loading it skips graph optimisation (xfeat 192 -> 45 ms, xfeat_gem_pyr 77 -> 26 ms
+    on a loaded 2-core EPYC; outputs bit-identical). None: not cached (other providers, IMLOC_ORT_CACHE=0)."""
+    import hashlib
+    import platform
+
+    if os.environ.get("IMLOC_ORT_CACHE", "1") == "0" or list(providers or ["CPUExecutionProvider"]) != [
+            "CPUExecutionProvider"]:
+        return None
+    root = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "imloc" / "ort"
+    stat = Path(path).stat()
+    key = hashlib.sha256(f"{Path(path).resolve()}|{stat.st_size}|{stat.st_mtime_ns}".encode()).hexdigest()[:16]
+    cpu = hashlib.sha256(f"{ort.__version__}|{platform.machine()}|{_cpu_flags()}".encode()).hexdigest()[:12]
+    return root / f"{Path(path).stem}-{key}-{cpu}.onnx"
+
+
+def _cpu_flags() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next((line for line in f if line.startswith(("flags", "Features"))), "")
+    except OSError:
+        return ""
+
+
+def _prune(folder: Path, keep: int = 32) -> None:
+    """Bound the optimised-graph cache: the `keep` most recently written entries stay."""
+    entries = sorted(folder.glob("*.onnx"), key=lambda p: p.stat().st_mtime, reverse=True)
+    for old in entries[keep:]:
+        old.unlink(missing_ok=True)
+
+
+def _new_session(path: str | os.PathLike, threads: int | None, providers: list[str], inter_threads: int):
+    """InferenceSession with `session_options`, through the optimised-graph cache where it applies."""
+    options = session_options(threads, inter_threads)
+    cache = optimized_graph_cache(path, providers)
+    if cache is not None and cache.is_file():
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL  # optimised already
+        try:
+            return ort.InferenceSession(str(cache), options, providers=providers)
+        except Exception:  # a stale or broken cache entry: optimise the original again
+            options = session_options(threads, inter_threads)
+    tmp = None
+    if cache is not None:  # ORT writes the optimised graph while creating the session; renamed when whole
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        tmp = cache.with_name(f"{cache.name}.{os.getpid()}.tmp")
+        options.optimized_model_filepath = str(tmp)
+    session = ort.InferenceSession(str(path), options, providers=providers)
+    if tmp is not None and tmp.is_file():
+        os.replace(tmp, cache)
+        _prune(cache.parent)
+    return session
 
 
 class Session:
@@ -89,8 +169,7 @@ def create_session(path: str | os.PathLike, threads: int | None = None, provider
     `imloc.core.parallel` (no forking after). ModelError when ONNX Runtime cannot load the graph."""
     with keep_fp_state():
         try:
-            session = ort.InferenceSession(str(path), session_options(threads or None, inter_threads),
-                                           providers=providers or ["CPUExecutionProvider"])
+            session = _new_session(path, threads or None, providers or ["CPUExecutionProvider"], inter_threads)
         except Exception as e:  # ORT raises its own exception types for corrupt or unsupported graphs
             raise ModelError(f"ONNX Runtime cannot load {path}: {e}") from e
     note_thread_pools_started()

@@ -63,6 +63,8 @@ def rss():
         return int(f.read().split()[1]) * __import__("os").sysconf("SC_PAGE_SIZE")
 
 rss0 = rss()
+from imloc.tools.cmd_localize import limit_heap_growth  # what `imloc localize` does first
+heap = limit_heap_growth() if args["limit_heap"] else False
 from imloc.core.geometry import Camera
 from imloc.maps.container import open_map
 from imloc.runtime.images import read_query
@@ -94,8 +96,8 @@ for name, path, camera in args["queries"]:
 models = {"extractor": str(loc.matcher.extractor.path), "retrieval": str(loc.retriever.model.path)}
 print(json.dumps({"wall_start": wall_start, "import_s": t1 - t0, "map_open_s": t2 - t1, "sessions_s": t3 - t2,
                   "first_query_s": first_s, "first_pose_wall": first_wall, "rss_after_import": rss1,
-                  "model_rss_bytes": rss2 - rss1, "rss_start": rss0, "models": models, "map_images": n_images,
-                  "queries": queries}))
+                  "model_rss_bytes": rss2 - rss1, "rss_start": rss0, "heap_limited": heap,
+                  "models": models, "map_images": n_images, "queries": queries}))
 """
 
 
@@ -116,8 +118,9 @@ def _spawn(cmd: list[str], env: dict | None = None) -> tuple[float, int, str, st
     return spawn, int(usage.ru_maxrss) * 1024, stdout, stderr, wall  # ru_maxrss is in KiB on Linux
 
 
-def api_child(map_path: Path, models: Path, config: dict, queries: list) -> dict:
-    payload = json.dumps({"map": str(map_path), "models": str(models), "config": config, "queries": queries})
+def api_child(map_path: Path, models: Path, config: dict, queries: list, limit_heap: bool = True) -> dict:
+    payload = json.dumps({"map": str(map_path), "models": str(models), "config": config, "queries": queries,
+                          "limit_heap": limit_heap})
     spawn, peak, stdout, _, wall = _spawn([sys.executable, "-c", CHILD, payload])
     child = json.loads(stdout.strip().splitlines()[-1])
     steady = [q["s"] for q in child["queries"][1:]]
@@ -134,6 +137,7 @@ def api_child(map_path: Path, models: Path, config: dict, queries: list) -> dict
         "map_bytes_per_query": {"first": child["queries"][0]["map_bytes"],
                                 "median": float(np.median([q["map_bytes"] for q in child["queries"]]))},
         "map_images": child["map_images"],
+        "heap_limited": child["heap_limited"],
         "models": child["models"],
         "wall_s": wall,
         "queries": child["queries"],

@@ -1,26 +1,34 @@
 """The `imloc` command line. Each subcommand lives in its own module with
-`register(subparsers) -> None`, which adds its parser and sets `func(args) -> int | None`."""
+`register(subparsers) -> None`, which adds its parser and sets `func(args) -> int | None`.
+
+Only the module of the command being run is imported (`imloc localize` does not load the benchmarks, the
+baselines or the exporter: measured 386 -> 269 modules; notes/footprint.md); `--help` and bad commands load all."""
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
+from types import ModuleType
 
 from imloc.core.errors import ImlocError
-from imloc.tools import (
-    cmd_bench,
-    cmd_demo,
-    cmd_describe,
-    cmd_eval,
-    cmd_export,
-    cmd_info,
-    cmd_localize,
-    cmd_pack,
-    cmd_plot,
-)
 
-# Subcommand modules, in the order `imloc --help` lists them.
-COMMANDS = [cmd_export, cmd_pack, cmd_info, cmd_describe, cmd_localize, cmd_eval, cmd_bench, cmd_demo, cmd_plot]
+# Subcommand name -> module, in the order `imloc --help` lists them.
+COMMAND_MODULES = {
+    "export": "cmd_export", "pack": "cmd_pack", "info": "cmd_info", "describe": "cmd_describe",
+    "localize": "cmd_localize", "eval": "cmd_eval", "bench": "cmd_bench", "demo": "cmd_demo", "plot": "cmd_plot",
+}
+
+
+def command_modules(names: list[str] | None = None) -> list[ModuleType]:
+    """The subcommand modules for `names` (default: all), imported now."""
+    return [importlib.import_module(f"imloc.tools.{COMMAND_MODULES[n]}") for n in (names or COMMAND_MODULES)]
+
+
+def __getattr__(name: str):
+    if name == "COMMANDS":  # the module list, for code that walks every subcommand
+        return command_modules()
+    raise AttributeError(name)
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -31,19 +39,21 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The parser with every subcommand, or with only the subcommand `only` (what `main` runs)."""
     parser = OneLineParser(
         prog="imloc", description="imloc-edge: visual localization against small image+depth maps."
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for module in COMMANDS:
+    for module in command_modules([only] if only in COMMAND_MODULES else None):
         module.register(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(argv[0] if argv else None)  # the command comes first: `imloc COMMAND ...`
     args = parser.parse_args(argv)
     try:
         rc = args.func(args)

@@ -107,6 +107,29 @@ def query_jobs(args: argparse.Namespace) -> list[tuple[str, Path, object]]:
     return [(q.name, q.image_path, q.camera) for q in dataset.queries]
 
 
+# glibc's mmap threshold grows with every large block freed (up to 32 MB), after which the per-query numpy arrays
+# (MNN similarity, images) come from the heap and stay resident as fragments. Fixed at 256 KB, big blocks go back to
+# the system when freed: peak RSS on s25 micro, 10 queries 240 -> 212 MB, poses identical (notes/footprint.md).
+M_MMAP_THRESHOLD = -3  # mallopt parameter number (malloc.h)
+MMAP_THRESHOLD_BYTES = 256 * 1024
+
+
+def limit_heap_growth() -> bool:
+    """Fix glibc's mmap threshold for this process (a no-op elsewhere, or when MALLOC_MMAP_THRESHOLD_ is set).
+    Returns whether it was applied."""
+    import ctypes
+    import ctypes.util
+    import os
+
+    if os.environ.get("MALLOC_MMAP_THRESHOLD_") or not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        return bool(libc.mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES))
+    except (OSError, AttributeError):  # not glibc (musl has no mallopt)
+        return False
+
+
 def run(args: argparse.Namespace) -> int:
     import time
 
@@ -118,6 +141,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.workers < 1:
         raise InputError(f"--workers must be at least 1, got {args.workers}")
+    limit_heap_growth()
     jobs = query_jobs(args)[: args.limit]
     localizer = Localizer(args.map, args.models, config_from_args(args))
     warm_s = None
