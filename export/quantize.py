@@ -1,7 +1,8 @@
 """Static int8 quantization of exported graphs with ONNX Runtime's tooling (`onnxruntime.quantization`).
 
 `quantize_model(models_dir, name, images)` reads the fp32 entry `name` of a models folder, calibrates activation
-ranges on map images fed at the size the runtime feeds them (extractor: the working size of `SparseMatcher`;
+ranges on map images (read by the caller: `imloc export --int8 --calibration` takes a map or a dataset) fed at the
+size the runtime feeds them (extractor: the working size of `SparseMatcher`;
 retrieval: the model's resize policy), writes `{name}_int8.onnx` and records it in the manifest as entry
 `{name}_int8` with `precision: "int8"`, `base: name` and the quantization settings (format, per-channel,
 calibration source and image count, which convolutions stayed fp32). The runtime picks it by that record
@@ -69,30 +70,6 @@ class ImageCalibration:
 
     def rewind(self) -> None:
         self._it = None
-
-
-def calibration_images(source: str | os.PathLike, fmt: str = "auto", split: str | None = None,
-                       max_images: int = default_conf["max_images"]) -> list[tuple[np.ndarray, tuple[int, int]]]:
-    """[(uint8 RGB H x W x 3, (original w, original h))] from an `.imloc` map (its stored images) or a dataset's
-    mapping frames (`imloc.maps.readers.read_dataset`), at most `max_images`, evenly spread."""
-    source = Path(source)
-    if source.suffix == ".imloc":
-        from imloc.maps.container import open_map
-
-        with open_map(source) as reader:
-            keep = _spread(len(reader.images), max_images)
-            return [(reader.rgb(i), (reader.images[i].camera.width, reader.images[i].camera.height)) for i in keep]
-    from imloc.maps.readers import read_dataset
-
-    frames = read_dataset(source, fmt, split).mapping
-    keep = _spread(len(frames), max_images)
-    return [(frames[i].load_image(), (frames[i].camera.width, frames[i].camera.height)) for i in keep]
-
-
-def _spread(n: int, k: int) -> list[int]:
-    if n == 0:
-        raise InputError("calibration source holds no images")
-    return sorted(set(np.linspace(0, n - 1, min(n, max(1, int(k)))).round().astype(int).tolist()))
 
 
 def input_size_fn(entry: dict) -> Callable[[int, int], tuple[int, int]]:

@@ -43,11 +43,12 @@ def test_footprint_missing_precision_fails_in_one_line(room, capsys):
 
 def test_localize_imports_only_its_subcommand():
     code = ("import sys; from imloc.tools.cli import build_parser; build_parser('localize'); "
-            "print(sorted(m for m in sys.modules if m.startswith('imloc.tools.')))")
+            "import json; print(json.dumps(sorted(m for m in sys.modules if m.startswith('imloc.tools.'))))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
-    loaded = eval(out)  # a list literal printed by the child
+    loaded = json.loads(out)
     assert "imloc.tools.cmd_localize" in loaded
-    assert not any(m.startswith(("imloc.tools.bench_", "imloc.tools.baselines", "imloc.tools.cmd_demo")) for m in loaded)
+    others = ("imloc.tools.bench_", "imloc.tools.baselines", "imloc.tools.cmd_demo", "imloc.tools.cmd_export")
+    assert not any(m.startswith(others) for m in loaded)
 
 
 def test_help_still_lists_every_command(capsys):

@@ -46,6 +46,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--limit", type=int, default=None, help="only the first N queries")
     p.add_argument("--config", default=None, help="extra Localizer config (JSON text or .json file)")
     p.add_argument("--no-cli", action="store_true", help="skip the `imloc localize` children")
+    p.add_argument("--no-heap-limit", action="store_true",
+                   help="API children: leave glibc's mmap threshold alone (imloc localize fixes it)")
+    p.add_argument("--python", default=sys.executable,
+                   help="interpreter for the children (another checkout's venv measures that code: a baseline)")
     p.add_argument("--json", default=None, metavar="FILE", help="also write the JSON to FILE")
     p.set_defaults(func=run)
 
@@ -63,8 +67,10 @@ def rss():
         return int(f.read().split()[1]) * __import__("os").sysconf("SC_PAGE_SIZE")
 
 rss0 = rss()
-from imloc.tools.cmd_localize import limit_heap_growth  # what `imloc localize` does first
-heap = limit_heap_growth() if args["limit_heap"] else False
+heap = False
+if args["limit_heap"]:
+    from imloc.tools.cmd_localize import limit_heap_growth  # what `imloc localize` does first
+    heap = limit_heap_growth()
 from imloc.core.geometry import Camera
 from imloc.maps.container import open_map
 from imloc.runtime.images import read_query
@@ -118,10 +124,11 @@ def _spawn(cmd: list[str], env: dict | None = None) -> tuple[float, int, str, st
     return spawn, int(usage.ru_maxrss) * 1024, stdout, stderr, wall  # ru_maxrss is in KiB on Linux
 
 
-def api_child(map_path: Path, models: Path, config: dict, queries: list, limit_heap: bool = True) -> dict:
+def api_child(map_path: Path, models: Path, config: dict, queries: list, limit_heap: bool = True,
+              python: str = sys.executable) -> dict:
     payload = json.dumps({"map": str(map_path), "models": str(models), "config": config, "queries": queries,
                           "limit_heap": limit_heap})
-    spawn, peak, stdout, _, wall = _spawn([sys.executable, "-c", CHILD, payload])
+    spawn, peak, stdout, _, wall = _spawn([python, "-c", CHILD, payload])
     child = json.loads(stdout.strip().splitlines()[-1])
     steady = [q["s"] for q in child["queries"][1:]]
     return {
@@ -146,7 +153,7 @@ def api_child(map_path: Path, models: Path, config: dict, queries: list, limit_h
 
 def cli_child(args: argparse.Namespace, config: dict, limit: int | None) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
-        cmd = [sys.executable, "-m", "imloc.tools.cli", "localize", str(args.data), "--format", args.format,
+        cmd = [args.python, "-m", "imloc.tools.cli", "localize", str(args.data), "--format", args.format,
                "--map", str(args.map), "--models", str(args.models), "--config", json.dumps(config), "--quiet",
                "--out", str(Path(tmp) / "results.txt")]
         cmd += (["--split", args.split] if args.split else []) + (["--limit", str(limit)] if limit else [])
@@ -159,6 +166,11 @@ def accuracy(queries: list[dict], ground_truth: list) -> dict:
 
     est = {q["name"]: (np.array(q["R"]), np.array(q["t"])) for q in queries if q["status"] == "ok"}
     return summarize(compute_errors(est, ground_truth), THRESHOLDS)
+
+
+def config(base: dict, precision: str) -> dict:
+    """Localizer config for `precision` (fp32 is the default: left out, so that older checkouts run too)."""
+    return base if precision == "fp32" else {**base, "precision": precision}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -178,15 +190,16 @@ def run(args: argparse.Namespace) -> int:
     queries = [(q.name, str(q.image_path), q.camera.to_dict()) for q in frames]
     ground_truth = [(q.name, q.R, q.t) for q in frames]
     base = load_config(args.config)
-    report = {"map": str(args.map), "map_bytes": args.map.stat().st_size, "models": str(args.models),
+    report = {"python": args.python, "heap_limit": not args.no_heap_limit,
+              "map": str(args.map), "map_bytes": args.map.stat().st_size, "models": str(args.models),
               "queries": len(queries), "load_avg": list(os.getloadavg()), "cpu_count": os.cpu_count(),
               "precisions": {}}
     for precision in args.precision:
         rows = {}
         for threads in args.threads:
             print(f"[{precision}] {threads} thread(s): {len(queries)} queries in a fresh process", file=sys.stderr)
-            rows[threads] = api_child(args.map, args.models, {**base, "precision": precision, "threads": threads},
-                                      queries)
+            rows[threads] = api_child(args.map, args.models, {**config(base, precision), "threads": threads},
+                                      queries, not args.no_heap_limit, args.python)
         main = rows[max(args.threads)]
         models = main.pop("models")
         entry = {
@@ -204,7 +217,7 @@ def run(args: argparse.Namespace) -> int:
             [(q["R"], q["t"]) for q in p] == [(q["R"], q["t"]) for q in poses[0]] for p in poses)
         if not args.no_cli:
             print(f"[{precision}] imloc localize: first query, then all queries", file=sys.stderr)
-            cfg = {**base, "precision": precision}
+            cfg = config(base, precision)
             entry["cli"] = {"first": cli_child(args, cfg, 1), "all": cli_child(args, cfg, args.limit)}
         report["precisions"][precision] = entry
     report["load_avg_end"] = list(os.getloadavg())

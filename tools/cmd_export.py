@@ -6,8 +6,10 @@ at their defaults): the default matcher's graphs (xfeat for xfeat+mnn) and the d
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
+import numpy as np
 from imloc.core.errors import InputError
 
 
@@ -138,8 +140,32 @@ def has_fp32(out: str | Path, name: str) -> bool:
     return bool(entry) and entry.get("precision", "fp32") == "fp32" and (Path(out) / entry["file"]).is_file()
 
 
+def calibration_images(source: str | os.PathLike, fmt: str = "auto", split: str | None = None,
+                       max_images: int = 32) -> list[tuple[np.ndarray, tuple[int, int]]]:
+    """[(uint8 RGB H x W x 3, (original w, original h))] from an `.imloc` map (its stored images) or a dataset's
+    mapping frames (`imloc.maps.readers.read_dataset`), at most `max_images`, evenly spread."""
+    source = Path(source)
+    if source.suffix == ".imloc":
+        from imloc.maps.container import open_map
+
+        with open_map(source) as reader:
+            keep = _spread(len(reader.images), max_images)
+            return [(reader.rgb(i), (reader.images[i].camera.width, reader.images[i].camera.height)) for i in keep]
+    from imloc.maps.readers import read_dataset
+
+    frames = read_dataset(source, fmt, split).mapping
+    keep = _spread(len(frames), max_images)
+    return [(frames[i].load_image(), (frames[i].camera.width, frames[i].camera.height)) for i in keep]
+
+
+def _spread(n: int, k: int) -> list[int]:
+    if n == 0:
+        raise InputError("calibration source holds no images")
+    return sorted(set(np.linspace(0, n - 1, min(n, max(1, int(k)))).round().astype(int).tolist()))
+
+
 def quantize_all(args: argparse.Namespace, names: list[str]) -> None:
-    from imloc.export.quantize import calibration_images, quantize_model
+    from imloc.export.quantize import quantize_model
 
     images = calibration_images(args.calibration, args.format, args.split, args.calibration_images)
     source = f"{args.calibration}" + (f" (split {args.split})" if args.split else "")
