@@ -34,8 +34,9 @@ default_conf = {
     "device": "auto",  # auto | cpu | cuda | tensorrt | openvino | coreml | directml
     "threads": 0,  # ONNX Runtime intra-op threads per session; 0 = its default
     # graph variant of the extractor and retrieval models, picked by the manifest's `precision` record: fp32 | int8
-    # (`imloc export --int8`) | fp16 (`imloc export --fp16`). fp32 stays the default: on this 2-core AVX2 CPU int8
-    # is not faster end to end (notes/footprint.md)
+    # (`imloc export --int8`) | fp16 (`imloc export --fp16`). fp32 stays the default: int8 needs calibration images
+    # a plain `imloc export` lacks; measured (2-core AVX2 EPYC) int8 1.2-1.3x faster per model, s25 micro median
+    # 1.17 vs 1.19 cm at the same recall; fp16 is no faster on CPU (notes/footprint.md)
     "precision": "fp32",
     "image": dict(images_mod.default_conf),
     "retrieval": {

@@ -97,18 +97,31 @@ for name, path, camera in args["queries"]:
     dt = time.perf_counter() - q0
     if first_wall is None:
         first_wall, first_s = time.time(), dt
+        usage = __import__("resource").getrusage(__import__("resource").RUSAGE_SELF)
+        first_cpu = usage.ru_utime + usage.ru_stime  # CPU seconds since the interpreter started
     queries.append({"name": name, "s": dt, "map_bytes": touched[0], "status": str(res.status),
                     "R": None if res.R is None else res.R.tolist(), "t": None if res.t is None else res.t.tolist()})
 models = {"extractor": str(loc.matcher.extractor.path), "retrieval": str(loc.retriever.model.path)}
+image, _ = read_query(path, Camera.from_dict(camera))  # the last query: each model alone, steady
+model_s = {"extractor": [], "retrieval": []}
+for _ in range(args["repeats"]):
+    m0 = time.perf_counter()
+    loc.matcher.extract_query(image)
+    m1 = time.perf_counter()
+    loc.retriever.describe(image)
+    model_s["extractor"].append(m1 - m0)
+    model_s["retrieval"].append(time.perf_counter() - m1)
 print(json.dumps({"wall_start": wall_start, "import_s": t1 - t0, "map_open_s": t2 - t1, "sessions_s": t3 - t2,
-                  "first_query_s": first_s, "first_pose_wall": first_wall, "rss_after_import": rss1,
+                  "first_query_s": first_s, "first_pose_wall": first_wall, "first_pose_cpu_s": first_cpu,
+                  "rss_after_import": rss1,
                   "model_rss_bytes": rss2 - rss1, "rss_start": rss0, "heap_limited": heap,
-                  "models": models, "map_images": n_images, "queries": queries}))
+                  "models": models, "map_images": n_images, "queries": queries, "model_s": model_s}))
 """
 
 
-def _spawn(cmd: list[str], env: dict | None = None) -> tuple[float, int, str, str, float]:
-    """Run `cmd`; (spawn wall stamp, child's peak RSS in bytes (ru_maxrss of wait4), stdout, stderr, wall s)."""
+def _spawn(cmd: list[str], env: dict | None = None) -> tuple[float, int, str, str, float, float]:
+    """Run `cmd`; (spawn wall stamp, child's peak RSS in bytes (ru_maxrss of wait4), stdout, stderr, wall s,
+    CPU s of the child)."""
     with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
         spawn = time.time()
         proc = subprocess.Popen(cmd, stdout=out, stderr=err, env=env)
@@ -121,19 +134,22 @@ def _spawn(cmd: list[str], env: dict | None = None) -> tuple[float, int, str, st
     if proc.returncode != 0:
         last = (stderr.strip().splitlines() or ["no output"])[-1]
         raise ImlocError(f"footprint child {' '.join(cmd[:3])}... failed ({proc.returncode}): {last}")
-    return spawn, int(usage.ru_maxrss) * 1024, stdout, stderr, wall  # ru_maxrss is in KiB on Linux
+    cpu = usage.ru_utime + usage.ru_stime
+    return spawn, int(usage.ru_maxrss) * 1024, stdout, stderr, wall, cpu  # ru_maxrss is in KiB on Linux
 
 
 def api_child(map_path: Path, models: Path, config: dict, queries: list, limit_heap: bool = True,
-              python: str = sys.executable) -> dict:
+              python: str = sys.executable, repeats: int = 10) -> dict:
     payload = json.dumps({"map": str(map_path), "models": str(models), "config": config, "queries": queries,
-                          "limit_heap": limit_heap})
-    spawn, peak, stdout, _, wall = _spawn([python, "-c", CHILD, payload])
+                          "limit_heap": limit_heap, "repeats": repeats})
+    spawn, peak, stdout, _, wall, cpu = _spawn([python, "-c", CHILD, payload])
     child = json.loads(stdout.strip().splitlines()[-1])
     steady = [q["s"] for q in child["queries"][1:]]
     return {
         "peak_rss_bytes": peak,
         "first_pose_s": child["first_pose_wall"] - spawn,
+        # CPU seconds to the first pose: what a busy machine inflates least (with 1 thread ~ the idle wall time)
+        "first_pose_cpu_s": child["first_pose_cpu_s"],
         "cold_start": {"interpreter_s": child["wall_start"] - spawn, "import_s": child["import_s"],
                        "map_open_s": child["map_open_s"], "sessions_s": child["sessions_s"],
                        "first_query_s": child["first_query_s"]},
@@ -145,8 +161,12 @@ def api_child(map_path: Path, models: Path, config: dict, queries: list, limit_h
                                 "median": float(np.median([q["map_bytes"] for q in child["queries"]]))},
         "map_images": child["map_images"],
         "heap_limited": child["heap_limited"],
+        # each model alone on the last query, median of `repeats` (extractor: resize + graph + keypoint filtering)
+        "extractor_s": float(np.median(child["model_s"]["extractor"])),
+        "retrieval_s": float(np.median(child["model_s"]["retrieval"])),
         "models": child["models"],
         "wall_s": wall,
+        "cpu_s": cpu,
         "queries": child["queries"],
     }
 
@@ -157,8 +177,8 @@ def cli_child(args: argparse.Namespace, config: dict, limit: int | None) -> dict
                "--map", str(args.map), "--models", str(args.models), "--config", json.dumps(config), "--quiet",
                "--out", str(Path(tmp) / "results.txt")]
         cmd += (["--split", args.split] if args.split else []) + (["--limit", str(limit)] if limit else [])
-        _, peak, _, _, wall = _spawn(cmd)
-    return {"wall_s": wall, "peak_rss_bytes": peak, "queries": limit}
+        _, peak, _, _, wall, cpu = _spawn(cmd)
+    return {"wall_s": wall, "cpu_s": cpu, "peak_rss_bytes": peak, "queries": limit}
 
 
 def accuracy(queries: list[dict], ground_truth: list) -> dict:
@@ -205,7 +225,10 @@ def run(args: argparse.Namespace) -> int:
         entry = {
             "peak_rss_bytes": max(r["peak_rss_bytes"] for r in rows.values()),
             "first_pose_s": main["first_pose_s"],
+            "first_pose_cpu_s": {str(t): r["first_pose_cpu_s"] for t, r in rows.items()},
             "query_s": {str(t): r["query_s"] for t, r in rows.items()},
+            "extractor_s": {str(t): r["extractor_s"] for t, r in rows.items()},
+            "retrieval_s": {str(t): r["retrieval_s"] for t, r in rows.items()},
             "model_bytes": sum(Path(p).stat().st_size for p in models.values()),
             "model_files": {k: {"file": Path(p).name, "bytes": Path(p).stat().st_size} for k, p in models.items()},
             "accuracy": accuracy(main["queries"], ground_truth),
