@@ -28,7 +28,7 @@ import onnx
 from imloc.core.atomic import atomic_path
 from imloc.core.config import merge_conf
 from imloc.core.errors import InputError, ModelError
-from imloc.export.manifest import load_manifest, sha256_file, update_manifest
+from imloc.runtime.manifest import read_manifest, sha256_file, update_manifest
 
 default_conf = {
     "format": "qdq",  # qdq | qoperator: QuantizeLinear/DequantizeLinear pairs, or QLinearConv operators
@@ -129,7 +129,7 @@ def quantize_model(models_dir: str | os.PathLike, name: str, images: list[tuple[
     if conf["method"] not in methods:
         raise InputError(f"calibration method must be one of {', '.join(methods)}, not {conf['method']!r}")
     models_dir = Path(models_dir)
-    manifest = load_manifest(models_dir)
+    manifest = read_manifest(models_dir)
     entry = manifest["models"].get(name)
     if entry is None:
         raise ModelError(f"models folder {models_dir} has no model {name!r} to quantize (export it first)")

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 from imloc.core.errors import InputError, ModelError
-from imloc.runtime.manifest import load_manifest, sha256_file
+from imloc.runtime.manifest import read_manifest, sha256_file
 
 
 def textured_image(seed: int, width: int = 320, height: int = 224) -> np.ndarray:
@@ -46,7 +46,7 @@ def int8_models(models_dir, tmp_path_factory) -> Path:
 
 
 def test_int8_entry_is_recorded_beside_fp32(int8_models):
-    models = load_manifest(int8_models)["models"]  # verifies every sha256
+    models = read_manifest(int8_models)["models"]  # verifies every sha256
     for name in ("xfeat", "xfeat_gem_pyr"):
         entry, base = models[f"{name}_int8"], models[name]
         assert entry["precision"] == "int8" and entry["base"] == name and entry["kind"] == base["kind"]
@@ -98,12 +98,12 @@ def test_localizer_precision_picks_the_manifest_variant(int8_models, room):
 def test_missing_or_unknown_precision_is_one_line(int8_models, room):
     from imloc.runtime.localizer import Localizer, precision_variant
 
-    manifest = load_manifest(int8_models)
+    manifest = read_manifest(int8_models)
     with pytest.raises(ModelError, match=r"no fp16 graph of 'xfeat_gem_pyr'.*imloc export xfeat_gem_pyr --fp16"):
         precision_variant(manifest, "xfeat_gem_pyr", "fp16", int8_models)
     with pytest.raises(InputError, match="precision must be one of fp32, int8, fp16"):
         Localizer(room[1], int8_models, {"precision": "int4"})
-    fp32_only = load_manifest(room[2])
+    fp32_only = read_manifest(room[2])
     with pytest.raises(ModelError, match="imloc export xfeat --int8 --calibration"):
         precision_variant(fp32_only, "xfeat", "int8")
 
@@ -124,7 +124,7 @@ def test_export_int8_from_the_cli_quantizes_the_fp32_graph(models_dir, room, tmp
     rc = main(["export", "xfeat", "--int8", "--calibration", str(room[1]), "--calibration-images", "2",
                "--quant-format", "qoperator", "--out", str(folder)])
     assert rc == 0
-    entry = load_manifest(folder)["models"]["xfeat_int8"]
+    entry = read_manifest(folder)["models"]["xfeat_int8"]
     assert entry["quantization"]["format"] == "qoperator"
     assert entry["quantization"]["calibration"] == {"source": str(room[1]), "images": 2}
     assert "already in" in capsys.readouterr().out  # the fp32 graph was reused, not re-exported

@@ -132,11 +132,11 @@ def check_int8_args(args: argparse.Namespace) -> None:
 
 def has_fp32(out: str | Path, name: str) -> bool:
     """An fp32 entry `name` whose graph is present in the folder (its sha256 is checked when quantizing)."""
-    from imloc.runtime.manifest import MANIFEST_NAME, load_manifest
+    from imloc.runtime.manifest import MANIFEST_NAME, read_manifest
 
     if not (Path(out) / MANIFEST_NAME).is_file():
         return False
-    entry = load_manifest(out, verify=False)["models"].get(name)
+    entry = read_manifest(out, verify=False)["models"].get(name)
     return bool(entry) and entry.get("precision", "fp32") == "fp32" and (Path(out) / entry["file"]).is_file()
 
 
