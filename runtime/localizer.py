@@ -343,9 +343,9 @@ PRECISION_FLAGS = {"int8": "--int8 --calibration MAP", "fp16": "--fp16"}
 
 
 def precision_variant(manifest: dict, name: str, precision: str, models_dir: str | os.PathLike = "models") -> str:
-    """Manifest entry of model `name` at `precision`: `name` itself for fp32 (or an entry without a precision
-    record, e.g. a matcher, when it is not fp32 and the model has no variants), else the entry whose record says
-    `precision` and `base: name` (or is named `name_<precision>`). ModelError naming the export command if none."""
+    """Manifest entry name of model `name` at `precision`. fp32, and models that are neither extractors nor
+    retrieval models (matchers have one graph): `name` itself. Otherwise the entry whose record says `precision`
+    and `base: name` (or is named `name_<precision>`); ModelError naming the export command when there is none."""
     if precision not in PRECISIONS:
         raise InputError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
     models = manifest["models"]
