@@ -4,14 +4,15 @@ it pays), presets or a byte budget, and the atomic hand-over to `--out`. Torch-f
 Frames are anything with the readers' `Frame` interface: `name`, `camera`, `R`, `t`,
 `load_image() -> uint8 HxWx3`, `load_depth() -> float32 HxW | None`, with pinhole cameras (distorted frames
 are undistorted first: `imloc.maps.readers.undistort`; the map's `meta["created"]["undistorted"]` says which).
+A frame whose `depth_loader` is a `GridDepth` (an estimate made on the stored grid, e.g. triangulated depth)
+gives its depth at that grid instead of the camera's pixels; the builder stores it without resampling.
+Encoding runs on a build engine (`imloc.maps.depth.engines`: the local fork pool by default, or Ray).
 """
 
 from __future__ import annotations
 
-import multiprocessing
 import os
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,7 +20,6 @@ import numpy as np
 from imloc.core.atomic import fsync_dir
 from imloc.core.errors import DatasetError, ImlocError, InputError
 from imloc.core.geometry import Camera
-from imloc.core.parallel import fork_pool_is_safe
 from imloc.maps import codecs
 from imloc.maps.container import HEADER, RECORD, EncodedImage, MapWriter, open_map
 from imloc.maps.presets import BudgetEstimator, MapSettings, choose_settings, format_size, next_rung
@@ -37,8 +37,34 @@ class PackResult:
     num_bytes: int
 
 
+class GridDepth:
+    """Base of depth loaders whose depth is already on the map's stored grid: `loader()` -> float32 [h, w]
+    metres (0 = invalid) with (w, h) = `codecs.stored_size(camera.width, camera.height, loader.depth_size)`.
+    The builder takes it as is (downsampling it only where the settings store a smaller depth)."""
+
+    depth_size: int
+
+    def __call__(self) -> np.ndarray:
+        raise NotImplementedError
+
+
+def load_frame_depth(frame) -> np.ndarray | None:
+    """The frame's depth: on its stored grid for a `GridDepth` loader (shape checked), else `frame.load_depth()`
+    (the camera's pixels)."""
+    loader = getattr(frame, "depth_loader", None)
+    if not isinstance(loader, GridDepth):
+        return frame.load_depth()
+    depth = loader()
+    w, h = codecs.stored_size(frame.camera.width, frame.camera.height, loader.depth_size)
+    if depth.shape != (h, w):
+        raise DatasetError(f"depth of {frame.name} is {depth.shape[1]}x{depth.shape[0]} but its stored grid at "
+                           f"depth size {loader.depth_size} is {w}x{h}")
+    return depth
+
+
 def select_frames(frames: Sequence, stride: int = 1) -> list:
-    """Frames sorted by name, keeping every `stride`-th (the first one included)."""
+    """Frames sorted by name, keeping every `stride`-th (the first one included): the frames a map stores
+    (the one frame selection; depth estimation picks its targets with it too)."""
     names = [f.name for f in frames]
     if len(set(names)) != len(names):
         dup = sorted({n for n in names if names.count(n) > 1})[:3]
@@ -83,21 +109,28 @@ def encode_arrays(
 def encode_frame(frame, settings: MapSettings, require_depth: bool = True) -> EncodedImage:
     if frame.R is None or frame.t is None:
         raise DatasetError(f"map frame {frame.name} has no pose")
-    depth = frame.load_depth()
+    depth = load_frame_depth(frame)
     if depth is None and require_depth:
         raise DatasetError(f"map frame {frame.name} has no depth (the dataset has no sensor depth?)")
     return encode_arrays(frame.name, frame.camera, frame.R, frame.t, frame.load_image(), depth, settings)
 
 
-# Workers are forked and inherit the frames (which may hold closures that cannot be pickled); a
-# spawned pool would need every caller's script to have a `__main__` guard. Forked workers must not
-# reconfigure OpenCV's thread pool: cv2.setNumThreads in a child of a parent that used cv2 deadlocks.
-_POOL_JOB: tuple | None = None
+class EncodeTask:
+    """Encoding `frames[i]`, as a build engine task (`imloc.maps.depth.engines`)."""
 
+    def __init__(self, frames: Sequence, settings: MapSettings, require_depth: bool):
+        self.frames, self.settings, self.require_depth = list(frames), settings, require_depth
 
-def _encode_index(i: int) -> EncodedImage:
-    frames, settings, require_depth = _POOL_JOB
-    return encode_frame(frames[i], settings, require_depth)
+    def worker_init(self) -> None:
+        # Nothing: forked workers must not reconfigure OpenCV's thread pool (cv2.setNumThreads in a child of a
+        # parent that used cv2 deadlocks).
+        pass
+
+    def name_of(self, index: int) -> str:
+        return self.frames[index].name
+
+    def __call__(self, index: int, state: dict) -> EncodedImage:
+        return encode_frame(self.frames[index], self.settings, self.require_depth)
 
 
 def default_workers(num_frames: int) -> int:
@@ -105,24 +138,17 @@ def default_workers(num_frames: int) -> int:
 
 
 def encode_frames(
-    frames: Sequence, settings: MapSettings, workers: int | None = None, require_depth: bool = True
+    frames: Sequence, settings: MapSettings, workers: int | None = None, require_depth: bool = True, engine=None
 ) -> Iterator[EncodedImage]:
-    """Encoded frames in input order; a process pool of `workers` (default: by frame count)."""
-    global _POOL_JOB
-    workers = default_workers(len(frames)) if workers is None else workers
-    if workers < 1:
-        raise InputError(f"--workers must be >= 1, got {workers}")
-    if workers == 1 or len(frames) < 2 or not fork_pool_is_safe():
-        for f in frames:
-            yield encode_frame(f, settings, require_depth)
-        return
-    _POOL_JOB = (list(frames), settings, require_depth)
-    try:
-        ctx = multiprocessing.get_context("fork")
-        with ProcessPoolExecutor(max_workers=min(workers, len(frames)), mp_context=ctx) as pool:
-            yield from pool.map(_encode_index, range(len(frames)), chunksize=1)
-    finally:
-        _POOL_JOB = None
+    """Encoded frames in input order, as they stream from `engine` (default: a local process pool of `workers`,
+    by default by frame count)."""
+    from imloc.maps.depth.engines import LocalEngine
+
+    engine = engine or LocalEngine(workers)
+    task = EncodeTask(frames, settings, require_depth)
+    for _, encoded in engine.run(task, range(len(task.frames)), ordered=True,
+                                 default_workers=default_workers(len(task.frames))):
+        yield encoded
 
 
 def pack(
@@ -135,13 +161,15 @@ def pack(
     require_depth: bool = True,
     finalize: Callable[[Path], None] | None = None,
     max_bytes: int | None = None,
+    engine=None,
 ) -> PackResult:
     """Encode `frames` (every `settings.stride`-th by name) into a map at `out`.
 
     The map is built at a staging path beside `out`, then `finalize(staging)` may edit it (e.g. add
     descriptor sets); only when everything succeeded (and the file is within `max_bytes`, if given)
     does it replace `out`, so a failed pack leaves an existing map untouched. Deterministic: the same
-    frames and settings give a byte-identical file, whatever the number of workers.
+    frames and settings give a byte-identical file, whatever the number of workers or the engine (encoded
+    images stream into the container in map order; none are held beyond the engine's window).
     """
     from tqdm import tqdm
 
@@ -159,7 +187,7 @@ def pack(
         meta["created"] = dict(meta.get("created") or {}, undistorted=undistorted)
     writer = MapWriter(staging, meta=meta)
     try:
-        encoded = encode_frames(chosen, settings, workers, require_depth)
+        encoded = encode_frames(chosen, settings, workers, require_depth, engine)
         for im in tqdm(encoded, total=len(chosen), desc=f"pack {out.name}", unit="img", disable=not progress):
             writer.add_image(im)
         writer.commit()
@@ -193,7 +221,7 @@ def sample_frames(frames: Sequence, k: int = BUDGET_SAMPLES) -> list:
 
 def budget_estimator(frames: Sequence, descriptor_bytes_per_image: int = 0, depth_bits: int = 8) -> BudgetEstimator:
     """An estimator from a few evenly spread frames (their images and depths stay in memory)."""
-    samples = [(f.load_image(), f.load_depth()) for f in sample_frames(frames)]
+    samples = [(f.load_image(), load_frame_depth(f)) for f in sample_frames(frames)]
     name_bytes = int(np.mean([len(f.name.encode("utf-8")) for f in frames]))
     per_image = RECORD.itemsize + name_bytes + descriptor_bytes_per_image
     return BudgetEstimator(samples, len(frames), per_image, HEADER.size + META_ALLOWANCE, depth_bits)
@@ -211,6 +239,7 @@ def pack_to_budget(
     descriptor_bytes_per_image: int = 0,
     depth_bits: int = 8,
     log: Callable[[str], None] = print,
+    engine=None,
 ) -> PackResult:
     """Pick settings along the budget ladder from sample estimates, pack, and check the real size;
     one rung down (and on) while the map does not fit. InputError when nothing fits."""
@@ -226,7 +255,8 @@ def pack_to_budget(
             f"(estimated {format_size(estimator.total(settings))})"
         )
         try:
-            result = pack(frames, out, settings, meta, workers, progress, require_depth, finalize, max_bytes=budget)
+            result = pack(frames, out, settings, meta, workers, progress, require_depth, finalize, max_bytes=budget,
+                          engine=engine)
         except _OverBudget as e:
             lower = next_rung(settings)
             if lower is None:

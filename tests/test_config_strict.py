@@ -6,7 +6,7 @@ import pytest
 from imloc.core.config import merge_conf
 from imloc.core.errors import InputError
 from imloc.core.geometry import Camera
-from imloc.maps.depth import pipeline
+from imloc.maps.depth import config, estimator
 from imloc.maps.depth.covisibility import covisible_images
 from imloc.maps.depth.densify import keypoints_to_grid
 from imloc.maps.depth.triangulation import triangulate_pixels
@@ -63,15 +63,15 @@ def test_mapping_stage_options_typo():
         keypoints_to_grid(np.zeros((3, 2)), np.ones(3), 4, 4, {"max_edges": 30.0})
     for key, sub in (("covisibility", "max_covisble"), ("triangulation", "min_inlier"), ("densify", "fil")):
         with pytest.raises(InputError, match=rf"unknown mapping option mapping\.{key}\.{sub}\b"):
-            pipeline.merge({key: {sub: 1}})
+            config.merge({key: {sub: 1}})
     with pytest.raises(InputError, match=r"mapping\.densify\.fill must be str"):
-        pipeline.merge({"densify": {"fill": 1}})
+        config.merge({"densify": {"fill": 1}})
     with pytest.raises(InputError, match=r"unknown xfeat\+mnn matcher option mapping\.matching\.min_scor"):
-        pipeline.DepthEstimator([], None, pipeline.merge({"matching": {"min_scor": 0.1}}), 70)
+        estimator.DepthEstimator([], None, config.merge({"matching": {"min_scor": 0.1}}), 70)
     # what the mapping pipeline set before stays as it was: sparse matchers' triangulation floor, dense ones' not
-    assert pipeline.merge(None)["triangulation"]["min_inliers"] == pipeline.SPARSE_TRIANGULATION["min_inliers"]
-    assert pipeline.merge({"matcher": "roma"})["triangulation"]["min_inliers"] == 4
-    assert pipeline.merge({"triangulation": {"min_inliers": 3}})["triangulation"]["min_inliers"] == 3
+    assert config.merge(None)["triangulation"]["min_inliers"] == config.SPARSE_TRIANGULATION["min_inliers"]
+    assert config.merge({"matcher": "roma"})["triangulation"]["min_inliers"] == 4
+    assert config.merge({"triangulation": {"min_inliers": 3}})["triangulation"]["min_inliers"] == 3
 
 
 def test_runtime_and_scene_options_typo():

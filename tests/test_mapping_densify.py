@@ -2,10 +2,12 @@
 
 import numpy as np
 import pytest
+from imloc.core.errors import DatasetError
 from imloc.core.geometry import Camera
 from imloc.maps import codecs
 from imloc.maps.depth.densify import cell_medians, keypoints_to_grid
-from imloc.maps.depth.pipeline import depth_grid_size, expand_to_camera
+from imloc.maps.depth.estimator import depth_grid_size
+from imloc.maps.depth.fusion import grid_to_pixels
 
 
 def _plane(xy):
@@ -62,13 +64,35 @@ def test_unknown_fill_is_an_error():
 
 
 @pytest.mark.parametrize("size", [70, 140, 560, 1000])
-def test_expanded_grid_packs_back_exactly(size):
-    """The builder downsizes the camera-grid depth to the preset size: it must give the estimate back."""
+def test_grid_depth_is_stored_as_estimated(size):
+    """The builder takes depth on the stored grid as is (invalid cells as 0), and fusion's spreading over the
+    camera's pixels packs back to the same grid."""
+    from imloc.maps.builder import GridDepth, encode_frame
+    from imloc.maps.presets import MapSettings
+    from imloc.maps.readers.base import Frame
+
     cam = Camera("PINHOLE", 640, 480, (525.0, 525.0, 320.0, 240.0))
     w, h = depth_grid_size(cam, size)
     rng = np.random.default_rng(size)
     grid = np.where(rng.random((h, w)) < 0.3, 0, rng.uniform(0.5, 5, (h, w))).astype(np.float32)
-    full = expand_to_camera(grid, 640, 480)
+    grid[0, :3] = [np.nan, -1.0, np.inf]
+    full = grid_to_pixels(grid, 640, 480)
     assert full.shape == (480, 640)
-    back = codecs.resize_depth(full, *codecs.stored_size(640, 480, size))
-    np.testing.assert_array_equal(back, grid)
+    clean = np.where(np.isfinite(grid) & (grid > 0), grid, 0)
+    np.testing.assert_array_equal(codecs.resize_depth(full, w, h), clean)
+
+    class Loader(GridDepth):
+        depth_size = size
+
+        def __call__(self):
+            return grid
+
+    frame = Frame("f", None, cam, np.eye(3), np.zeros(3), Loader())
+    frame.load_image = lambda: np.zeros((480, 640, 3), np.uint8)
+    enc = encode_frame(frame, MapSettings(rgb_size=64, quality=50, depth_size=size))
+    assert enc.depth_size == (w, h)
+    stored = codecs.decode_depth(enc.depth, w, h, enc.depth_bits, enc.depth_range)
+    np.testing.assert_array_equal(stored > 0, clean > 0)
+    Loader.depth_size = size // 2  # a grid of another depth size is refused, not resampled silently
+    with pytest.raises(DatasetError, match="stored grid"):
+        encode_frame(frame, MapSettings(rgb_size=64, quality=50, depth_size=size))

@@ -6,8 +6,11 @@ import warnings
 import cv2
 import numpy as np
 import pytest
+from imloc.core.errors import InputError
 from imloc.core.geometry import Camera, rotmat_to_qvec
+from imloc.maps.depth import config as config_mod
 from imloc.maps.depth import estimate_depths, load_result, triangulated_frames
+from imloc.maps.depth import estimator as estimator_mod
 from imloc.maps.depth import pipeline as pipeline_mod
 from imloc.maps.readers.base import Frame
 from imloc.tools import synthetic
@@ -76,7 +79,7 @@ def test_resume_does_not_recompute(room, models_dir, work, monkeypatch):
     def fail(self, *args):
         raise AssertionError("a finished image was estimated again")
 
-    monkeypatch.setattr(pipeline_mod.DepthEstimator, "estimate", fail)
+    monkeypatch.setattr(estimator_mod.DepthEstimator, "estimate", fail)
     again = estimate_depths(frames, models_dir, 80, CONF, work, [3], workers=1, progress=False)
     assert again[3] == files[3] and again[3].stat().st_mtime_ns == stamp
     with pytest.raises(AssertionError, match="again"):  # other settings: a different cache entry
@@ -88,7 +91,7 @@ def test_resume_does_not_recompute(room, models_dir, work, monkeypatch):
         raise AssertionError("matches were computed again")
 
     # Other triangulation options: a new depth result from the cached matches, no new matching.
-    monkeypatch.setattr(pipeline_mod.DepthEstimator, "observe", no_matching)
+    monkeypatch.setattr(estimator_mod.DepthEstimator, "observe", no_matching)
     other = estimate_depths(frames, models_dir, 80, {**CONF, "triangulation": {"min_inliers": 5}}, work, [3],
                             workers=1, progress=False)
     assert other[3] != files[3]
@@ -113,17 +116,20 @@ def test_degenerate_inputs_give_invalid_depth_and_a_warning(room, models_dir, wo
 
 
 def test_triangulated_frames_stride_and_grid(room, models_dir, work):
+    from imloc.maps.builder import load_frame_depth, select_frames
+
     _, frames, depths = room
-    out = triangulated_frames(frames, models_dir, progress=False, depth_size=90, work_dir=work, conf=CONF,
-                              stride=4, workers=1)
-    assert [f.name for f in out] == [f.name for f in frames]
-    d0 = out[0].load_depth()
-    assert d0.shape == (480, 640) and (d0 > 0).any()
+    out = triangulated_frames(list(reversed(frames)), models_dir, progress=False, depth_size=90, cache_dir=work,
+                              conf=CONF, stride=4, workers=1)
+    assert [f.name for f in out] == [f.name for f in frames]  # sorted by name, like the builder
+    kept = select_frames(out, 4)
+    assert [f.name for f in kept] == [frames[0].name, frames[4].name]
+    d0 = load_frame_depth(kept[0])
+    assert d0.shape == (68, 90) and (d0 > 0).any()  # on the stored grid, as estimated
     results = [p for p in work.glob("*/*.npz") if not p.parent.name.startswith("matches-")]
     assert sum(np.load(p)["depth"].shape == (68, 90) for p in results) == 2  # frames 0 and 4 (every 4th) up front
-    assert out[1].load_depth().shape == (480, 640)  # a frame the stride drops is estimated on demand
-    results = [p for p in work.glob("*/*.npz") if not p.parent.name.startswith("matches-")]
-    assert sum(np.load(p)["depth"].shape == (68, 90) for p in results) == 3
+    with pytest.raises(InputError, match="not among those the preset keeps"):  # never estimated on demand
+        load_frame_depth(out[1])
 
 
 def test_pack_depth_triangulate_end_to_end(room, models_dir, work):
@@ -206,8 +212,8 @@ def test_exact_matches_give_exact_depth(room):
     from imloc.maps.depth.covisibility import covisible_images
 
     _, frames, depths = room
-    est = object.__new__(pipeline_mod.DepthEstimator)
-    est.frames, est.conf, est.depth_size, est.dense = frames, pipeline_mod.merge(CONF), 640, False
+    est = object.__new__(estimator_mod.DepthEstimator)
+    est.frames, est.conf, est.depth_size, est.dense = frames, config_mod.merge(CONF), 640, False
     images = [f.load_image() for f in frames]
     est.matcher = _ExactMatcher(frames, depths)
     est.matcher.images = images
@@ -233,6 +239,6 @@ def test_scene_depth_range_probes_where_the_poses_do_not_converge(room, models_d
 
     _, frames, depths = room
     assert scene_depth_from_poses(np.array([f.R for f in frames]), np.array([f.t for f in frames])) is None
-    near, far = pipeline_mod.scene_depth_range(frames, models_dir, pipeline_mod.merge(CONF), 80, work, 1, False)
+    near, far = pipeline_mod.scene_depth_range(frames, models_dir, config_mod.merge(CONF), 80, work, 1, False)
     true = np.median(np.concatenate([d[d > 0] for d in depths]))
     assert far / near == pytest.approx(16.0) and np.sqrt(near * far) == pytest.approx(true, rel=0.25)

@@ -232,7 +232,8 @@ def measure_dataset(name: str, frames: list, facts: dict, args, models: Path, co
                     depth_work: Path) -> tuple[dict, tuple]:
     """One dataset's quality report (JSON part) and its plot row."""
     from imloc.maps.depth import estimate_depths, load_result, merge
-    from imloc.maps.depth.pipeline import depth_grid_size, scene_depth_range
+    from imloc.maps.depth.estimator import depth_grid_size
+    from imloc.maps.depth.pipeline import scene_depth_range
     from imloc.maps.presets import preset
     from imloc.tools.depth_quality import DepthQuality, _range_json, band_edges, band_labels, covisibility_check
     from tqdm import tqdm
@@ -419,7 +420,7 @@ def localization(args, models: Path, conf: dict, depth_work: Path, settings) -> 
                 "triangulate": args.work / f"7scenes-{split}-{args.preset}-triangulate-{key}.imloc"}
         _pack(frames, maps["sensor"], args.preset, models, args.quiet, "sensor")
         tri_frames = triangulated_frames(frames, models, progress=False, depth_size=settings.depth_size,
-                                         work_dir=depth_work, conf=conf, stride=settings.stride)
+                                         cache_dir=depth_work, conf=conf, stride=settings.stride)
         _pack(tri_frames, maps["triangulate"], args.preset, models, args.quiet, "triangulate")
         jobs.append((split, queries, maps))
     # Localization last: the Localizer's ONNX Runtime threads must not exist when the packer forks its pool.

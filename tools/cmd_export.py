@@ -43,7 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def default_models() -> list[str]:
     """The models the default configuration runs: the localizer's and map building's matcher, the default retrieval."""
     from imloc.export.models.default_retrieval import DEFAULT_NAME
-    from imloc.maps.depth.pipeline import default_conf as mapping_conf
+    from imloc.maps.depth.config import default_conf as mapping_conf
     from imloc.runtime.localizer import default_conf as localizer_conf
     from imloc.runtime.matching import PIPELINES
 

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from imloc.core.errors import DatasetError, InputError
 from imloc.maps.codecs import DEPTH_BITS_ALLOWED
+from imloc.maps.depth.engines import ENGINES, make_engine
 from imloc.maps.presets import PRESETS, format_size, parse_size, preset
 from imloc.maps.readers import read_dataset
 from imloc.tools.common import DATASET_FORMATS
@@ -42,7 +43,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--covisible-depths", type=float, nargs=2, default=None, metavar=("NEAR", "FAR"),
                    help="--depth triangulate/fused: scene depths to pick covisible views at (default: from the poses)")
     p.add_argument("--out", required=True, help="output map file (.imloc)")
-    p.add_argument("--workers", type=int, default=None, help="encoding processes (default: by frame count)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="worker processes (local) or Ray actors (ray) for depth estimation and encoding "
+                        "(default: local by frame count, ray one per cluster CPU)")
+    p.add_argument("--engine", default="local", metavar="|".join(ENGINES),
+                   help="where the per-image work runs: this machine's process pool (default) or a Ray cluster "
+                        '(pip install -e ".[cluster]")')
+    p.add_argument("--ray-address", default=None, metavar="auto|HOST:PORT",
+                   help="--engine ray: the cluster to join (default: start a local Ray instance)")
+    p.add_argument("--cache", default=None, metavar="DIR",
+                   help="--depth triangulate/fused: folder for the per-image results, reachable by every worker; a "
+                        "rerun resumes from it (default: OUT.depth-work beside the map)")
     p.add_argument("--models", default=None, help="models folder (retrieval descriptors, depth by triangulation)")
     p.add_argument(
         "--retrieval",
@@ -90,7 +101,10 @@ def run(args: argparse.Namespace) -> int:
         if args.depth == "sensor":
             raise InputError("--covisible-depths applies to --depth triangulate or fused")
         mapping_conf["covisibility"] = {"depth_range": tuple(args.covisible_depths)}
+    if args.cache is not None and args.depth == "sensor":
+        raise InputError("--cache applies to --depth triangulate or fused")
     frames = load_map_frames(args.path, args.format, args.split)
+    engine = make_engine(args.engine, args.workers, args.ray_address)
 
     if args.depth in ("triangulate", "fused"):
         from imloc.maps import depth as mapping
@@ -102,9 +116,10 @@ def run(args: argparse.Namespace) -> int:
             progress=not args.quiet,
             depth_size=settings.depth_size if settings else None,
             stride=settings.stride if settings else 1,
-            work_dir=out.parent / f"{out.name}.depth-work",
+            cache_dir=Path(args.cache) if args.cache else out.parent / f"{out.name}.depth-work",
             workers=args.workers,
             conf=mapping_conf,
+            engine=engine,
         )
         if args.depth == "fused":  # imloc.maps.depth.fusion: why and what it measured
             from imloc.maps.depth.fusion import fused_frames
@@ -128,11 +143,13 @@ def run(args: argparse.Namespace) -> int:
             "depth": args.depth,
         },
     }
-    common = dict(workers=args.workers, progress=not args.quiet, finalize=finalize)
+    common = dict(workers=args.workers, progress=not args.quiet, finalize=finalize, engine=engine)
     if budget is not None:
         result = builder.pack_to_budget(frames, out, budget, meta=meta, depth_bits=args.depth_bits, **common)
     else:
         result = builder.pack(frames, out, settings, meta=meta, **common)
+    if engine.name == "ray":  # the cluster's side of the build: actors, tasks, retries after a worker died
+        print(f"imloc pack: {engine.summary()}", file=sys.stderr)
     per = result.num_bytes / max(result.num_images, 1)
     print(
         f"wrote {result.path}: {result.num_images} images, {format_size(result.num_bytes)} "

@@ -8,7 +8,9 @@ same tracking), but triangulation leaves holes (too few agreeing views), which c
 Taking the triangulated value where there is one and the sensor's elsewhere keeps both: measured with the
 same matches (xfeat+mnn, top-5, 3 RANSAC seeds) full map median translation error s25 1.45 -> 1.23 cm (31 of
 40 queries better), s50 1.82 -> 1.71 cm (43 of 60), s10 0.68 -> 0.67 cm (63 of 100); docs/RESULTS.md.
-Torch-free: the estimated frames come from `imloc.maps.depth.triangulated_frames`.
+Torch-free: the estimated frames come from `imloc.maps.depth.triangulated_frames`, on the stored grid; fusing
+happens at the sensor's pixels (the builder then downsizes the fused depth to whichever grid the map stores, as
+for sensor depth), so the estimate is first spread over the pixels each of its cells stands for.
 """
 
 from __future__ import annotations
@@ -18,6 +20,26 @@ from dataclasses import replace
 
 import numpy as np
 from imloc.core.errors import DatasetError, InputError
+from imloc.maps import codecs
+from imloc.maps.builder import GridDepth
+
+
+def _owners(n_src: int, n_dst: int) -> np.ndarray:
+    """[n_src] the cell of `codecs.resize_depth`'s partition (n_src -> n_dst) that holds each source index."""
+    cells = codecs._cell_index(n_src, n_dst)  # the builder's own cells: spreading and downsizing agree
+    owner = np.zeros(n_src, np.int64)
+    owner[cells[cells >= 0]] = np.nonzero(cells >= 0)[0]
+    return owner
+
+
+def grid_to_pixels(grid: np.ndarray, width: int, height: int) -> np.ndarray:
+    """float32 [h, w] stored-grid depth -> [height, width]: each cell over the camera pixels that the builder's
+    downsizing folds into it, so downsizing the result to the grid gives `grid` back exactly."""
+    gh, gw = grid.shape
+    if gw > width or gh > height:
+        raise InputError(f"depth grid {gw}x{gh} is larger than its camera {width}x{height}")
+    rows, cols = _owners(height, gh), _owners(width, gw)
+    return np.ascontiguousarray(grid[rows[:, None], cols[None, :]], dtype=np.float32)
 
 
 def fuse_depth(estimated: np.ndarray, sensor: np.ndarray | None) -> np.ndarray:
@@ -36,15 +58,18 @@ def fuse_depth(estimated: np.ndarray, sensor: np.ndarray | None) -> np.ndarray:
 
 
 class FusedDepth:
-    """Depth loader of one frame: `fuse_depth(estimated(), sensor())`."""
+    """Depth loader of one frame: `fuse_depth(estimated(), sensor())` at the camera's `width` x `height` pixels
+    (an estimate on a coarser grid is spread over them first: `grid_to_pixels`)."""
 
-    def __init__(self, name: str, estimated, sensor):
-        self.name, self.estimated, self.sensor = name, estimated, sensor
+    def __init__(self, name: str, estimated, sensor, width: int, height: int):
+        self.name, self.estimated, self.sensor, self.width, self.height = name, estimated, sensor, width, height
 
     def __call__(self) -> np.ndarray:
         est = self.estimated()
         if est is None:
             raise DatasetError(f"map frame {self.name} has no estimated depth to fuse")
+        if est.shape != (self.height, self.width):
+            est = grid_to_pixels(est, self.width, self.height)
         sen = self.sensor() if self.sensor is not None else None
         if sen is not None and sen.shape != est.shape:
             raise DatasetError(f"map frame {self.name}: sensor depth {sen.shape} and estimated depth {est.shape} "
@@ -61,5 +86,7 @@ def fused_frames(sensor_frames: Sequence, estimated_frames: Sequence) -> list:
         est = by_name.get(f.name)
         if est is None:
             raise DatasetError(f"map frame {f.name} has no estimated depth to fuse")
-        out.append(replace(f, depth_loader=FusedDepth(f.name, est.load_depth, f.depth_loader)))
+        loader = est.depth_loader if isinstance(est.depth_loader, GridDepth) else est.load_depth
+        out.append(replace(f, depth_loader=FusedDepth(f.name, loader, f.depth_loader, f.camera.width,
+                                                      f.camera.height)))
     return out

@@ -1,0 +1,306 @@
+"""Where per-image build work runs: a local fork process pool (the default) or long-lived Ray actors.
+
+A task is a picklable object with `task(index, state) -> result` (one map image), `task.name_of(index)` and
+`task.worker_init()` (once per worker process). `state` is a dict that a worker keeps for as long as it lives,
+so ONNX sessions are opened by a worker's first image and re-used for the rest, not opened per task.
+`engine.run(task, indices, ordered=...)` yields `(index, result)`: in `indices` order (the builder writes
+the container in map order) or as they finish (depth results, which go to files).
+
+The Ray engine (`pip install -e ".[cluster]"`) runs one actor per worker CPU (or per GPU with `gpus=True` when
+ONNX Runtime has the CUDA provider). The driver keeps a bounded window of tasks in flight, so it never holds
+more than a few results: a worker that dies has its actor restarted and its tasks submitted again (counted in
+`engine.retried`); deterministic tasks give the same bytes whatever ran them.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import pickle
+import time
+from collections import deque
+from collections.abc import Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any, Protocol
+
+from imloc.core.errors import ImlocError, InputError
+from imloc.core.parallel import fork_pool_is_safe
+
+ENGINES = ("local", "ray")
+MAX_ATTEMPTS = 3  # per image: a task whose worker died this often is an error, not bad luck
+IN_FLIGHT_PER_ACTOR = 2  # one running, one queued: an actor never waits for the driver's round trip
+# Test hook for the fault tests: "IMAGE|MARKER" makes the worker running IMAGE exit, once (MARKER records it).
+EXIT_ONCE_ENV = "IMLOC_RAY_EXIT_ONCE"
+
+
+class Task(Protocol):
+    def __call__(self, index: int, state: dict) -> Any: ...
+
+    def name_of(self, index: int) -> str: ...
+
+    def worker_init(self) -> None: ...
+
+
+class BuildError(ImlocError):
+    """The build engine could not finish a task (its workers kept dying, or the cluster is unreachable)."""
+
+
+def make_engine(name: str = "local", workers: int | None = None, address: str | None = None):
+    """`LocalEngine` or `RayEngine` by name (`imloc pack --engine`)."""
+    if name not in ENGINES:
+        raise InputError(f"unknown build engine {name!r}; known: {', '.join(ENGINES)}")
+    if address is not None and name != "ray":
+        raise InputError("--ray-address needs --engine ray")
+    return LocalEngine(workers) if name == "local" else RayEngine(workers, address)
+
+
+def _check_workers(workers: int | None) -> None:
+    if workers is not None and workers < 1:
+        raise InputError(f"--workers must be >= 1, got {workers}")
+
+
+# ---------------------------------------------------------------- local fork pool
+
+# Workers are forked and inherit the task (frames may hold closures that cannot be pickled); a spawned pool
+# would need every caller's script to have a `__main__` guard.
+_JOB: Task | None = None
+_STATE: dict = {}
+
+
+def _worker_init() -> None:
+    _STATE.clear()
+    _JOB.worker_init()
+
+
+def _call(index: int) -> tuple[int, Any]:
+    return index, _JOB(index, _STATE)
+
+
+class LocalEngine:
+    """This machine: the calling process (one worker, or when forking is unsafe) or a fork process pool."""
+
+    name = "local"
+
+    def __init__(self, workers: int | None = None):
+        _check_workers(workers)
+        self.workers = workers
+        self.retried: list[str] = []  # nothing is retried locally: a dead worker fails the pool
+
+    def run(self, task: Task, indices: Sequence[int], ordered: bool = True, default_workers: int | None = None,
+            chunked: bool = False) -> Iterator[tuple[int, Any]]:
+        """(index, task(index)) in `indices` order. workers: the engine's, else `default_workers`, else the CPUs.
+        chunked: contiguous chunks per worker (neighbouring images share covisible views a worker caches)."""
+        global _JOB
+        indices = list(indices)
+        workers = self.workers or default_workers or os.cpu_count() or 1
+        workers = max(1, min(workers, len(indices) or 1))
+        if workers == 1 or len(indices) < 2 or not fork_pool_is_safe():
+            state: dict = {}
+            for i in indices:
+                yield i, task(i, state)
+            return
+        _JOB = task
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("fork"),
+                                   initializer=_worker_init)
+        try:
+            chunk = max(1, len(indices) // (4 * workers)) if chunked else 1
+            yield from pool.map(_call, indices, chunksize=chunk)
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+            _JOB = None
+
+    def summary(self) -> str:
+        return f"local: {self.workers or 'default'} workers"
+
+
+# ---------------------------------------------------------------- Ray
+
+
+def import_ray():
+    try:
+        import ray
+    except ImportError:
+        raise InputError('--engine ray needs Ray: pip install -e ".[cluster]" (or pip install "ray>=2.9,<3")') \
+            from None
+    return ray
+
+
+def _exit_once(name: str, spec: str) -> None:
+    target, _, marker = spec.partition("|")
+    if name != target:
+        return
+    try:
+        os.close(os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY))  # exactly once, across all workers
+    except FileExistsError:
+        return
+    os._exit(1)
+
+
+class _Worker:
+    """Ray actor body: keeps the current task (fetched once from the object store) and the worker state."""
+
+    def __init__(self, exit_once: str | None):
+        import cv2
+
+        cv2.setNumThreads(1)  # a fresh process: safe here, and the actors already use every CPU
+        self.key, self.task, self.state, self.exit_once = None, None, {}, exit_once
+
+    def run(self, key: str, boxed: list, index: int):
+        if key != self.key:  # boxed: a list, so Ray does not fetch the task for every call
+            import ray
+
+            self.key, self.task = key, ray.get(boxed[0])
+            self.task.worker_init()
+        if self.exit_once:
+            _exit_once(self.task.name_of(index), self.exit_once)
+        return self.task(index, self.state)
+
+    def ping(self) -> None:
+        return None
+
+
+class RayEngine:
+    """Ray actors on a local instance (`address=None` starts one, or joins the one this process started) or
+    a cluster (`auto`, `HOST:PORT`)."""
+
+    name = "ray"
+
+    def __init__(self, workers: int | None = None, address: str | None = None, gpus: bool = False,
+                 measure_bytes: bool = False):
+        _check_workers(workers)
+        ray = self.ray = import_ray()
+        if not ray.is_initialized():
+            try:
+                ray.init(address=address, include_dashboard=False, log_to_driver=False, logging_level="ERROR",
+                         num_cpus=workers if address is None else None)
+            except (ConnectionError, RuntimeError, ValueError) as e:
+                raise BuildError(f"cannot start or reach Ray at {address or 'a new local instance'}: "
+                                 f"{str(e).splitlines()[0]}") from None
+        self.gpus = gpus and _cuda_provider() and ray.cluster_resources().get("GPU", 0) >= 1
+        resources = ray.cluster_resources()
+        self.workers = workers or int(resources.get("GPU" if self.gpus else "CPU", 1))
+        self.measure_bytes = measure_bytes
+        self.retried: list[str] = []
+        self.tasks_run = 0
+        self.bytes = {"tasks_to_workers": 0, "results_to_driver": 0}
+        self._actors: list | None = None
+        self._exit_once = os.environ.get(EXIT_ONCE_ENV)
+
+    def actors(self) -> list:
+        if self._actors is None:
+            opts = {"num_cpus": 1, "num_gpus": 1 if self.gpus else 0, "max_restarts": -1, "max_task_retries": 0}
+            cls = self.ray.remote(**opts)(_Worker)
+            self._actors = [cls.remote(self._exit_once) for _ in range(self.workers)]
+        return self._actors
+
+    def ping_s(self, n: int = 50) -> float:
+        """Mean seconds of a no-op task's round trip (driver -> actor -> driver), after one warm-up each."""
+        actors = self.actors()
+        self.ray.get([a.ping.remote() for a in actors])
+        t0 = time.perf_counter()
+        for k in range(n):
+            self.ray.get(actors[k % len(actors)].ping.remote())
+        return (time.perf_counter() - t0) / n
+
+    def run(self, task: Task, indices: Sequence[int], ordered: bool = True, default_workers: int | None = None,
+            chunked: bool = False) -> Iterator[tuple[int, Any]]:
+        """(index, task(index)) in `indices` order (ordered) or as they finish; at most a window of results is
+        held. chunked: each actor takes contiguous chunks (neighbouring images share covisible views)."""
+        ray = self.ray
+        from ray.exceptions import RayActorError, RayTaskError, WorkerCrashedError
+
+        lost = (RayActorError, WorkerCrashedError) + tuple(
+            getattr(ray.exceptions, n) for n in ("ActorUnavailableError", "ActorDiedError")
+            if hasattr(ray.exceptions, n))
+        indices = list(indices)
+        if not indices:
+            return
+        actors = self.actors()
+        task_ref = ray.put(task)
+        key = f"{id(task)}-{time.monotonic_ns()}"
+        if self.measure_bytes:
+            self.bytes["tasks_to_workers"] += len(actors) * len(ray.cloudpickle.dumps(task))
+        n, na = len(indices), len(actors)
+        chunk = max(1, n // (4 * na)) if chunked and not ordered else 1
+        window = n if not ordered else max(2 * IN_FLIGHT_PER_ACTOR * na, 4)
+        queues = [deque() for _ in actors]  # positions each actor will run next (retries go first)
+        inflight = [0] * na
+        pending: dict = {}  # ObjectRef -> (position, actor)
+        attempts = [0] * n
+        done: dict[int, Any] = {}
+        next_new = next_out = 0
+        while next_out < n:
+            for a in range(na):
+                while inflight[a] < IN_FLIGHT_PER_ACTOR:
+                    if not queues[a] and next_new < n and next_new - next_out < window:
+                        stop = min(n, next_new + chunk)
+                        queues[a].extend(range(next_new, stop))
+                        next_new = stop
+                    if not queues[a]:
+                        break
+                    pos = queues[a].popleft()
+                    attempts[pos] += 1
+                    pending[actors[a].run.remote(key, [task_ref], indices[pos])] = (pos, a)
+                    inflight[a] += 1
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            for ref in ready:
+                pos, a = pending.pop(ref)
+                inflight[a] -= 1
+                try:
+                    result = ray.get(ref)
+                except lost:
+                    name = task.name_of(indices[pos])
+                    self.retried.append(name)
+                    if attempts[pos] >= MAX_ATTEMPTS:
+                        raise BuildError(f"{name}: its Ray worker died {attempts[pos]} times; giving up") from None
+                    self._wait_alive(actors[a], lost)
+                    queues[a].appendleft(pos)  # the restarted actor takes it again; its order is kept
+                    continue
+                except RayTaskError as e:  # the task's own error (an ImlocError keeps its one line)
+                    cause = getattr(e, "cause", None)
+                    raise (cause if isinstance(cause, Exception) else e) from None
+                self.tasks_run += 1
+                if self.measure_bytes:
+                    self.bytes["results_to_driver"] += len(pickle.dumps(result, protocol=5))
+                if not ordered:
+                    next_out += 1
+                    yield indices[pos], result
+                else:
+                    done[pos] = result
+            while ordered and next_out in done:
+                yield indices[next_out], done.pop(next_out)
+                next_out += 1
+        del task_ref
+
+    def _wait_alive(self, actor, lost: tuple, timeout_s: float = 120.0) -> None:
+        """Block until a dead worker's actor has restarted (calls made meanwhile may fail, and would be counted)."""
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            try:
+                self.ray.get(actor.ping.remote(), timeout=30)
+                return
+            except lost:
+                time.sleep(0.2)
+            except self.ray.exceptions.GetTimeoutError:
+                pass
+        raise BuildError(f"a Ray worker died and its actor did not restart within {timeout_s:.0f} s")
+
+    def summary(self) -> str:
+        retried = ""
+        if self.retried:
+            names = sorted(set(self.retried))
+            retried = (f"; {len(self.retried)} task(s) retried after a worker died: "
+                       f"{', '.join(names[:5])}{' ...' if len(names) > 5 else ''}")
+        return f"ray: {self.workers} actors{' (GPU)' if self.gpus else ''}, {self.tasks_run} tasks{retried}"
+
+    def close(self) -> None:
+        """End the actors (the Ray instance stays up for whoever started it)."""
+        for a in self._actors or []:
+            self.ray.kill(a)
+        self._actors = None
+
+
+def _cuda_provider() -> bool:
+    import onnxruntime
+
+    return "CUDAExecutionProvider" in onnxruntime.get_available_providers()

@@ -1,0 +1,134 @@
+"""One map image's depth from its matches to covisible map images (known poses), on the stored depth grid.
+
+The image is the "query" of the runtime matcher (sparse: extractor + matcher or mutual nearest neighbours;
+dense: warp + certainty), matched to each covisible image; matches with confidence >= `min_confidence`
+become observations of the image's keypoints (a keypoint's matches to several views are linked by its exact
+position, which is the same array entry for every pair); `triangulation` gives each keypoint's depth,
+`densify` writes them into the depth grid. Dense matchers run forward-only and unsampled, so their query
+pixels are the same warp grid for every pair and link the same way.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+from imloc.core.config import merge_conf
+from imloc.core.geometry import Camera
+from imloc.maps import codecs
+from imloc.maps.depth import densify as densify_mod
+from imloc.maps.depth import triangulation as tri_mod
+from imloc.maps.depth.cache import save_npz
+from imloc.maps.depth.config import DENSE_DEFAULTS, SPARSE_DEFAULTS
+
+
+def depth_grid_size(camera: Camera, depth_size: int) -> tuple[int, int]:
+    """(w, h) of the stored depth for a camera at a preset's depth size (the builder's rule)."""
+    return codecs.stored_size(camera.width, camera.height, depth_size)
+
+
+def _bearings(xy: np.ndarray, camera: Camera) -> np.ndarray:
+    v = camera.unproject(xy)
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+class DepthEstimator:
+    """Estimates one map image's depth from its matches to covisible images (frames with known poses)."""
+
+    def __init__(self, frames, models_dir, conf: dict, depth_size: int):
+        from imloc.runtime.matching import (
+            DENSE_PIPELINES,
+            DenseMatcher,
+            FrameImageSource,
+            SparseMatcher,
+            build_matcher,
+        )
+        from imloc.runtime.models import load_model
+
+        self.frames, self.conf, self.depth_size = frames, conf, int(depth_size)
+        user = dict(conf["matching"])
+        name = conf["matcher"]
+        defaults = DENSE_DEFAULTS if name in DENSE_PIPELINES else SPARSE_DEFAULTS
+        cls = DenseMatcher if name in DENSE_PIPELINES else SparseMatcher
+        merge_conf(cls.default_conf, user, "mapping.matching", name=f"{name} matcher")  # before loading
+
+        def load(model):
+            return load_model(models_dir, model, device=conf["device"], threads=conf["threads"])
+
+        self.matcher = build_matcher(name, load, FrameImageSource(frames), {**defaults, **user})
+        self.dense = isinstance(self.matcher, DenseMatcher)
+
+    def observe(self, index: int, covisible: list[int]) -> dict:
+        """Matches of frame `index` to its covisible frames as keypoint observations:
+        {"keypoints" [P, 2] (pixels of the frame), "pixel" [M], "view" [M] (index into covisible), "bearing" [M, 3]
+        (unit, in that view's camera), "confidence" [M], "times": {...}}."""
+        times = {"extract": 0.0, "match": 0.0}
+        t0 = time.perf_counter()
+        query = self.matcher.extract_query(self.frames[index].load_image())
+        times["extract"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        if self.dense:
+            matches = self.matcher.match_many(query, list(covisible))
+        else:
+            matches = [self.matcher.match(query, j) for j in covisible]
+        times["match"] = time.perf_counter() - t0
+        ref_xy, view, bearing, weight = [np.zeros((0, 2), np.float32)], [np.zeros(0, np.int64)], [np.zeros((0, 3))], \
+            [np.zeros(0, np.float32)]
+        for v, (j, m) in enumerate(zip(covisible, matches)):
+            keep = m.confidence >= self.conf["min_confidence"]
+            ref_xy.append(m.query_xy[keep].astype(np.float32))
+            view.append(np.full(int(keep.sum()), v, np.int64))
+            bearing.append(_bearings(m.map_xy[keep].astype(np.float64), self.frames[j].camera))
+            weight.append(m.confidence[keep].astype(np.float32))
+        keypoints, pixel = np.unique(np.concatenate(ref_xy), axis=0, return_inverse=True)  # same keypoint, same xy
+        return {"keypoints": keypoints, "pixel": pixel.ravel().astype(np.int64), "view": np.concatenate(view),
+                "bearing": np.concatenate(bearing), "confidence": np.concatenate(weight), "times": times}
+
+    def estimate(self, index: int, covisible: list[int], matches_file: Path | None = None) -> dict:
+        """{"depth" [h, w] float32 (0 = invalid), "stats": {...}, ...} for frame `index`; the observations are
+        read from / written to `matches_file` (matching is most of the cost; triangulation options are not)."""
+        frame = self.frames[index]
+        cam = frame.camera
+        gw, gh = depth_grid_size(cam, self.depth_size)
+        stats = {"covisible": len(covisible), "matches": 0, "keypoints": 0, "triangulated": 0, "matches_cached": False,
+                 "times": dict.fromkeys(("extract", "match", "triangulate", "densify"), 0.0), "warning": ""}
+        empty = {"depth": np.zeros((gh, gw), np.float32), "stats": stats}
+        if not covisible:
+            stats["warning"] = f"{frame.name}: no covisible map image; its depth is all invalid"
+            return empty
+        if matches_file is not None and matches_file.is_file():
+            with np.load(matches_file) as z:
+                obs = {k: z[k] for k in z.files}
+            stats["matches_cached"] = True
+        else:
+            obs = self.observe(index, covisible)
+            stats["times"].update(obs.pop("times"))
+            if matches_file is not None:
+                save_npz(matches_file, obs)
+        stats["matches"] = len(obs["pixel"])
+        if stats["matches"] == 0:
+            stats["warning"] = (f"{frame.name}: no match with confidence >= {self.conf['min_confidence']}; "
+                                "its depth is all invalid")
+            return empty
+
+        t0 = time.perf_counter()
+        keypoints = obs["keypoints"].astype(np.float64)
+        rays = cam.unproject(keypoints)
+        Rs = np.array([self.frames[j].R for j in covisible], np.float64)
+        ts = np.array([self.frames[j].t for j in covisible], np.float64)
+        R_rel, t_rel = tri_mod.relative_poses(np.asarray(frame.R, np.float64), np.asarray(frame.t, np.float64), Rs, ts)
+        tri = tri_mod.triangulate_pixels({"rays": rays, "pixel": obs["pixel"], "view": obs["view"], "R_rel": R_rel,
+                                          "t_rel": t_rel, "bearing": obs["bearing"], "confidence": obs["confidence"]},
+                                         self.conf["triangulation"])
+        stats["times"]["triangulate"] = time.perf_counter() - t0
+        stats["keypoints"] = len(keypoints)
+        stats["triangulated"] = int((tri["depth"] > 0).sum())
+
+        t0 = time.perf_counter()
+        grid_xy = (keypoints + 0.5) * np.array([gw / cam.width, gh / cam.height]) - 0.5
+        depth = densify_mod.keypoints_to_grid(grid_xy, tri["depth"], gw, gh, self.conf["densify"],
+                                              scale=cam.width / gw)
+        stats["times"]["densify"] = time.perf_counter() - t0
+        return {"depth": depth, "stats": stats, "keypoints": keypoints.astype(np.float32),
+                "keypoint_depth": tri["depth"].astype(np.float32), "num_inliers": tri["num_inliers"]}
