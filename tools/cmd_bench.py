@@ -8,6 +8,7 @@ import argparse
 from imloc.tools import (
     bench_ablation,
     bench_accuracy,
+    bench_build,
     bench_depth,
     bench_export,
     bench_map,
@@ -18,7 +19,7 @@ from imloc.tools import (
 
 # In the order `imloc bench --help` lists them.
 BENCHMARKS = [bench_ransac, bench_export, bench_map, bench_runtime, bench_depth, bench_accuracy, bench_ablation,
-              bench_retrieval]
+              bench_retrieval, bench_build]
 
 
 def register(sub: argparse._SubParsersAction) -> None:

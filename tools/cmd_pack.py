@@ -144,10 +144,14 @@ def run(args: argparse.Namespace) -> int:
         },
     }
     common = dict(workers=args.workers, progress=not args.quiet, finalize=finalize, engine=engine)
-    if budget is not None:
-        result = builder.pack_to_budget(frames, out, budget, meta=meta, depth_bits=args.depth_bits, **common)
-    else:
-        result = builder.pack(frames, out, settings, meta=meta, **common)
+    try:
+        if budget is not None:
+            result = builder.pack_to_budget(frames, out, budget, meta=meta, depth_bits=args.depth_bits, **common)
+        else:
+            result = builder.pack(frames, out, settings, meta=meta, **common)
+    finally:
+        if engine.name == "ray":
+            engine.close()
     if engine.name == "ray":  # the cluster's side of the build: actors, tasks, retries after a worker died
         print(f"imloc pack: {engine.summary()}", file=sys.stderr)
     per = result.num_bytes / max(result.num_images, 1)

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import multiprocessing
 import os
-import pickle
 import time
 from collections import deque
 from collections.abc import Iterator, Sequence
@@ -165,8 +164,7 @@ class RayEngine:
 
     name = "ray"
 
-    def __init__(self, workers: int | None = None, address: str | None = None, gpus: bool = False,
-                 measure_bytes: bool = False):
+    def __init__(self, workers: int | None = None, address: str | None = None, gpus: bool = False):
         _check_workers(workers)
         ray = self.ray = import_ray()
         if not ray.is_initialized():
@@ -179,10 +177,8 @@ class RayEngine:
         self.gpus = gpus and _cuda_provider() and ray.cluster_resources().get("GPU", 0) >= 1
         resources = ray.cluster_resources()
         self.workers = workers or int(resources.get("GPU" if self.gpus else "CPU", 1))
-        self.measure_bytes = measure_bytes
         self.retried: list[str] = []
         self.tasks_run = 0
-        self.bytes = {"tasks_to_workers": 0, "results_to_driver": 0}
         self._actors: list | None = None
         self._exit_once = os.environ.get(EXIT_ONCE_ENV)
 
@@ -218,8 +214,6 @@ class RayEngine:
         actors = self.actors()
         task_ref = ray.put(task)
         key = f"{id(task)}-{time.monotonic_ns()}"
-        if self.measure_bytes:
-            self.bytes["tasks_to_workers"] += len(actors) * len(ray.cloudpickle.dumps(task))
         n, na = len(indices), len(actors)
         chunk = max(1, n // (4 * na)) if chunked and not ordered else 1
         window = n if not ordered else max(2 * IN_FLIGHT_PER_ACTOR * na, 4)
@@ -260,8 +254,6 @@ class RayEngine:
                     cause = getattr(e, "cause", None)
                     raise (cause if isinstance(cause, Exception) else e) from None
                 self.tasks_run += 1
-                if self.measure_bytes:
-                    self.bytes["results_to_driver"] += len(pickle.dumps(result, protocol=5))
                 if not ordered:
                     next_out += 1
                     yield indices[pos], result

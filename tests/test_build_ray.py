@@ -1,0 +1,106 @@
+"""Map building on Ray (`imloc pack --engine ray`) on a local Ray instance (`ray.init(num_cpus=2)`): the map is
+byte-identical to the local engine's, also when a worker dies mid-build (its tasks are retried) and when the
+driver is killed mid-build (the rerun resumes from the cached per-image results, redoing none of them).
+
+Scene: the synthetic room, 8 mapping images at 320x240, depth by triangulation (XFeat, models_dir)."""
+
+import hashlib
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from imloc.maps.depth.engines import EXIT_ONCE_ENV
+from imloc.tools.cli import main
+
+NUM_MAP = 8
+
+
+@pytest.fixture(scope="module")
+def ray_address():
+    try:
+        import ray
+    except ImportError:
+        if os.environ.get("CI") == "true":
+            raise
+        pytest.skip('ray is not installed (pip install -e ".[cluster]"); the Ray build tests need it')
+    ctx = ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
+    yield ctx.address_info["gcs_address"]
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory, models_dir):
+    """(list file, models, digest of the local engine's map)."""
+    from imloc.tools.synthetic import make_synthetic_scene
+
+    work = tmp_path_factory.mktemp("ray-scene")
+    # 64 frames a loop: the 8 mapping images are 22 deg apart, so each has covisible views to match
+    listing = make_synthetic_scene(work / "scene", seed=0, num_frames=32, size=(320, 240),
+                                   conf={"frames_per_loop": 64}, progress=False)
+    local = work / "local.imloc"
+    assert _pack(listing, models_dir, local, "--workers", "1") == 0
+    return listing, models_dir, _digest(local)
+
+
+def _pack(listing, models_dir, out, *extra) -> int:
+    return main(["pack", str(listing), "--format", "list", "--preset", "micro", "--depth", "triangulate",
+                 "--models", str(models_dir), "--retrieval", "none", "--out", str(out), "--quiet", *extra])
+
+
+def _digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _results(cache: Path) -> dict[Path, int]:
+    """The map's per-image depth results (not the probe's, not the matches) and their mtimes."""
+    return {p: p.stat().st_mtime_ns for p in cache.glob("*/*.npz") if not p.parent.name.startswith("matches-")}
+
+
+def test_ray_build_is_byte_identical(scene, ray_address, tmp_path, capsys):
+    listing, models_dir, local = scene
+    out = tmp_path / "ray.imloc"
+    assert _pack(listing, models_dir, out, "--engine", "ray", "--workers", "2") == 0
+    assert _digest(out) == local
+    assert "ray: 2 actors" in capsys.readouterr().err
+    assert len(_results(tmp_path / "ray.imloc.depth-work")) == NUM_MAP  # the cache beside the map
+
+
+def test_a_worker_killed_mid_build_is_retried(scene, ray_address, tmp_path, monkeypatch, capsys):
+    listing, models_dir, local = scene
+    marker = tmp_path / "exited"
+    monkeypatch.setenv(EXIT_ONCE_ENV, f"frame-0012|{marker}")  # that image's worker exits once, mid-matching
+    out = tmp_path / "ray.imloc"
+    assert _pack(listing, models_dir, out, "--engine", "ray", "--workers", "2", "--cache", str(tmp_path / "c")) == 0
+    assert marker.exists()  # the hook fired: a worker died
+    err = capsys.readouterr().err
+    assert "retried after a worker died: frame-0012" in err
+    assert _digest(out) == local
+
+
+def test_a_killed_driver_resumes_from_the_cache(scene, ray_address, tmp_path, capsys):
+    listing, models_dir, local = scene
+    cache, out = tmp_path / "cache", tmp_path / "ray.imloc"
+    args = ["pack", str(listing), "--format", "list", "--preset", "micro", "--depth", "triangulate", "--models",
+            str(models_dir), "--retrieval", "none", "--out", str(out), "--quiet", "--engine", "ray",
+            "--ray-address", ray_address, "--cache", str(cache)]
+    driver = subprocess.Popen([sys.executable, "-c", f"from imloc.tools.cli import main; main({args!r})"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while len(_results(cache)) < 2 and driver.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    os.kill(driver.pid, signal.SIGKILL)
+    driver.wait()
+    done = _results(cache)
+    assert 2 <= len(done) < NUM_MAP, "the driver was not killed mid-build"
+    assert not out.exists()
+    assert main(args) == 0  # in this process, on the same Ray instance
+    after = _results(cache)
+    assert len(after) == NUM_MAP
+    assert all(after[p] == t for p, t in done.items())  # finished images were not recomputed
+    # tasks this run: the images without a result, then encoding every image (the probe was done before)
+    assert f"ray: 2 actors, {NUM_MAP - len(done) + NUM_MAP} tasks" in capsys.readouterr().err
+    assert _digest(out) == local
