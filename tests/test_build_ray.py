@@ -2,7 +2,7 @@
 byte-identical to the local engine's, also when a worker dies mid-build (its tasks are retried) and when the
 driver is killed mid-build (the rerun resumes from the cached per-image results, redoing none of them).
 
-Scene: the synthetic room, 8 mapping images at 320x240, depth by triangulation (XFeat, models_dir)."""
+Scene: the synthetic room, 8 mapping images at 256x192, depth by triangulation (XFeat, models_dir)."""
 
 import hashlib
 import os
@@ -17,6 +17,10 @@ from imloc.maps.depth.engines import EXIT_ONCE_ENV
 from imloc.tools.cli import main
 
 NUM_MAP = 8
+PACK = ["pack"]
+# a given covisibility range: no probe triangulation before the map's own (the tests are about the engine)
+OPTIONS = ["--format", "list", "--preset", "micro", "--depth", "triangulate", "--covisible-depths", "0.5", "8",
+           "--retrieval", "none", "--quiet"]
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +43,7 @@ def scene(tmp_path_factory, models_dir):
 
     work = tmp_path_factory.mktemp("ray-scene")
     # 64 frames a loop: the 8 mapping images are 22 deg apart, so each has covisible views to match
-    listing = make_synthetic_scene(work / "scene", seed=0, num_frames=32, size=(320, 240),
+    listing = make_synthetic_scene(work / "scene", seed=0, num_frames=32, size=(256, 192),
                                    conf={"frames_per_loop": 64}, progress=False)
     local = work / "local.imloc"
     assert _pack(listing, models_dir, local, "--workers", "1") == 0
@@ -47,8 +51,7 @@ def scene(tmp_path_factory, models_dir):
 
 
 def _pack(listing, models_dir, out, *extra) -> int:
-    return main(["pack", str(listing), "--format", "list", "--preset", "micro", "--depth", "triangulate",
-                 "--models", str(models_dir), "--retrieval", "none", "--out", str(out), "--quiet", *extra])
+    return main([*PACK, str(listing), *OPTIONS, "--models", str(models_dir), "--out", str(out), *extra])
 
 
 def _digest(path: Path) -> str:
@@ -84,8 +87,7 @@ def test_a_worker_killed_mid_build_is_retried(scene, ray_address, tmp_path, monk
 def test_a_killed_driver_resumes_from_the_cache(scene, ray_address, tmp_path, capsys):
     listing, models_dir, local = scene
     cache, out = tmp_path / "cache", tmp_path / "ray.imloc"
-    args = ["pack", str(listing), "--format", "list", "--preset", "micro", "--depth", "triangulate", "--models",
-            str(models_dir), "--retrieval", "none", "--out", str(out), "--quiet", "--engine", "ray",
+    args = [*PACK, str(listing), *OPTIONS, "--models", str(models_dir), "--out", str(out), "--engine", "ray",
             "--ray-address", ray_address, "--cache", str(cache)]
     driver = subprocess.Popen([sys.executable, "-c", f"from imloc.tools.cli import main; main({args!r})"],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -101,6 +103,6 @@ def test_a_killed_driver_resumes_from_the_cache(scene, ray_address, tmp_path, ca
     after = _results(cache)
     assert len(after) == NUM_MAP
     assert all(after[p] == t for p, t in done.items())  # finished images were not recomputed
-    # tasks this run: the images without a result, then encoding every image (the probe was done before)
+    # tasks this run: the images without a result, then encoding every image
     assert f"ray: 2 actors, {NUM_MAP - len(done) + NUM_MAP} tasks" in capsys.readouterr().err
     assert _digest(out) == local
