@@ -106,3 +106,19 @@ def test_a_killed_driver_resumes_from_the_cache(scene, ray_address, tmp_path, ca
     # tasks this run: the images without a result, then encoding every image
     assert f"ray: 2 actors, {NUM_MAP - len(done) + NUM_MAP} tasks" in capsys.readouterr().err
     assert _digest(out) == local
+
+
+def test_engine_choice_errors(monkeypatch):
+    """One-line errors: Ray missing (the optional extra), Ray options without the Ray engine, bad workers."""
+    from imloc.core.errors import InputError
+    from imloc.maps.depth.engines import make_engine
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if not installed
+    with pytest.raises(InputError, match=r'needs Ray: pip install -e "\.\[cluster\]"'):
+        make_engine("ray")
+    with pytest.raises(InputError, match="--ray-address needs --engine ray"):
+        make_engine("local", address="auto")
+    with pytest.raises(InputError, match="unknown build engine 'spark'"):
+        make_engine("spark")
+    with pytest.raises(InputError, match="--workers must be >= 1"):
+        make_engine("local", workers=0)

@@ -51,6 +51,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         '(pip install -e ".[cluster]")')
     p.add_argument("--ray-address", default=None, metavar="auto|HOST:PORT",
                    help="--engine ray: the cluster to join (default: start a local Ray instance)")
+    p.add_argument("--ray-gpus", action="store_true",
+                   help="--engine ray: one actor per GPU (num_gpus=1), matching on CUDA (needs onnxruntime-gpu)")
     p.add_argument("--cache", default=None, metavar="DIR",
                    help="--depth triangulate/fused: folder for the per-image results, reachable by every worker; a "
                         "rerun resumes from it (default: OUT.depth-work beside the map)")
@@ -104,7 +106,9 @@ def run(args: argparse.Namespace) -> int:
     if args.cache is not None and args.depth == "sensor":
         raise InputError("--cache applies to --depth triangulate or fused")
     frames = load_map_frames(args.path, args.format, args.split)
-    engine = make_engine(args.engine, args.workers, args.ray_address)
+    engine = make_engine(args.engine, args.workers, args.ray_address, args.ray_gpus)
+    if args.ray_gpus:  # the actors hold a GPU each: the matcher's sessions run there
+        mapping_conf["device"] = "cuda"
 
     if args.depth in ("triangulate", "fused"):
         from imloc.maps import depth as mapping

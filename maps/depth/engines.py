@@ -44,13 +44,13 @@ class BuildError(ImlocError):
     """The build engine could not finish a task (its workers kept dying, or the cluster is unreachable)."""
 
 
-def make_engine(name: str = "local", workers: int | None = None, address: str | None = None):
+def make_engine(name: str = "local", workers: int | None = None, address: str | None = None, gpus: bool = False):
     """`LocalEngine` or `RayEngine` by name (`imloc pack --engine`)."""
     if name not in ENGINES:
         raise InputError(f"unknown build engine {name!r}; known: {', '.join(ENGINES)}")
-    if address is not None and name != "ray":
-        raise InputError("--ray-address needs --engine ray")
-    return LocalEngine(workers) if name == "local" else RayEngine(workers, address)
+    if (address is not None or gpus) and name != "ray":
+        raise InputError(f"{'--ray-address' if address is not None else '--ray-gpus'} needs --engine ray")
+    return LocalEngine(workers) if name == "local" else RayEngine(workers, address, gpus)
 
 
 def _check_workers(workers: int | None) -> None:
@@ -174,8 +174,11 @@ class RayEngine:
             except (ConnectionError, RuntimeError, ValueError) as e:
                 raise BuildError(f"cannot start or reach Ray at {address or 'a new local instance'}: "
                                  f"{str(e).splitlines()[0]}") from None
-        self.gpus = gpus and _cuda_provider() and ray.cluster_resources().get("GPU", 0) >= 1
         resources = ray.cluster_resources()
+        self.gpus = gpus
+        if gpus and not (_cuda_provider() and resources.get("GPU", 0) >= 1):
+            raise InputError("--ray-gpus needs GPUs in the Ray cluster and ONNX Runtime's CUDA provider "
+                             "(pip install onnxruntime-gpu)")
         self.workers = workers or int(resources.get("GPU" if self.gpus else "CPU", 1))
         self.retried: list[str] = []
         self.tasks_run = 0
