@@ -158,6 +158,16 @@ class _Worker:
         return None
 
 
+def blas_threads() -> int:
+    """Threads numpy's BLAS uses in this process: its environment's setting, else one per usable CPU (OpenBLAS's
+    rule). Float32 matrix products (the matcher's descriptor similarities) round differently with another thread
+    count, so Ray's actors, which Ray would give one, run with this one: the map is the local engine's, bit for bit."""
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS"):
+        if os.environ.get(var, "").strip().isdigit() and int(os.environ[var]) > 0:
+            return int(os.environ[var])
+    return min(64, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+
+
 class RayEngine:
     """Ray actors on a local instance (`address=None` starts one, or joins the one this process started) or
     a cluster (`auto`, `HOST:PORT`)."""
@@ -187,7 +197,9 @@ class RayEngine:
 
     def actors(self) -> list:
         if self._actors is None:
-            opts = {"num_cpus": 1, "num_gpus": 1 if self.gpus else 0, "max_restarts": -1, "max_task_retries": 0}
+            threads = str(blas_threads())
+            opts = {"num_cpus": 1, "num_gpus": 1 if self.gpus else 0, "max_restarts": -1, "max_task_retries": 0,
+                    "runtime_env": {"env_vars": {"OPENBLAS_NUM_THREADS": threads, "OMP_NUM_THREADS": threads}}}
             cls = self.ray.remote(**opts)(_Worker)
             self._actors = [cls.remote(self._exit_once) for _ in range(self.workers)]
         return self._actors
