@@ -6,6 +6,7 @@ Scene: the synthetic room, 8 mapping images at 256x192, depth by triangulation (
 
 import hashlib
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -80,7 +81,8 @@ def test_a_worker_killed_mid_build_is_retried(scene, ray_address, tmp_path, monk
     assert _pack(listing, models_dir, out, "--engine", "ray", "--workers", "2", "--cache", str(tmp_path / "c")) == 0
     assert marker.exists()  # the hook fired: a worker died
     err = capsys.readouterr().err
-    assert "retried after a worker died: frame-0012" in err
+    # the dead actor's tasks in flight (that image's and maybe the one queued behind it) ran again elsewhere
+    assert re.search(r"ray: 2 actors, 16 tasks; [12] task\(s\) retried after a worker died: [^\n]*frame-0012", err)
     assert _digest(out) == local
 
 
