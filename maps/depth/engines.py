@@ -221,8 +221,8 @@ class RayEngine:
         from ray.exceptions import RayActorError, RayTaskError, WorkerCrashedError
 
         lost = (RayActorError, WorkerCrashedError) + tuple(
-            getattr(ray.exceptions, n) for n in ("ActorUnavailableError", "ActorDiedError")
-            if hasattr(ray.exceptions, n))
+            getattr(ray.exceptions, n) for n in ("ActorUnavailableError", "ActorDiedError", "ObjectLostError")
+            if hasattr(ray.exceptions, n))  # a result lost with its node is computed again, like a dead worker's
         indices = list(indices)
         if not indices:
             return
