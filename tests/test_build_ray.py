@@ -98,6 +98,11 @@ def test_a_killed_driver_resumes_from_the_cache(scene, ray_address, tmp_path, ca
         time.sleep(0.02)
     os.kill(driver.pid, signal.SIGKILL)
     driver.wait()
+    import ray
+
+    # the dead driver's actors may finish the image they hold: count the results once Ray has ended them
+    while ray.available_resources().get("CPU", 0) < 2 and time.monotonic() < deadline:
+        time.sleep(0.1)
     done = _results(cache)
     assert 2 <= len(done) < NUM_MAP, "the driver was not killed mid-build"
     assert not out.exists()
