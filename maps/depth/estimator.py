@@ -14,7 +14,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-from imloc.core.config import merge_conf
 from imloc.core.geometry import Camera
 from imloc.maps import codecs
 from imloc.maps.depth import densify as densify_mod
@@ -37,27 +36,19 @@ class DepthEstimator:
     """Estimates one map image's depth from its matches to covisible images (frames with known poses)."""
 
     def __init__(self, frames, models_dir, conf: dict, depth_size: int):
-        from imloc.runtime.matching import (
-            DENSE_PIPELINES,
-            DenseMatcher,
-            FrameImageSource,
-            SparseMatcher,
-            build_matcher,
-        )
+        from imloc.runtime.matching import FrameImageSource, build_matcher, matcher_class
         from imloc.runtime.models import load_model
 
         self.frames, self.conf, self.depth_size = frames, conf, int(depth_size)
         user = dict(conf["matching"])
         name = conf["matcher"]
-        defaults = DENSE_DEFAULTS if name in DENSE_PIPELINES else SPARSE_DEFAULTS
-        cls = DenseMatcher if name in DENSE_PIPELINES else SparseMatcher
-        merge_conf(cls.default_conf, user, "mapping.matching", name=f"{name} matcher")  # before loading
+        defaults = DENSE_DEFAULTS if matcher_class(name).dense else SPARSE_DEFAULTS
 
         def load(model):
             return load_model(models_dir, model, device=conf["device"], threads=conf["threads"])
 
-        self.matcher = build_matcher(name, load, FrameImageSource(frames), {**defaults, **user})
-        self.dense = isinstance(self.matcher, DenseMatcher)
+        # options are checked (strictly, as mapping.matching.*) before any model is loaded
+        self.matcher = build_matcher(name, load, FrameImageSource(frames), {**defaults, **user}, "mapping.matching")
 
     def observe(self, index: int, covisible: list[int]) -> dict:
         """Matches of frame `index` to its covisible frames as keypoint observations:
@@ -68,10 +59,7 @@ class DepthEstimator:
         query = self.matcher.extract_query(self.frames[index].load_image())
         times["extract"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        if self.dense:
-            matches = self.matcher.match_many(query, list(covisible))
-        else:
-            matches = [self.matcher.match(query, j) for j in covisible]
+        matches = self.matcher.match_many(query, list(covisible))
         times["match"] = time.perf_counter() - t0
         ref_xy, view, bearing, weight = [np.zeros((0, 2), np.float32)], [np.zeros(0, np.int64)], [np.zeros((0, 3))], \
             [np.zeros(0, np.float32)]
