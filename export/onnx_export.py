@@ -11,10 +11,11 @@ from pathlib import Path
 import onnx
 import torch
 from imloc.core.atomic import atomic_path
+from imloc.core.digest import sha256_file
 from imloc.core.errors import ModelError
 from imloc.export.registry import get_spec
 from imloc.export.spec import ExportSpec
-from imloc.runtime.manifest import sha256_file, update_manifest
+from imloc.runtime.manifest import update_manifest
 
 OPSET = 17
 

@@ -27,8 +27,9 @@ import numpy as np
 import onnx
 from imloc.core.atomic import atomic_path
 from imloc.core.config import merge_conf
+from imloc.core.digest import sha256_file
 from imloc.core.errors import InputError, ModelError
-from imloc.runtime.manifest import read_manifest, sha256_file, update_manifest
+from imloc.runtime.manifest import read_manifest, update_manifest
 
 default_conf = {
     "format": "qdq",  # qdq | qoperator: QuantizeLinear/DequantizeLinear pairs, or QLinearConv operators

@@ -17,7 +17,6 @@ Index (UTF-8 JSON, written atomically after the tiles): {"format": "imloc-tiles"
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from collections.abc import Sequence
@@ -25,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 from imloc.core.atomic import atomic_open, fsync_dir
+from imloc.core.digest import sha256_file
 from imloc.core.errors import InputError, MapFormatError
 from imloc.core.geometry import camera_center
 from imloc.maps.container import EncodedImage, MapReader, MapWriter, open_map
@@ -33,13 +33,6 @@ INDEX_FORMAT = "imloc-tiles"
 INDEX_VERSION = 1
 INDEX_NAME = "tiles.json"
 
-
-def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 def reader_centers(reader: MapReader) -> np.ndarray:

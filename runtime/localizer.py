@@ -28,7 +28,7 @@ from imloc.runtime import tiles as tiles_mod
 from imloc.runtime.manifest import read_manifest
 from imloc.runtime.matching import MapImageSource, Matches, build_matcher
 from imloc.runtime.models import OnnxModel, load_model
-from imloc.runtime.status import Status
+from imloc.runtime.status import Status, Verdict
 
 if TYPE_CHECKING:
     from imloc.runtime.lightglue_adaptive import AdaptiveLightGlue
@@ -97,7 +97,7 @@ class Prior:
 
 
 @dataclass
-class Result:
+class Result(Verdict):
     status: Status  # one of status.LOCALIZER_STATUSES (a str Enum: compare with the bare strings)
     R: np.ndarray | None = None  # world-to-camera
     t: np.ndarray | None = None
@@ -111,14 +111,6 @@ class Result:
     message: str = ""
     ransac_iterations: int = 0
     correspondences: dict | None = field(default=None, repr=False)  # points2d, points3d, weights, camera
-
-    @property
-    def success(self) -> bool:
-        return self.status == Status.OK
-
-    @property
-    def center(self) -> np.ndarray | None:
-        return None if self.R is None else camera_center(self.R, self.t)
 
     def to_dict(self) -> dict:
         d = {
@@ -296,20 +288,28 @@ class Localizer:
         inliers = np.asarray(pose.inliers, dtype=bool) if pose.inliers is not None else np.zeros(len(p2d), bool)
         n_in = int(inliers.sum())
         ratio = n_in / len(p2d)
-        status = Status(pose.status) if pose.status != Status.TOO_FEW_CORRESPONDENCES else Status.TOO_FEW_MATCHES
-        message = ""
-        if status == Status.OK and (n_in < self.conf["min_inliers"] or ratio < self.conf["min_inlier_ratio"]):
-            status = Status.LOW_INLIER_SUPPORT
-            message = (f"{n_in} inliers ({ratio:.1%}) < min_inliers {self.conf['min_inliers']} or "
-                       f"min_inlier_ratio {self.conf['min_inlier_ratio']:.1%}")
-        elif status == Status.OK:
-            spread = inlier_spread(p2d[inliers], camera.width, camera.height)
-            if spread < self.conf["min_inlier_spread"]:
-                status = Status.LOW_INLIER_SUPPORT
-                message = f"inliers cover {spread:.1%} of the image (< min_inlier_spread)"
+        status, message = self.verdict(pose.status, n_in, len(p2d),
+                                       lambda: (inlier_spread(p2d[inliers], camera.width, camera.height), "the image"))
         return Result(status, R=pose.R, t=pose.t, num_inliers=n_in, inlier_ratio=ratio, times=times, message=message,
                       inliers_per_image={self.names[i]: int(inliers[owner == k].sum()) for k, i in enumerate(indices)},
                       ransac_iterations=int(getattr(pose, "num_iterations", 0) or 0), **base)
+
+    def verdict(self, pose_status: str, num_inliers: int, num_correspondences: int, spread) -> tuple[Status, str]:
+        """(status, message) of a pose with this support: the pose's own status (too_few_correspondences reads
+        too_few_matches), else low_inlier_support below min_inliers / min_inlier_ratio, or when `spread()` ->
+        (fraction, what) is below min_inlier_spread. `spread` is called only for a pose that passed the rest."""
+        status = Status(pose_status) if pose_status != Status.TOO_FEW_CORRESPONDENCES else Status.TOO_FEW_MATCHES
+        ratio = num_inliers / max(num_correspondences, 1)
+        if status != Status.OK:
+            return status, ""
+        if num_inliers < self.conf["min_inliers"] or ratio < self.conf["min_inlier_ratio"]:
+            return Status.LOW_INLIER_SUPPORT, (f"{num_inliers} inliers ({ratio:.1%}) < min_inliers "
+                                               f"{self.conf['min_inliers']} or min_inlier_ratio "
+                                               f"{self.conf['min_inlier_ratio']:.1%}")
+        fraction, what = spread()
+        if fraction < self.conf["min_inlier_spread"]:
+            return Status.LOW_INLIER_SUPPORT, f"inliers cover {fraction:.1%} of {what} (< min_inlier_spread)"
+        return status, ""
 
     def _match(self, image: np.ndarray, indices: list[int]) -> tuple[list[Matches], float]:
         """Matches of the (prepared) query image against map images `indices`, in order, and the seconds spent

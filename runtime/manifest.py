@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import copy
 import fcntl
-import hashlib
 import json
 import os
 import threading
@@ -24,6 +23,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from imloc.core.atomic import atomic_open
+from imloc.core.digest import sha256_file
 from imloc.core.errors import ModelError
 
 MANIFEST_NAME = "manifest.json"
@@ -39,14 +39,6 @@ _lock = threading.Lock()
 _digests: dict[tuple[str, int, int], str] = {}  # (resolved path, size, mtime_ns) -> sha256 hex
 _manifests: dict[tuple[str, int, int], dict] = {}  # the same key of manifest.json -> parsed, validated manifest
 
-
-def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
-    """sha256 hex digest of a file's bytes, always computed (what the exporter records)."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def _file_key(path: Path) -> tuple[str, int, int]:

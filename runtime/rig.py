@@ -22,8 +22,8 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 from imloc.core.errors import InputError
-from imloc.core.geometry import Camera, camera_center
-from imloc.runtime.status import Status
+from imloc.core.geometry import Camera
+from imloc.runtime.status import Status, Verdict
 
 if TYPE_CHECKING:
     from imloc.runtime.localizer import Localizer, Prior
@@ -123,7 +123,7 @@ class CameraEvidence:
 
 
 @dataclass
-class RigResult:
+class RigResult(Verdict):
     """Outcome of a rig query. `R`, `t`: world-to-rig (x_rig = R X + t); only `status == "ok"` is a localization."""
 
     status: Status
@@ -138,14 +138,6 @@ class RigResult:
     message: str = ""
     ransac_iterations: int = 0
     solver: str = ""  # gp3p (several cameras with correspondences) | p3p (one)
-
-    @property
-    def success(self) -> bool:
-        return self.status == Status.OK
-
-    @property
-    def center(self) -> np.ndarray | None:
-        return None if self.R is None else camera_center(self.R, self.t)
 
     def to_dict(self) -> dict:
         return {
@@ -258,16 +250,9 @@ def localize_rig(loc: Localizer, images: Sequence, cameras: Sequence[Camera], ri
             ev.R, ev.t = Rk @ pose.R, Rk @ pose.t + tk
     n_in = int(inliers.sum())
     ratio = n_in / n_total
-    status = Status(pose.status) if pose.status != Status.TOO_FEW_CORRESPONDENCES else Status.TOO_FEW_MATCHES
-    message = ""
-    if status == Status.OK and (n_in < loc.conf["min_inliers"] or ratio < loc.conf["min_inlier_ratio"]):
-        status = Status.LOW_INLIER_SUPPORT
-        message = (f"{n_in} inliers ({ratio:.1%}) < min_inliers {loc.conf['min_inliers']} or "
-                   f"min_inlier_ratio {loc.conf['min_inlier_ratio']:.1%}")
-    elif status == Status.OK and max(spreads, default=0.0) < loc.conf["min_inlier_spread"]:
-        # one camera with well spread inliers fixes the rig; inliers huddled in every camera do not
-        status = Status.LOW_INLIER_SUPPORT
-        message = f"inliers cover at most {max(spreads):.1%} of any camera's image (< min_inlier_spread)"
+    # one camera with well spread inliers fixes the rig; inliers huddled in every camera do not
+    status, message = loc.verdict(pose.status, n_in, n_total,
+                                  lambda: (max(spreads, default=0.0), "the best-spread camera's image"))
     times["total"] = time.perf_counter() - t_start
     return RigResult(status, R=pose.R, t=pose.t, num_inliers=n_in, inlier_ratio=ratio, times=times, message=message,
                      ransac_iterations=int(getattr(pose, "num_iterations", 0) or 0), solver=solver, **base)

@@ -44,3 +44,20 @@ def _missing(reason: str) -> None:
     if data_required():
         pytest.fail(reason + " [IMLOC_REQUIRE_DATA/CI set: real-data tests must run]")
     pytest.skip(reason)
+
+
+@pytest.fixture(scope="session")
+def mini_scene(seven_scenes, tmp_path_factory):
+    """A 7-Scenes folder (links to the real frames) with split `mini`: the first 6 mapping frames and 5 queries of
+    s25, for tests that need real data but not a whole split."""
+    root = tmp_path_factory.mktemp("mini7scenes")
+    (root / "frames").symlink_to(seven_scenes / "frames")
+    for name in ("color-intrinsics.txt", "depth-intrinsics.txt", "depth-to-color.txt"):
+        (root / name).symlink_to(seven_scenes / name)
+    split = root / "splits" / "mini"
+    split.mkdir(parents=True)
+    mapping = (seven_scenes / "splits" / "s25" / "mapping.txt").read_text().split()[:6]
+    queries = (seven_scenes / "splits" / "s25" / "queries.txt").read_text().split()[:5]
+    (split / "mapping.txt").write_text("\n".join(mapping) + "\n")
+    (split / "queries.txt").write_text("\n".join(queries) + "\n")
+    return root

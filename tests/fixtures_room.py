@@ -21,3 +21,21 @@ def room(tmp_path_factory, models_dir) -> tuple[Path, Path, Path]:
                "--out", str(out), "--quiet"])
     assert rc == 0
     return listing, out, models_dir
+
+
+@pytest.fixture(scope="module")
+def room_dataset(room):
+    """The room's `list` dataset (mapping frames and queries with exact poses)."""
+    from imloc.maps.readers import read_dataset
+
+    return read_dataset(room[0], "list")
+
+
+@pytest.fixture(scope="module")
+def room_loc(room):
+    """A warmed-up Localizer on the room's micro map, one per test module (tracking keeps state in it)."""
+    from imloc.runtime.localizer import Localizer
+
+    loc = Localizer(room[1], room[2])
+    loc.warm_up()
+    return loc

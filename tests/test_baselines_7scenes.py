@@ -10,22 +10,6 @@ from imloc.tools.cli import main
 
 
 @pytest.fixture(scope="module")
-def mini_scene(seven_scenes, tmp_path_factory):
-    """A 7-Scenes folder (links to the real frames) with split `mini`."""
-    root = tmp_path_factory.mktemp("mini7scenes")
-    (root / "frames").symlink_to(seven_scenes / "frames")
-    for name in ("color-intrinsics.txt", "depth-intrinsics.txt", "depth-to-color.txt"):
-        (root / name).symlink_to(seven_scenes / name)
-    split = root / "splits" / "mini"
-    split.mkdir(parents=True)
-    mapping = (seven_scenes / "splits" / "s25" / "mapping.txt").read_text().split()[:6]
-    queries = (seven_scenes / "splits" / "s25" / "queries.txt").read_text().split()[:5]
-    (split / "mapping.txt").write_text("\n".join(mapping) + "\n")
-    (split / "queries.txt").write_text("\n".join(queries) + "\n")
-    return root
-
-
-@pytest.fixture(scope="module")
 def report(mini_scene, models_dir, tmp_path_factory):
     out = tmp_path_factory.mktemp("bench-accuracy")
     argv = ["bench", "accuracy", str(mini_scene), "--format", "7scenes", "--split", "mini",

@@ -8,8 +8,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from imloc.core.digest import sha256_file
 from imloc.core.errors import InputError, ModelError
-from imloc.runtime.manifest import read_manifest, sha256_file
+from imloc.runtime.manifest import read_manifest
 
 
 def textured_image(seed: int, width: int = 320, height: int = 224) -> np.ndarray:

@@ -8,8 +8,6 @@ import numpy as np
 import pytest
 from imloc.core.errors import DatasetError, InputError
 from imloc.core.geometry import Camera, pose_errors, rotmat_to_qvec
-from imloc.maps.readers import read_dataset
-from imloc.runtime.localizer import Localizer
 from imloc.tools.cli import main
 from imloc.tools.synthetic import build_scene, render
 
@@ -33,18 +31,6 @@ def _T(R, t) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def dataset(room):
-    return read_dataset(room[0], "list")
-
-
-@pytest.fixture(scope="module")
-def loc(room):
-    loc = Localizer(room[1], room[2])
-    loc.warm_up()
-    return loc
-
-
-@pytest.fixture(scope="module")
 def scene():
     return build_scene(0)
 
@@ -60,10 +46,10 @@ def render_rig(scene, q):
     return images, cameras, rig_from
 
 
-def test_rig_localizes_with_all_cameras(loc, dataset, scene):
-    q = dataset.queries[1]  # frame-0006
+def test_rig_localizes_with_all_cameras(room_loc, room_dataset, scene):
+    q = room_dataset.queries[1]  # frame-0006
     images, cameras, rig_from = render_rig(scene, q)
-    res = loc.localize_rig(images, cameras, rig_from)
+    res = room_loc.localize_rig(images, cameras, rig_from)
     assert res.success, (res.status, res.message)
     assert res.solver == "gp3p"
     dt, dr = pose_errors(res.R, res.t, q.R, q.t)
@@ -77,33 +63,33 @@ def test_rig_localizes_with_all_cameras(loc, dataset, scene):
     json.dumps(res.to_dict())
 
 
-def test_rig_with_a_blank_camera_localizes_from_the_others(loc, dataset, scene):
-    q = dataset.queries[1]
+def test_rig_with_a_blank_camera_localizes_from_the_others(room_loc, room_dataset, scene):
+    q = room_dataset.queries[1]
     images, cameras, rig_from = render_rig(scene, q)
     images[0] = np.full_like(images[0], 128)  # the rig frame's own camera sees a uniform wall
-    res = loc.localize_rig(images, cameras, rig_from)
+    res = room_loc.localize_rig(images, cameras, rig_from)
     assert res.success, (res.status, res.message)
     dt, dr = pose_errors(res.R, res.t, q.R, q.t)
     assert dt < 0.03 and dr < 0.5
     assert res.cameras[0].num_inliers <= 5 and res.cameras[1].num_inliers > 30 and res.cameras[2].num_inliers > 30
 
 
-def test_rig_localizes_where_its_first_camera_alone_does_not(loc, dataset, scene):
-    q = dataset.queries[3]  # frame-0014: camera 0 alone has too little support in this map
+def test_rig_localizes_where_its_first_camera_alone_does_not(room_loc, room_dataset, scene):
+    q = room_dataset.queries[3]  # frame-0014: camera 0 alone has too little support in this map
     images, cameras, rig_from = render_rig(scene, q)
-    assert not loc.localize(images[0], cameras[0]).success
-    res = loc.localize_rig(images, cameras, rig_from)
+    assert not room_loc.localize(images[0], cameras[0]).success
+    res = room_loc.localize_rig(images, cameras, rig_from)
     assert res.success, (res.status, res.message)
     dt, dr = pose_errors(res.R, res.t, q.R, q.t)
     assert dt < 0.05 and dr < 1.0
 
 
-def test_rig_of_one_camera_is_localize(loc, dataset):
-    q = dataset.queries[0]
+def test_rig_of_one_camera_is_localize(room_loc, room_dataset):
+    q = room_dataset.queries[0]
     image = q.load_image()
-    single = loc.localize(image, q.camera)
+    single = room_loc.localize(image, q.camera)
     R_off, t_off = _yaw(30), np.array([0.2, -0.1, 0.05])  # any calibration: the rig pose is the camera's moved
-    rig = loc.localize_rig([image], [q.camera], [_T(R_off, t_off)])
+    rig = room_loc.localize_rig([image], [q.camera], [_T(R_off, t_off)])
     assert single.success and rig.success and rig.solver == "p3p"
     # x_rig = R_off x_cam + t_off
     assert np.allclose(rig.R, R_off @ single.R, atol=1e-12) and np.allclose(rig.t, R_off @ single.t + t_off, atol=1e-12)
@@ -119,8 +105,8 @@ def test_rig_of_one_camera_is_localize(loc, dataset):
     ("camera", r"cameras\[1\] must be an imloc.core.geometry.Camera"),
     ("empty", "a rig has 1 to 16 cameras"),
 ])
-def test_bad_rig_input_is_a_one_line_error(loc, dataset, case, match):
-    q = dataset.queries[0]
+def test_bad_rig_input_is_a_one_line_error(room_loc, room_dataset, case, match):
+    q = room_dataset.queries[0]
     image = q.load_image()
     images, cameras, calib = [image, image], [q.camera, q.camera], [np.eye(4), np.eye(4)]
     if case == "lengths":
@@ -134,7 +120,7 @@ def test_bad_rig_input_is_a_one_line_error(loc, dataset, case, match):
     else:
         images, cameras, calib = [], [], []
     with pytest.raises(InputError, match=match) as e:
-        loc.localize_rig(images, cameras, calib)
+        room_loc.localize_rig(images, cameras, calib)
     assert "\n" not in str(e.value)
 
 
@@ -152,8 +138,8 @@ def _colmap_params(cam: Camera) -> str:
     return f"PINHOLE {cam.width} {cam.height} {fx:.10g} {fy:.10g} {cx + 0.5:.10g} {cy + 0.5:.10g}"
 
 
-def test_cli_localizes_a_rig_list(room, dataset, scene, tmp_path):
-    q = dataset.queries[1]
+def test_cli_localizes_a_rig_list(room, room_dataset, scene, tmp_path):
+    q = room_dataset.queries[1]
     names, cameras, rig_from = _write_rig_images(tmp_path, scene, q)
     lines = ["# RIG IMAGE MODEL W H PARAMS... QW QX QY QZ TX TY TZ (camera_from_rig)"]
     for name, cam, T in zip(names, cameras, rig_from):
@@ -198,10 +184,10 @@ def _write_kapture(root, names, cameras, rig_from, extra_rig_line: str = ""):
     (root / "sensors" / "records_camera.txt").write_text("\n".join(records) + "\n")
 
 
-def test_kapture_rig_queries(room, dataset, scene, tmp_path):
+def test_kapture_rig_queries(room, room_dataset, scene, tmp_path):
     from imloc.maps.readers.kapture import read_kapture_rigs
 
-    q = dataset.queries[1]
+    q = room_dataset.queries[1]
     names, cameras, rig_from = _write_rig_images(tmp_path, scene, q)
     root = tmp_path / "kapture"
     _write_kapture(root, names, cameras, rig_from)

@@ -14,19 +14,10 @@ from imloc.tools.cli import main
 
 
 @pytest.fixture(scope="module")
-def mini(seven_scenes, models_dir, tmp_path_factory):
+def mini(mini_scene, models_dir, tmp_path_factory):
     """(7-Scenes folder with split `mini`, its packed micro map)."""
-    root = tmp_path_factory.mktemp("mini7scenes-rig")
-    (root / "frames").symlink_to(seven_scenes / "frames")
-    for name in ("color-intrinsics.txt", "depth-intrinsics.txt", "depth-to-color.txt"):
-        (root / name).symlink_to(seven_scenes / name)
-    split = root / "splits" / "mini"
-    split.mkdir(parents=True)
-    mapping = (seven_scenes / "splits" / "s25" / "mapping.txt").read_text().split()[:6]
-    queries = (seven_scenes / "splits" / "s25" / "queries.txt").read_text().split()[:5]
-    (split / "mapping.txt").write_text("\n".join(mapping) + "\n")
-    (split / "queries.txt").write_text("\n".join(queries) + "\n")
-    out = root / "mini-micro.imloc"
+    root = mini_scene
+    out = tmp_path_factory.mktemp("mini7scenes-rig") / "mini-micro.imloc"
     assert main(["pack", str(root), "--format", "7scenes", "--split", "mini", "--preset", "micro", "--models",
                  str(models_dir), "--out", str(out), "--quiet"]) == 0
     return root, out

@@ -7,8 +7,6 @@ import numpy as np
 import pytest
 from imloc.core.errors import InputError
 from imloc.core.geometry import pose_errors
-from imloc.maps.readers import read_dataset
-from imloc.runtime.localizer import Localizer
 from imloc.runtime.pose import estimate_absolute_pose, refine_absolute_pose
 from imloc.tools.bench_runtime import noisy_motion
 from imloc.tools.cli import main
@@ -52,30 +50,18 @@ def test_refine_from_a_wrong_prediction_has_no_support():
         refine_absolute_pose(scene.points2d, scene.points3d, CAMERA, (2 * np.eye(3), np.zeros(3)))
 
 
-@pytest.fixture(scope="module")
-def dataset(room):
-    return read_dataset(room[0], "list")
-
-
-@pytest.fixture(scope="module")
-def loc(room):
-    loc = Localizer(room[1], room[2])
-    loc.warm_up()
-    return loc
-
-
 def _motion(prev, q, rng, wrong: bool = False):
     return noisy_motion(prev.R, prev.t, q.R, q.t, 0.003, 0.2, rng, (0.5, 20.0) if wrong else (0.0, 0.0))
 
 
-def test_track_serves_frames_without_retrieval_and_recovers_from_a_wrong_motion(loc, dataset):
-    queries = dataset.queries[:6]  # frame-0002 ... frame-0022, 45 deg of the room's loop apart
+def test_track_serves_frames_without_retrieval_and_recovers_from_a_wrong_motion(room_loc, room_dataset):
+    queries = room_dataset.queries[:6]  # frame-0002 ... frame-0022, 45 deg of the room's loop apart
     rng = np.random.default_rng(0)
-    loc.start_tracking()
+    room_loc.start_tracking()
     results, prev = [], None
     for k, q in enumerate(queries):
         motion = None if prev is None else _motion(prev, q, rng, wrong=k == 4)  # frame-0018 gets a wrong motion
-        res = loc.track(q.load_image(), q.camera, motion)
+        res = room_loc.track(q.load_image(), q.camera, motion)
         results.append(res)
         prev = q
         assert res.success, (q.name, res.mode, res.lost_reason, res.status, res.message)
@@ -87,53 +73,53 @@ def test_track_serves_frames_without_retrieval_and_recovers_from_a_wrong_motion(
     assert lost in ("motion_disagreement", "low_support", "no_overlap", "too_few_matches")
     for r in (results[1], results[2], results[3], results[5]):
         assert r.served_without_retrieval and r.retrieved == [] and r.times["retrieval"] == 0.0
-        assert 1 <= len(r.selected) <= loc._tracker.conf["num_images"]
+        assert 1 <= len(r.selected) <= room_loc._tracker.conf["num_images"]
     # frames 10 and 14 are ones global localization does not localize in this map: tracking does
-    assert not loc.localize(queries[2].load_image(), queries[2].camera).success
+    assert not room_loc.localize(queries[2].load_image(), queries[2].camera).success
     json.dumps(results[1].to_dict())
 
 
-def test_track_after_a_gap_without_motion_falls_back_and_resumes(loc, dataset):
-    q = dataset.queries
-    loc.start_tracking()
-    assert loc.track(q[0].load_image(), q[0].camera).mode == "global"
+def test_track_after_a_gap_without_motion_falls_back_and_resumes(room_loc, room_dataset):
+    q = room_dataset.queries
+    room_loc.start_tracking()
+    assert room_loc.track(q[0].load_image(), q[0].camera).mode == "global"
     rng = np.random.default_rng(1)
-    assert loc.track(q[1].load_image(), q[1].camera, _motion(q[0], q[1], rng)).mode == "track"
+    assert room_loc.track(q[1].load_image(), q[1].camera, _motion(q[0], q[1], rng)).mode == "track"
     # frames 10 and 14 are skipped and the motion across the gap is unknown: the prediction is frame 6's pose
-    res = loc.track(q[4].load_image(), q[4].camera)
+    res = room_loc.track(q[4].load_image(), q[4].camera)
     assert res.mode == "global" and res.lost_reason and res.success
     assert pose_errors(res.R, res.t, q[4].R, q[4].t)[0] < 0.05
-    res = loc.track(q[5].load_image(), q[5].camera, _motion(q[4], q[5], rng))
+    res = room_loc.track(q[5].load_image(), q[5].camera, _motion(q[4], q[5], rng))
     assert res.mode == "track" and res.success
 
 
-def test_bad_motion_and_tracking_options_are_one_line_errors(loc, dataset):
-    q = dataset.queries[0]
-    loc.start_tracking()
+def test_bad_motion_and_tracking_options_are_one_line_errors(room_loc, room_dataset):
+    q = room_dataset.queries[0]
+    room_loc.start_tracking()
     with pytest.raises(InputError, match="motion is not a rigid transform"):
-        loc.track(q.load_image(), q.camera, np.diag([1.0, 1.0, 3.0, 1.0]))
+        room_loc.track(q.load_image(), q.camera, np.diag([1.0, 1.0, 3.0, 1.0]))
     with pytest.raises(InputError, match="tracking.pose must be"):
-        loc.start_tracking({"pose": "fast"})
+        room_loc.start_tracking({"pose": "fast"})
     with pytest.raises(Exception, match="num_image"):
-        loc.start_tracking({"num_image": 2})  # strict merge: a typo is an error
+        room_loc.start_tracking({"num_image": 2})  # strict merge: a typo is an error
 
 
-def test_overlap_prefers_map_images_seen_from_the_predicted_view(loc, dataset):
-    loc.start_tracking()
-    tracker = loc._tracker
-    q = dataset.queries[1]  # frame-0006, between map frames 4 and 8
+def test_overlap_prefers_map_images_seen_from_the_predicted_view(room_loc, room_dataset):
+    room_loc.start_tracking()
+    tracker = room_loc._tracker
+    q = room_dataset.queries[1]  # frame-0006, between map frames 4 and 8
     selected, boxes = tracker.select(q.R, q.t, q.camera)
-    assert {n for n, _ in [(loc.names[i], s) for i, s in selected]} == {"frame-0004", "frame-0008"}
+    assert {n for n, _ in [(room_loc.names[i], s) for i, s in selected]} == {"frame-0004", "frame-0008"}
     assert np.all(boxes[:, 2] > boxes[:, 0])
     away = look_rotation(-q.R[2])  # the opposite direction from the same place
     ov, _ = tracker.overlaps(away, -away @ (-q.R.T @ q.t), q.camera)
-    assert ov[loc.names.index("frame-0004")] < 0.05
+    assert ov[room_loc.names.index("frame-0004")] < 0.05
 
 
-def test_cli_sequence(room, dataset, tmp_path):
+def test_cli_sequence(room, room_dataset, tmp_path):
     from imloc.core.geometry import rotmat_to_qvec
 
-    q = dataset.queries[:3]
+    q = room_dataset.queries[:3]
     motion = tmp_path / "motion.txt"  # ground-truth relative motion, as a device's VIO would give it
     lines = ["# NAME QW QX QY QZ TX TY TZ (current_from_previous)"]
     for prev, cur in zip(q, q[1:]):

@@ -8,11 +8,12 @@ import shutil
 
 import numpy as np
 import pytest
+from imloc.core.digest import sha256_file
 from imloc.core.errors import InputError, MapFormatError
 from imloc.core.geometry import camera_center
 from imloc.maps.container import open_map
 from imloc.maps.readers import read_dataset
-from imloc.maps.tiles import add_images, ground_axes, read_index, sha256_file, tile_map
+from imloc.maps.tiles import add_images, ground_axes, read_index, tile_map
 from imloc.runtime.localizer import Localizer, Prior
 from imloc.runtime.tiles import TileSet, is_tile_index
 from imloc.tools.cli import main
