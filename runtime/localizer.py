@@ -41,7 +41,7 @@ default_conf = {
     # graph variant of the extractor and retrieval models, picked by the manifest's `precision` record: fp32 | int8
     # (`imloc export --int8`) | fp16 (`imloc export --fp16`). fp32 stays the default: int8 needs calibration images
     # a plain `imloc export` lacks; measured (2-core AVX2 EPYC) int8 1.2-1.3x faster per model, s25 micro median
-    # 1.17 vs 1.19 cm at the same recall; fp16 is no faster on CPU (notes/footprint.md)
+    # 1.17 vs 1.19 cm at the same recall; fp16 is no faster on CPU (docs/RESULTS.md "Footprint and int8 models")
     "precision": "fp32",
     "image": dict(images_mod.default_conf),
     "retrieval": {
