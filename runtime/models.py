@@ -58,7 +58,7 @@ def session_options(threads: int | None = None, inter_threads: int = 1, spinning
     other sessions and threads need (measured: LighterGlue 1024 keypoints on a loaded 2-core machine 3.7 s
     spinning vs 2.3 s not; on an idle machine it makes no difference).
 
-    Memory (`imloc bench footprint`, docs/RESULTS.md "Footprint and int8 models"): all CPU sessions of the process share ONE arena
+    Memory (RESULTS "Footprint and int8 models"): all CPU sessions of the process share ONE arena
     (`session.use_env_allocators`, registered once) instead of one arena each, which kept every model's peak
     activations resident; memory patterns are off (they pre-plan one block per run on top of the arena). Together
     on s25 micro, 10 queries: peak RSS 314 -> 240 MB, poses bit-identical."""

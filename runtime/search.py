@@ -1,7 +1,7 @@
 """Top-K cosine search over a map's global descriptors, exact or through an approximate index.
 
 Small maps take the exact path of `imloc.runtime.retrieval.retrieve`, unchanged. From `min_images` descriptors
-on (the size where the index measured faster, docs/RESULTS.md "Maps at city scale"), an HNSW index (USearch or FAISS, the optional
+on (faster there, docs/RESULTS.md "Maps at city scale"), an HNSW index (USearch or FAISS, the optional
 `scale` extra, imported lazily) answers the query and its hits are re-scored exactly; without the library the
 search stays exact, chunked over the float16 descriptors (memory-mapped from the map) so no float32 copy of the
 whole set is made. A position prior (`candidates`) always searches exactly among the candidates.
@@ -18,7 +18,7 @@ from imloc.core.errors import InputError
 
 default_conf = {
     "backend": "auto",  # auto: faiss, else usearch, else exact | faiss | usearch | exact
-    "min_images": 20_000,  # index only from this many descriptors: below, exact float32 is a few ms (docs/RESULTS.md "Maps at city scale")
+    "min_images": 20_000,  # index only from this many descriptors: below, exact float32 is a few ms (RESULTS, scale)
     "chunk": 8192,  # rows converted float16 -> float32 at a time by the exact search (bounds its memory)
     "connectivity": 16,  # HNSW graph degree (M)
     "expansion_add": 64,  # HNSW efConstruction

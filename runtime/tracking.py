@@ -31,7 +31,7 @@ if TYPE_CHECKING:
 
 default_conf = {
     # map images matched per tracked frame (global localization matches retrieval.topk = 5); 7-Scenes s25 micro, every
-    # 10th frame: 2 keeps the error and recall of 3 at 0.28 instead of 0.38 CPU-s per frame (docs/RESULTS.md "Rigs and streams")
+    # 10th frame: 2 keeps the error and recall of 3 at 0.28 instead of 0.38 CPU-s per frame (RESULTS, rigs and streams)
     "num_images": 2,
     "min_overlap": 0.1,  # below this predicted overlap a map image is not matched; none left: tracking lost
     "grid": [16, 12],  # depth samples per map image (columns, rows) for the overlap test

@@ -48,7 +48,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--split", default=None, help="--int8: dataset split of --calibration (e.g. s25)")
     p.add_argument("--calibration-images", type=int, default=32, metavar="N", help="--int8: at most N images")
     p.add_argument("--quant-format", choices=("qdq", "qoperator"), default="qdq",
-                   help="--int8: QDQ pairs or QLinear operators (QDQ measured faster here, see docs/RESULTS.md "Footprint and int8 models")")
+                   help="--int8: QDQ pairs or QLinear operators (QDQ measured faster here: docs/RESULTS.md, footprint)")
     p.add_argument("--per-tensor", action="store_true", help="--int8: one weight scale per tensor, not per channel")
     p.set_defaults(func=run)
 

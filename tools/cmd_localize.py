@@ -244,7 +244,7 @@ def run_rigs(args: argparse.Namespace) -> int:
     return 1 if counts["invalid_input"] else 0
 # glibc's mmap threshold grows with every large block freed (up to 32 MB), after which the per-query numpy arrays
 # (MNN similarity, images) come from the heap and stay resident as fragments. Fixed at 256 KB, big blocks go back to
-# the system when freed: peak RSS on s25 micro, 10 queries 240 -> 212 MB, poses identical (docs/RESULTS.md "Footprint and int8 models").
+# the system when freed: peak RSS on s25 micro, 10 queries 240 -> 212 MB, poses identical (RESULTS, footprint).
 M_MMAP_THRESHOLD = -3  # mallopt parameter number (malloc.h)
 MMAP_THRESHOLD_BYTES = 256 * 1024
 
