@@ -137,9 +137,17 @@ def test_pack_fused_on_7scenes(seven_scenes, models_dir, tmp_path):
             assert (df > 0).mean() >= max((ds > 0).mean(), (dt > 0).mean()) - 0.02
             both = (dt > 0) & (df > 0)
             assert both.mean() > 0.1
-            assert np.median(np.abs(df[both] / dt[both] - 1)) < 0.002  # the estimate, not the sensor, where it exists
+            # each map quantizes over its own image's depth range (format v2), so the same depth comes back within
+            # half a code step of each map: at most exp((step_a + step_b) / 2) - 1 apart
+            def requantized(a, b, i=i):
+                steps = [np.log(m.images[i].depth_range[1] / m.images[i].depth_range[0]) / 254 for m in (a, b)]
+                return np.exp(sum(steps) / 2) - 1
+            # the estimate, not the sensor, where it exists (the two disagree by 3-5 % here)
+            assert np.median(np.abs(df[both] / dt[both] - 1)) <= requantized(t, f)
+            sensor_too = both & (ds > 0)
+            assert np.median(np.abs(df[both] / dt[both] - 1)) < 0.5 * np.median(np.abs(df / ds - 1)[sensor_too])
             only_sensor = (dt == 0) & (ds > 0) & (df > 0)
-            assert np.median(np.abs(df[only_sensor] / ds[only_sensor] - 1)) < 0.002
+            assert np.median(np.abs(df[only_sensor] / ds[only_sensor] - 1)) <= requantized(s, f)
 
 
 def test_bench_ablation_variants_and_errors(seven_scenes, tmp_path, capsys):

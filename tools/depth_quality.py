@@ -255,8 +255,7 @@ def covisibility_check(frames, refs: dict[int, np.ndarray], conf: dict, ranges: 
         ys, xs = np.mgrid[step // 2 : ref.shape[0] : step, step // 2 : ref.shape[1] : step]
         z = ref[ys, xs].ravel().astype(np.float64)
         ok = z > 0
-        K = cams[i].K
-        cam = np.stack([(xs.ravel() - K[0, 2]) / K[0, 0] * z, (ys.ravel() - K[1, 2]) / K[1, 1] * z, z], 1)[ok]
+        cam = (cams[i].unproject(np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)) * z[:, None])[ok]
         R, t = np.asarray(poses[i][0], np.float64), np.asarray(poses[i][1], np.float64)
         points[i] = (cam - t) @ R
     out, first = {}, None

@@ -265,11 +265,11 @@ def _face_window(f: Face, R: np.ndarray, t: np.ndarray, K: np.ndarray, width: in
 def _cast(scene: Scene, R: np.ndarray, t: np.ndarray, K: np.ndarray, width: int, height: int):
     """Nearest face hit at every pixel centre: (depth [H, W] float32 (inf = no hit), atlas x, atlas y)."""
     centre = camera_center(R, t)
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    # Ray through pixel (x, y) in camera coordinates is d = ((x - cx) / fx, (y - cy) / fy, 1), so its z-depth
-    # at the hit is the ray parameter itself; dot products of d with any direction are separable in x, y.
-    dx_all = (np.arange(width, dtype=np.float64) - cx) / fx
-    dy_all = (np.arange(height, dtype=np.float64) - cy) / fy
+    # The ray through pixel (x, y) is d = Camera.unproject((x, y)) = (dx(x), dy(y), 1), so its z-depth at the hit is
+    # the ray parameter itself; dot products of d with any direction are separable in x, y: one row and one column.
+    pinhole = Camera("PINHOLE", width, height, (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+    dx_all = pinhole.unproject(np.stack([np.arange(width), np.zeros(width)], 1).astype(np.float64))[:, 0]
+    dy_all = pinhole.unproject(np.stack([np.zeros(height), np.arange(height)], 1).astype(np.float64))[:, 1]
     depth = np.full((height, width), np.inf, np.float32)
     map_x = np.zeros((height, width), np.float32)
     map_y = np.zeros((height, width), np.float32)
