@@ -191,18 +191,20 @@ class _ExactMatcher:
     def extract_query(self, image):
         return {"image": image}
 
-    def match(self, query, j):
+    def match_many(self, query, indices):
+        return [self._match(query, j) for j in indices]
+
+    def _match(self, query, j):
         from imloc.runtime.matching import Matches
 
         i = next(k for k, im in enumerate(self.images) if im is query["image"])
         ys, xs = np.mgrid[3:240 * 2:7, 3:320 * 2:7]
         xy = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
         z = self.depths[i][ys.ravel(), xs.ravel()].astype(np.float64)
-        K = CAMERA.K
-        cam = np.stack([(xy[:, 0] - K[0, 2]) / K[0, 0] * z, (xy[:, 1] - K[1, 2]) / K[1, 1] * z, z], 1)
+        cam = CAMERA.unproject(xy) * z[:, None]
         (Ri, ti), (Rj, tj) = (self.frames[i].R, self.frames[i].t), (self.frames[j].R, self.frames[j].t)
         x = ((cam - ti) @ Ri) @ Rj.T + tj
-        uv = x[:, :2] / x[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+        uv = CAMERA.project(x)
         ok = (z > 0) & (x[:, 2] > 0) & (uv[:, 0] > 0) & (uv[:, 0] < 639) & (uv[:, 1] > 0) & (uv[:, 1] < 479)
         return Matches(xy[ok].astype(np.float32), uv[ok].astype(np.float32), np.ones(int(ok.sum()), np.float32))
 
@@ -213,7 +215,7 @@ def test_exact_matches_give_exact_depth(room):
 
     _, frames, depths = room
     est = object.__new__(estimator_mod.DepthEstimator)
-    est.frames, est.conf, est.depth_size, est.dense = frames, config_mod.merge(CONF), 640, False
+    est.frames, est.conf, est.depth_size = frames, config_mod.merge(CONF), 640
     images = [f.load_image() for f in frames]
     est.matcher = _ExactMatcher(frames, depths)
     est.matcher.images = images
