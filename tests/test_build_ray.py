@@ -129,3 +129,18 @@ def test_engine_choice_errors(monkeypatch):
         make_engine("spark")
     with pytest.raises(InputError, match="--workers must be >= 1"):
         make_engine("local", workers=0)
+
+
+def test_ray_describes_the_map_like_the_local_engine(scene, ray_address, tmp_path, capsys):
+    """Retrieval descriptors computed on the Ray actors (`maps.describe`) give the local engine's map, bit for bit."""
+    from imloc.maps.container import open_map
+
+    listing, models_dir, _ = scene
+    opts = [*PACK, str(listing), "--format", "list", "--preset", "micro", "--depth", "sensor", "--models",
+            str(models_dir), "--quiet"]
+    assert main([*opts, "--out", str(tmp_path / "local.imloc"), "--workers", "1"]) == 0
+    assert main([*opts, "--out", str(tmp_path / "ray.imloc"), "--engine", "ray", "--workers", "2"]) == 0
+    assert "ray: 2 actors" in capsys.readouterr().err
+    with open_map(tmp_path / "ray.imloc") as reader:
+        assert reader.descriptor_sets and reader.descriptors(reader.descriptor_sets[0]).shape[0] == NUM_MAP
+    assert _digest(tmp_path / "ray.imloc") == _digest(tmp_path / "local.imloc")

@@ -25,6 +25,7 @@ LAYERS = {
     "imloc.runtime": "device",  # what a drone ships: localizer, retrieval, matching, lifting, sessions, pose
     "imloc.maps.builder": "build",  # writing maps from datasets (a workstation job)
     "imloc.maps.depth": "build",  # map depth by matching + triangulation: runs the device's matcher
+    "imloc.maps.describe": "build",  # retrieval descriptors of a map on a build engine (Ray)
     "imloc.export": "export",  # torch -> ONNX; parity runs the device's sessions
     "imloc.tools": "workstation",  # CLI, benchmarks, baselines, evaluation, the synthetic scene
 }

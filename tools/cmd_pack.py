@@ -133,11 +133,10 @@ def run(args: argparse.Namespace) -> int:
 
     finalize = None
     if args.models and args.retrieval != "none":  # describe with --retrieval, or the manifest's default model
-        from imloc.runtime import retrieval
+        from imloc.maps.describe import describe_map
 
-        def finalize(staging: Path) -> None:
-            name = args.retrieval
-            retrieval.compute_map_descriptors(staging, args.models, name=name, progress=not args.quiet)
+        def finalize(staging: Path) -> None:  # on the build engine: the cluster describes what it built
+            describe_map(staging, args.models, name=args.retrieval, engine=engine, progress=not args.quiet)
 
     meta = {
         "preset": args.preset,
