@@ -145,7 +145,8 @@ def test_pack_fused_on_7scenes(seven_scenes, models_dir, tmp_path):
             # the estimate, not the sensor, where it exists (the two disagree by 3-5 % here)
             assert np.median(np.abs(df[both] / dt[both] - 1)) <= requantized(t, f)
             sensor_too = both & (ds > 0)
-            assert np.median(np.abs(df[both] / dt[both] - 1)) < 0.5 * np.median(np.abs(df[sensor_too] / ds[sensor_too] - 1))
+            to_sensor = np.median(np.abs(df[sensor_too] / ds[sensor_too] - 1))
+            assert np.median(np.abs(df[both] / dt[both] - 1)) < 0.5 * to_sensor
             only_sensor = (dt == 0) & (ds > 0) & (df > 0)
             assert np.median(np.abs(df[only_sensor] / ds[only_sensor] - 1)) <= requantized(s, f)
 
