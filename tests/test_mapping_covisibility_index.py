@@ -98,3 +98,27 @@ def test_index_equals_the_quadratic_scan_on_7scenes(seven_scenes):
 
 def test_index_equals_the_quadratic_scan_on_the_exact_pose_sets(exact_pose_set):
     _check_real(*_frames(exact_pose_set, "list"))
+
+
+def test_covisible_views_in_blocks_on_an_engine_equal_one_call(monkeypatch):
+    """The Ray path selects covisible views in blocks on the workers: the lists equal the local engine's."""
+    from types import SimpleNamespace
+
+    from imloc.maps.depth import pipeline
+
+    poses = _street()
+    frames = [SimpleNamespace(camera=CAM, R=R, t=t) for R, t in poses]
+
+    class InProcess:  # an engine that runs each task here, in reverse order (results arrive unordered)
+        name = "cluster"
+
+        def run(self, task, indices, ordered=True):
+            for i in reversed(list(indices)):
+                yield i, task(i, {})
+
+    monkeypatch.setattr(pipeline, "COVISIBLE_BLOCK", 7)
+    conf = {"depth_range": (1.25, 5.0)}
+    targets = list(range(0, len(poses), 3))
+    local = pipeline.covisible_views(frames, conf, None, targets, SimpleNamespace(name="local"))
+    assert pipeline.covisible_views(frames, conf, None, targets, InProcess()) == local
+    assert list(local) == targets and sum(map(len, local.values())) > 0

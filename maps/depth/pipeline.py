@@ -56,6 +56,45 @@ class DepthTask:
         return result["stats"]
 
 
+@dataclass
+class CovisibleTask:
+    """Covisible-view selection for one block of target images, as an engine task: on a cluster the selection runs
+    beside the matching (each target's list depends only on the poses, so blocks give the whole run's lists)."""
+
+    cameras: list
+    poses: list
+    conf: dict
+    descriptors: np.ndarray | None
+    blocks: list[list[int]]
+
+    def worker_init(self) -> None:
+        pass
+
+    def name_of(self, index: int) -> str:
+        return f"covisibility block {index}"
+
+    def __call__(self, index: int, state: dict) -> dict[int, list[int]]:
+        return covis_mod.covisible_images(self.cameras, self.poses, self.conf, self.descriptors, self.blocks[index])
+
+
+COVISIBLE_BLOCK = 256  # targets per covisibility task: each task builds the camera grid once (O(N))
+
+
+def covisible_views(frames, conf: dict, descriptors, targets: list[int], engine) -> dict[int, list[int]]:
+    """{target: covisible frame indices, best first}: in this process for the local engine, in blocks on the
+    engine's workers otherwise (the same lists either way)."""
+    cameras, poses = [f.camera for f in frames], [(f.R, f.t) for f in frames]
+    if engine.name == "local":
+        found = covis_mod.covisible_images(cameras, poses, conf, descriptors, targets)
+        return {i: list(found[i]) for i in targets}
+    blocks = [targets[k:k + COVISIBLE_BLOCK] for k in range(0, len(targets), COVISIBLE_BLOCK)]
+    task = CovisibleTask(cameras, poses, conf, descriptors, blocks)
+    out: dict[int, list[int]] = {}
+    for _, found in engine.run(task, range(len(blocks)), ordered=False):
+        out.update({i: list(v) for i, v in found.items()})
+    return {i: out[i] for i in targets}
+
+
 def estimate_depths(frames, models_dir, depth_size: int = 560, conf: dict | None = None, cache_dir=None,
                     targets: list[int] | None = None, descriptors: np.ndarray | None = None,
                     workers: int | None = None, progress: bool = True, engine=None) -> dict[int, Path]:
@@ -87,9 +126,7 @@ def estimate_depths(frames, models_dir, depth_size: int = 560, conf: dict | None
     if conf["covisibility"]["depth_range"] is None:  # resolved once, so the cache keys hold the range used
         conf["covisibility"]["depth_range"] = scene_depth_range(frames, models_dir, conf, depth_size, cache_dir,
                                                                 workers, progress, engine)
-    covisible = covis_mod.covisible_images([f.camera for f in frames], [(f.R, f.t) for f in frames],
-                                           conf["covisibility"], descriptors, targets)
-    covisible = {i: list(covisible[i]) for i in targets}
+    covisible = covisible_views(frames, conf["covisibility"], descriptors, targets, engine)
     cache = ResultCache(cache_dir, frames, covisible, conf, depth_size, models_dir, targets)
     cache.folder.mkdir(parents=True, exist_ok=True)
     todo = cache.todo()
