@@ -18,8 +18,6 @@ from imloc.runtime.localizer import Localizer, Prior
 from imloc.runtime.tiles import TileSet, is_tile_index
 from imloc.tools.cli import main
 
-S25_MICRO = "/work/main/out/ba/maps/7scenes-redkitchen-s25-micro-triangulate.imloc"
-
 
 @pytest.fixture(scope="module")
 def tiled_room(room, tmp_path_factory):
@@ -106,13 +104,17 @@ def test_tile_set_localizes_with_a_prior_as_the_single_map(room, tiled_room):
 
 
 @pytest.mark.slow
-def test_tiled_7scenes_map_localizes_with_a_prior_as_the_single_map(seven_scenes, tmp_path):
-    if not os.path.isfile(S25_MICRO):
-        pytest.skip(f"{S25_MICRO} not built (imloc pack ... --depth triangulate)")
-    models = os.environ.get("IMLOC_S25_MODELS", "/work/main/out/ba/models")
-    index = tile_map(S25_MICRO, tmp_path, 0.5)
+def test_tiled_7scenes_map_localizes_with_a_prior_as_the_single_map(seven_scenes, models_dir, tmp_path):
+    """The s25 micro map with triangulated depth, tiled at 0.5 m: every 4th query with a 0.5 m prior localizes as
+    against the single map, opening fewer tiles and bytes."""
+    from imloc.tools.cli import main
+
+    s25 = tmp_path / "s25-micro-tri.imloc"
+    assert main(["pack", str(seven_scenes), "--format", "7scenes", "--split", "s25", "--preset", "micro", "--depth",
+                 "triangulate", "--models", str(models_dir), "--out", str(s25), "--quiet"]) == 0
+    index = tile_map(s25, tmp_path / "tiles", 0.5)
     queries = read_dataset(seven_scenes, "7scenes", "s25").queries[::4]
-    _, _, opened, total = _compare(S25_MICRO, index, models, queries, 0.5)
+    _, _, opened, total = _compare(s25, index, models_dir, queries, 0.5)
     assert opened[0] < total[0] and opened[1] < total[1], (opened, total)
 
 
