@@ -82,7 +82,8 @@ def test_a_worker_killed_mid_build_is_retried(scene, ray_address, tmp_path, monk
     assert marker.exists()  # the hook fired: a worker died
     err = capsys.readouterr().err
     # the dead actor's tasks in flight (that image's and maybe the one queued behind it) ran again elsewhere
-    assert re.search(r"ray: 2 actors, 16 tasks; [12] task\(s\) retried after a worker died: [^\n]*frame-0012", err)
+    # 1 covisibility block + 8 depth + 8 encoding tasks
+    assert re.search(r"ray: 2 actors, 17 tasks; [12] task\(s\) retried after a worker died: [^\n]*frame-0012", err)
     assert _digest(out) == local
 
 
@@ -110,8 +111,8 @@ def test_a_killed_driver_resumes_from_the_cache(scene, ray_address, tmp_path, ca
     after = _results(cache)
     assert len(after) == NUM_MAP
     assert all(after[p] == t for p, t in done.items())  # finished images were not recomputed
-    # tasks this run: the images without a result, then encoding every image
-    assert f"ray: 2 actors, {NUM_MAP - len(done) + NUM_MAP} tasks" in capsys.readouterr().err
+    # tasks this run: the covisibility block, the images without a result, then encoding every image
+    assert f"ray: 2 actors, {1 + NUM_MAP - len(done) + NUM_MAP} tasks" in capsys.readouterr().err
     assert _digest(out) == local
 
 
