@@ -163,6 +163,7 @@ class Localizer:
             {"max_reproj_error": rconf["max_reproj_error"], "seed": self.conf["seed"], **rconf["options"]})
         self._init_retrieval()
         self._init_matcher()
+        self._tracker = None  # the stream `track` continues (start_tracking)
 
     # -- set-up ----------------------------------------------------------------------------------------
     def _load(self, name: str) -> OnnxModel | AdaptiveLightGlue:
@@ -392,7 +393,7 @@ class Localizer:
         the previous one (and `motion`, this camera from the previous one: 4x4 or (R, t), e.g. from VIO), no
         retrieval; global localization when there is no previous pose or tracking is lost (`imloc.runtime.tracking`).
         One stream per Localizer (not thread-safe across streams); `start_tracking()` starts a new one."""
-        if self.__dict__.get("_tracker") is None:
+        if self._tracker is None:
             self.start_tracking()
         return self._tracker.track(image, camera, motion)
 

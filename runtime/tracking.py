@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 from imloc.core.config import merge_conf
-from imloc.core.geometry import Camera, camera_center
+from imloc.core.geometry import Camera, pose_errors
 from imloc.runtime import lifting as lifting_mod
 from imloc.runtime.localizer import Result, inlier_spread
 from imloc.runtime.matching import SparseMatcher
@@ -69,13 +69,6 @@ def compose_motion(R: np.ndarray, t: np.ndarray, motion) -> tuple[np.ndarray, np
     return Rm @ R, Rm @ t + tm
 
 
-def pose_difference(R1, t1, R2, t2) -> tuple[float, float]:
-    """(camera centre distance, rotation angle in degrees) between two world-to-camera poses."""
-    dt = float(np.linalg.norm(camera_center(R1, t1) - camera_center(R2, t2)))
-    cos = np.clip((np.trace(R1 @ R2.T) - 1.0) / 2.0, -1.0, 1.0)
-    return dt, float(np.degrees(np.arccos(cos)))
-
-
 class Tracker:
     """The state of one stream: the previous world-to-camera pose (None: localize the next frame globally)."""
 
@@ -118,17 +111,14 @@ class Tracker:
         """Predicted overlap [N map images] in [0, 1] of a view (R, t, camera) with each map image, and the
         footprints [N, 4] (x0, y0, x1, y1: bounding box of each map image's samples inside the view)."""
         samples = self._map_samples()
-        K = camera.K
         out = np.zeros(len(samples))
         boxes = np.zeros((len(samples), 4))
         for i, X in enumerate(samples):
             if len(X) == 0:
                 continue
             Xc = X @ R.T + t
-            z = Xc[:, 2]
-            front = z > 1e-3
-            u = K[0, 0] * Xc[:, 0] / np.where(front, z, 1.0) + K[0, 2]
-            v = K[1, 1] * Xc[:, 1] / np.where(front, z, 1.0) + K[1, 2]
+            front = Xc[:, 2] > 1e-3
+            u, v = camera.project(np.where(front[:, None], Xc, (0.0, 0.0, 1.0))).T  # points behind: not inside
             inside = front & (u >= -0.5) & (u < camera.width - 0.5) & (v >= -0.5) & (v < camera.height - 0.5)
             out[i] = inside.mean()
             if inside.any():
@@ -195,15 +185,13 @@ class Tracker:
         times["ransac"] = time.perf_counter() - t0
         inliers = np.asarray(pose.inliers, dtype=bool)
         n_in, ratio = int(inliers.sum()), float(inliers.mean())
+        status, message = loc.verdict(pose.status, n_in, len(p2d),
+                                      lambda: (inlier_spread(p2d[inliers], cam.width, cam.height), "the image"))
         reason = ""
-        if pose.status != Status.OK:
-            reason = f"low_support: {pose.status}"
-        elif n_in < loc.conf["min_inliers"] or ratio < loc.conf["min_inlier_ratio"]:
-            reason = f"low_support: {n_in} inliers ({ratio:.1%})"
-        elif inlier_spread(p2d[inliers], cam.width, cam.height) < loc.conf["min_inlier_spread"]:
-            reason = "low_support: inliers huddled"
+        if status != Status.OK:
+            reason = f"low_support: {message or status}"
         elif motion is not None:
-            dt, dr = pose_difference(pose.R, pose.t, *predicted)
+            dt, dr = pose_errors(pose.R, pose.t, *predicted)
             if dt > self.conf["max_motion_error_m"] or dr > self.conf["max_motion_error_deg"]:
                 reason = f"motion_disagreement: {dt:.3f} m, {dr:.2f} deg from the motion's prediction"
         if reason:
