@@ -47,8 +47,8 @@ def describe_map(map_path: str | os.PathLike, models_dir: str | os.PathLike, nam
                  engine=None, progress: bool = True) -> str:
     """Describe every image of the map at `map_path` on `engine` (None or local: in this process) and store the set
     under the model's name. Returns the set's name."""
-    from imloc.maps.container import MapWriter, open_map
-    from imloc.runtime.retrieval import Retriever, compute_map_descriptors
+    from imloc.maps.container import open_map
+    from imloc.runtime.retrieval import Retriever, compute_map_descriptors, store_map_descriptors
     from tqdm import tqdm
 
     if engine is None or engine.name == "local":
@@ -63,8 +63,4 @@ def describe_map(map_path: str | os.PathLike, models_dir: str | os.PathLike, nam
         for i, desc in engine.run(task, range(len(names)), ordered=False):
             descs[i] = desc
             bar.update(1)
-    writer = MapWriter.edit(map_path)
-    info = {"model": retriever.name, "resize": retriever.policy, "onnx_sha256": retriever.spec.get("sha256")}
-    writer.add_descriptor_set(retriever.name, descs, info=info)
-    writer.commit()
-    return retriever.name
+    return store_map_descriptors(map_path, retriever, descs)

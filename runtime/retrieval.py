@@ -148,7 +148,7 @@ def compute_map_descriptors(
 ) -> str:
     """Describe every image of a map (from its stored RGB) and store the set under the model's name,
     in place (the container rewrites atomically, without re-encoding images). Returns the set's name."""
-    from imloc.maps.container import MapWriter, open_map
+    from imloc.maps.container import open_map
     from tqdm import tqdm
 
     retriever = Retriever(models_dir, name, providers=providers)
@@ -157,6 +157,14 @@ def compute_map_descriptors(
         for i in tqdm(range(len(reader.images)), desc=f"retrieval {retriever.name}", disable=not progress):
             cam = reader.images[i].camera
             descs[i] = retriever.describe(reader.rgb(i), original_size=(cam.width, cam.height))
+    return store_map_descriptors(map_path, retriever, descs)
+
+
+def store_map_descriptors(map_path: str | os.PathLike, retriever: Retriever, descs: np.ndarray) -> str:
+    """Store `descs [N, D]` (map image order) as the map's descriptor set of `retriever`'s model, in place and
+    atomically, with the record of what made them. Returns the set's name."""
+    from imloc.maps.container import MapWriter
+
     writer = MapWriter.edit(map_path)
     info = {"model": retriever.name, "resize": retriever.policy, "onnx_sha256": retriever.spec.get("sha256")}
     writer.add_descriptor_set(retriever.name, descs, info=info)
