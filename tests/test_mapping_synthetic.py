@@ -63,12 +63,14 @@ def test_depth_accuracy_and_completeness(room, models_dir, work):
         rel_kp = np.abs(kd[ok] - truth_kp[ok]) / truth_kp[ok]
         print(f"image {i}: grid median rel err {np.median(rel):.4f}, completeness {completeness:.3f}, "
               f"{ok.sum()} keypoints, keypoint median rel err {np.median(rel_kp):.4f}")
-        # Bounds from the measured values (keypoints 1.0-1.8 %, grid 0.8-1.4 %, completeness 0.48) with margin;
-        # the error is parallax-limited: XFeat keypoints are good to ~1 px, the views 5-20 deg apart.
+        # Bounds from the measured values with margin: keypoints 1.1-2.7 %, grid 0.8-2.0 %, completeness 0.71-0.73
+        # (keypoints seen in one other view within 4 px, the sparse default; 2 agreeing views gave 1.0-1.8 %,
+        # 0.8-1.4 % at completeness 0.48). The error is parallax-limited: XFeat keypoints are good to ~1 px, the
+        # views 5-20 deg apart, and a one-view depth averages nothing.
         assert ok.sum() > 500
-        assert np.median(rel_kp) < 0.025
-        assert np.median(rel) < 0.02 and np.mean(rel < 0.1) > 0.9
-        assert completeness > 0.35
+        assert np.median(rel_kp) < 0.035
+        assert np.median(rel) < 0.026 and np.mean(rel < 0.1) > 0.9
+        assert completeness > 0.6
 
 
 def test_resume_does_not_recompute(room, models_dir, work, monkeypatch):

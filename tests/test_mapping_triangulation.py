@@ -1,6 +1,7 @@
 """1-DoF per-pixel triangulation: exact recovery, robustness to outliers, inlier rule, degenerate views."""
 
 import cv2
+import pytest
 import numpy as np
 from imloc.maps.depth.triangulation import closed_form_depth, relative_poses, triangulate_pixels
 
@@ -102,3 +103,37 @@ def test_points_behind_the_other_view_are_rejected():
     data, _ = _scene(np.random.default_rng(8), num_views=4)
     data["bearing"] = -data["bearing"]  # the match says "behind": no positive depth explains it
     assert (triangulate_pixels(data, {"min_inliers": 1})["depth"] == 0).all()
+
+
+def test_pixel_threshold_is_the_angle_at_the_focal():
+    data, _ = _scene(np.random.default_rng(9), num_pixels=600, noise=0.002, outliers=0.2)
+    focal = 600.0
+    by_px = triangulate_pixels({**data, "focal": focal}, {"inlier_threshold_px": 3.0})
+    by_deg = triangulate_pixels(data, {"inlier_threshold_deg": float(np.degrees(np.arctan(3.0 / focal)))})
+    np.testing.assert_array_equal(by_px["depth"], by_deg["depth"])
+    np.testing.assert_array_equal(by_px["num_inliers"], by_deg["num_inliers"])
+    # the same pixels at another focal length: the same px rule is another angle
+    wide = triangulate_pixels({**data, "focal": 100.0}, {"inlier_threshold_px": 3.0})
+    assert wide["num_inliers"].sum() > by_px["num_inliers"].sum()
+    with pytest.raises(ValueError, match="inlier_threshold_px needs data\\['focal'\\]"):
+        triangulate_pixels(data, {"inlier_threshold_px": 3.0})
+
+
+def test_one_view_keeps_a_keypoint_only_within_the_pixel_threshold():
+    data, depth = _scene(np.random.default_rng(10), num_pixels=200, num_views=1)
+    focal = 500.0
+    conf = {"min_inliers": 1, "inlier_threshold_px": 2.0}
+    exact = triangulate_pixels({**data, "focal": focal}, conf)
+    ok = exact["depth"] > 0
+    assert ok.mean() > 0.9  # one view fixes the depth of every pixel it sees with parallax
+    np.testing.assert_allclose(exact["depth"][ok], depth[ok], rtol=1e-7)
+    # a match off the pixel's epipolar plane by 5 px (at this focal) fits no depth: rejected; 1 px: kept
+    for px, kept in ((5.0, False), (1.0, True)):
+        u = data["bearing"].copy()
+        n = np.cross(np.einsum("mij,mj->mi", data["R_rel"][data["view"]], data["rays"][data["pixel"]]),
+                     data["t_rel"][data["view"]])
+        n /= np.linalg.norm(n, axis=1, keepdims=True)  # the epipolar plane's normal in the view
+        u = u + n * np.tan(px / focal)
+        out = triangulate_pixels({**data, "bearing": u / np.linalg.norm(u, axis=1, keepdims=True), "focal": focal},
+                                 conf)
+        assert ((out["depth"] > 0)[ok] == kept).all()

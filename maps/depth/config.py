@@ -23,10 +23,14 @@ default_conf = {
 SPARSE_DEFAULTS = {"min_score": 0.05, "min_cossim": 0.82, "strict_cossim": None}
 DENSE_DEFAULTS = {"min_certainty": 0.05, "max_matches": 10**9, "bidirectional": False}
 
-# Sparse keypoints are matched in only some of the covisible views (dense pixels in all of them), so the
-# method's "more than 3 inliers" leaves ~10 % of the keypoints; 2 agreeing views (3 rays with the image's own)
-# keep ~3x more and localize better on 7-Scenes s25 (docs/ARCHITECTURE.md, "Depth by triangulation").
-SPARSE_TRIANGULATION = {"min_inliers": 2}
+# Sparse keypoints are matched in only some of the covisible views (dense pixels in all of them): most in one other
+# view. Rules that need agreeing views keep few of them (the method's "more than 3 inliers" ~10 %, 2 views within
+# 2 deg a quarter on templeRing); one view whose ray meets the keypoint's within 4 px keeps what the match supports
+# (the two-view tracks the hloc-style baseline keeps too), and pixels follow keypoint noise at any focal length where
+# the method's 2 deg is 18 px at 525 px and 53 px at 1520 px. Paired over seeds against 2 views within 2 deg: better
+# on templeRing, castle and mic, full and micro, a tie on 7-Scenes; 2 and 3 px lost on castle micro
+# (docs/RESULTS.md, "Two-view keypoints").
+SPARSE_TRIANGULATION = {"min_inliers": 1, "inlier_threshold_px": 4.0}
 
 # Matches depend on fewer options than the depth: they are cached apart, so triangulation options re-use them.
 MATCH_KEYS = ("matcher", "matching", "min_confidence", "covisibility")
@@ -34,10 +38,15 @@ MATCH_KEYS = ("matcher", "matching", "min_confidence", "covisibility")
 
 def merge(conf: dict | None) -> dict:
     """Options with defaults filled in (strict: `merge_conf`, key paths `mapping.*`); sparse matchers get
-    SPARSE_TRIANGULATION unless the caller sets those keys."""
+    SPARSE_TRIANGULATION unless the caller sets those keys (an angle, inlier_threshold_deg, given without a px
+    threshold is used as given)."""
     from imloc.runtime.matching import DENSE_PIPELINES
 
     defaults = default_conf
     if (conf or {}).get("matcher", default_conf["matcher"]) not in DENSE_PIPELINES:
-        defaults = {**default_conf, "triangulation": {**default_conf["triangulation"], **SPARSE_TRIANGULATION}}
+        sparse = dict(SPARSE_TRIANGULATION)
+        user_tri = (conf or {}).get("triangulation") or {}
+        if "inlier_threshold_deg" in user_tri and "inlier_threshold_px" not in user_tri:
+            sparse.pop("inlier_threshold_px")
+        defaults = {**default_conf, "triangulation": {**default_conf["triangulation"], **sparse}}
     return merge_conf(defaults, conf, "mapping", open_keys=("matching",), name="mapping")

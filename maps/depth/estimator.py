@@ -107,7 +107,8 @@ class DepthEstimator:
         ts = np.array([self.frames[j].t for j in covisible], np.float64)
         R_rel, t_rel = tri_mod.relative_poses(np.asarray(frame.R, np.float64), np.asarray(frame.t, np.float64), Rs, ts)
         tri = tri_mod.triangulate_pixels({"rays": rays, "pixel": obs["pixel"], "view": obs["view"], "R_rel": R_rel,
-                                          "t_rel": t_rel, "bearing": obs["bearing"], "confidence": obs["confidence"]},
+                                          "t_rel": t_rel, "bearing": obs["bearing"], "confidence": obs["confidence"],
+                                          "focal": float(np.mean(cam.K[[0, 1], [0, 1]]))},
                                          self.conf["triangulation"])
         stats["times"]["triangulate"] = time.perf_counter() - t0
         stats["keypoints"] = len(keypoints)

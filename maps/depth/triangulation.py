@@ -16,6 +16,9 @@ from imloc.core.config import merge_conf
 
 default_conf = {
     "inlier_threshold_deg": 2.0,  # angular error of an inlier (the method's value)
+    # set: the inlier angle is atan(px / focal) with data["focal"], the reference camera's focal in pixels, so the
+    # rule follows keypoint noise (pixels) at any focal; inlier_threshold_deg is then unused
+    "inlier_threshold_px": None,
     "min_inliers": 4,  # keep pixels with more than 3 inlier observations
     "min_parallax_deg": 0.5,  # an observation whose ray is nearly parallel to the pixel's fixes no depth
     "refine_iterations": 5,  # Gauss-Newton steps on the depth
@@ -71,9 +74,15 @@ def triangulate_pixels(data: dict, conf: dict | None = None) -> dict:
         R_rel [V, 3, 3], t_rel [V, 3]: reference camera -> view (see `relative_poses`)
         bearing [M, 3]: unit bearing of the match in the view's camera frame
         confidence [M]: match confidence in [0, 1]
+        focal (optional): the reference camera's focal length in pixels, for `inlier_threshold_px`
     Returns {"depth" [P] float64 (0 = no reliable estimate), "num_inliers" [P] int, "num_observations" [P] int}.
     """
     conf = merge_conf(default_conf, conf, "triangulation", name="triangulation")
+    if conf["inlier_threshold_px"] is not None:
+        if "focal" not in data:
+            raise ValueError("triangulation.inlier_threshold_px needs data['focal'] (pixels)")
+        conf = {**conf, "inlier_threshold_deg": float(np.degrees(np.arctan2(conf["inlier_threshold_px"],
+                                                                              float(data["focal"]))))}
     rays = np.asarray(data["rays"], np.float64)
     P = len(rays)
     pixel = np.asarray(data["pixel"], np.int64)
