@@ -72,7 +72,8 @@ def test_mapping_stage_options_typo():
     assert config.merge(None)["triangulation"]["min_inliers"] == config.SPARSE_TRIANGULATION["min_inliers"]
     assert config.merge({"matcher": "roma"})["triangulation"]["min_inliers"] == 4
     assert config.merge({"triangulation": {"min_inliers": 3}})["triangulation"]["min_inliers"] == 3
-    assert config.merge(None)["triangulation"]["inlier_threshold_px"] == config.SPARSE_TRIANGULATION["inlier_threshold_px"]
+    sparse = config.SPARSE_TRIANGULATION
+    assert config.merge(None)["triangulation"]["inlier_threshold_px"] == sparse["inlier_threshold_px"]
     assert config.merge({"matcher": "roma"})["triangulation"]["inlier_threshold_px"] is None  # the method's 2 deg
     # an angle the caller gives is the rule, not overridden by the sparse px default
     by_deg = config.merge({"triangulation": {"inlier_threshold_deg": 0.5}})["triangulation"]

@@ -1,8 +1,8 @@
 """1-DoF per-pixel triangulation: exact recovery, robustness to outliers, inlier rule, degenerate views."""
 
 import cv2
-import pytest
 import numpy as np
+import pytest
 from imloc.maps.depth.triangulation import closed_form_depth, relative_poses, triangulate_pixels
 
 
