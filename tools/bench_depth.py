@@ -63,6 +63,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-covisible", type=int, default=None, help="matched views per map image")
     p.add_argument("--fill", default=None, help="depth grid fill: mesh | cells")
     p.add_argument("--min-inliers", type=int, default=None, help="inlier observations a depth needs")
+    p.add_argument("--inlier-deg", type=float, default=None,
+                   help="triangulation inlier angle instead of the sparse default's 4 px (the method's rule: "
+                        "--min-inliers 4 --inlier-deg 2)")
     p.add_argument("--max-edge", type=float, default=None, help="mesh fill: longest triangle edge (image pixels)")
     p.add_argument("--topk", type=int, default=5, help="retrieval top-K of the localizer")
     p.add_argument("--loc-matcher", default=None, help="localizer matcher (default: the Localizer's)")
@@ -94,8 +97,9 @@ def _mapping_conf(args) -> dict:
         conf["covisibility"] = {"max_covisible": args.max_covisible}
     if args.fill or args.max_edge:
         conf["densify"] = {k: v for k, v in (("fill", args.fill), ("max_edge", args.max_edge)) if v}
-    if args.min_inliers:
-        conf["triangulation"] = {"min_inliers": args.min_inliers}
+    tri = {k: v for k, v in (("min_inliers", args.min_inliers), ("inlier_threshold_deg", args.inlier_deg)) if v}
+    if tri:
+        conf["triangulation"] = tri
     return conf
 
 
