@@ -77,6 +77,10 @@ default_conf = {
 # keeps the 8 px it was tuned at (4 px: s25 full 1.32 -> 1.58 cm). docs/RESULTS.md, "What closed the gap".
 REPROJ_ERROR_BY_DEPTH = {"triangulate": 4.0, "sensor": 8.0, "fused": 8.0}
 DEFAULT_REPROJ_ERROR = 8.0  # a map that does not say where its depth came from
+# Cauchy scale of the final refinement (fraction of the threshold; RansacOptions' 0.5 is PoseLib's) by depth source:
+# on triangulated maps 0.25 (1 px at 4 px) is better paired on every exact-pose set for the full preset (templeRing,
+# castle, mic, the synthetic room) and ties on 7-Scenes and on micro (docs/RESULTS.md, "Two-view keypoints")
+FINAL_LOSS_SCALE_BY_DEPTH = {"triangulate": 0.25}
 
 STAGES = ("retrieval", "decode", "matching", "lifting", "ransac", "total")
 
@@ -156,9 +160,11 @@ class Localizer:
         from imloc.runtime.pose import RansacOptions
 
         rconf = self.conf["ransac"]  # validated now: a typo must fail at start-up, not on every query
+        source = (self.reader.meta.get("created") or {}).get("depth")
         if rconf["max_reproj_error"] is None:  # the effective value is kept in the conf (benchmarks report it)
-            source = (self.reader.meta.get("created") or {}).get("depth")
             rconf["max_reproj_error"] = REPROJ_ERROR_BY_DEPTH.get(source, DEFAULT_REPROJ_ERROR)
+        if "final_loss_scale" not in rconf["options"] and source in FINAL_LOSS_SCALE_BY_DEPTH:
+            rconf["options"] = {**rconf["options"], "final_loss_scale": FINAL_LOSS_SCALE_BY_DEPTH[source]}
         self.ransac_options = RansacOptions.from_dict(
             {"max_reproj_error": rconf["max_reproj_error"], "seed": self.conf["seed"], **rconf["options"]})
         self._init_retrieval()

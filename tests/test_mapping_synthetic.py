@@ -167,12 +167,22 @@ def _check_threshold_by_depth_source(path, models_dir):
     import shutil
 
     from imloc.maps.container import MapWriter
-    from imloc.runtime.localizer import DEFAULT_REPROJ_ERROR, REPROJ_ERROR_BY_DEPTH, Localizer
+    from imloc.runtime.localizer import (
+        DEFAULT_REPROJ_ERROR,
+        FINAL_LOSS_SCALE_BY_DEPTH,
+        REPROJ_ERROR_BY_DEPTH,
+        Localizer,
+    )
+    from imloc.runtime.pose import RansacOptions
     from imloc.tools.cli import main
 
     assert main(["describe", str(path), "--models", str(models_dir)]) == 0
     assert Localizer(path, models_dir).conf["ransac"]["max_reproj_error"] == REPROJ_ERROR_BY_DEPTH["triangulate"] == 4
     assert Localizer(path, models_dir, {"ransac": {"max_reproj_error": 6.0}}).conf["ransac"]["max_reproj_error"] == 6
+    # the final refinement's Cauchy scale follows it too; a config that sets it keeps its own
+    assert Localizer(path, models_dir).ransac_options.final_loss_scale == FINAL_LOSS_SCALE_BY_DEPTH["triangulate"]
+    own = Localizer(path, models_dir, {"ransac": {"options": {"final_loss_scale": 0.5}}})
+    assert own.ransac_options.final_loss_scale == 0.5
     for source, expected in (("sensor", 8.0), (None, DEFAULT_REPROJ_ERROR)):
         other = path.with_name(f"as-{source}.imloc")
         shutil.copy(path, other)
@@ -182,6 +192,7 @@ def _check_threshold_by_depth_source(path, models_dir):
             writer.meta["created"]["depth"] = source
         writer.commit()
         assert Localizer(other, models_dir).conf["ransac"]["max_reproj_error"] == expected
+        assert Localizer(other, models_dir).ransac_options.final_loss_scale == RansacOptions().final_loss_scale
 
 
 class _ExactMatcher:
