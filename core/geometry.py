@@ -173,6 +173,11 @@ def rotmat_to_qvec(R: np.ndarray) -> np.ndarray:
     return -q if q[0] < 0 else q
 
 
+def mean_focal(K: np.ndarray) -> float:
+    """(fx + fy) / 2 of a pinhole K: the focal that turns a threshold in pixels into one in rays or angles."""
+    return 0.5 * (float(K[0, 0]) + float(K[1, 1]))
+
+
 def camera_center(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Camera centre in world coordinates of a world-to-camera pose."""
     return -np.asarray(R).T @ np.asarray(t)

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from imloc.core.geometry import Camera
+from imloc.core.geometry import Camera, mean_focal
 from imloc.maps import codecs
 from imloc.maps.depth import densify as densify_mod
 from imloc.maps.depth import triangulation as tri_mod
@@ -108,7 +108,7 @@ class DepthEstimator:
         R_rel, t_rel = tri_mod.relative_poses(np.asarray(frame.R, np.float64), np.asarray(frame.t, np.float64), Rs, ts)
         tri = tri_mod.triangulate_pixels({"rays": rays, "pixel": obs["pixel"], "view": obs["view"], "R_rel": R_rel,
                                           "t_rel": t_rel, "bearing": obs["bearing"], "confidence": obs["confidence"],
-                                          "focal": float(np.mean(cam.K[[0, 1], [0, 1]]))},
+                                          "focal": mean_focal(cam.K)},
                                          self.conf["triangulation"])
         stats["times"]["triangulate"] = time.perf_counter() - t0
         stats["keypoints"] = len(keypoints)

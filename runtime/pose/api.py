@@ -8,7 +8,7 @@ from collections.abc import Sequence
 
 import numpy as np
 from imloc.core.errors import InputError
-from imloc.core.geometry import Camera, unproject_pixels
+from imloc.core.geometry import Camera, mean_focal, unproject_pixels
 from imloc.runtime.pose.backends import BACKENDS, get_kernels
 from imloc.runtime.pose.blas_threads import single_threaded_blas
 from imloc.runtime.pose.data import Correspondences
@@ -109,7 +109,7 @@ def _estimate(points2d_list, points3d_list, cameras, rig_poses, weights, options
             raise InputError(f"points2d has {len(p2)} rows but points3d has {len(p3)} (camera {k})")
         w = _weights(None if weights is None else weights[k], len(p2))
         Rk, tk = _rig_pose(rig_poses[k], k)
-        f = 0.5 * (K[0, 0] + K[1, 1])
+        f = mean_focal(K)
         xs.append(unproject_pixels(p2, K)[:, :2])  # focal-normalised
         Xs.append(p3)
         ws.append(w)
