@@ -76,6 +76,14 @@ def rgb_settings(path: Path) -> list:
         return [st.get("rgb_size"), st.get("quality"), st.get("stride"), m.num_images]
 
 
+def depth_source(path: Path) -> str | None:
+    """The depth a map was packed with (`created.depth`: sensor, triangulate, fused), None when unrecorded."""
+    from imloc.maps.container import open_map
+
+    with open_map(path) as m:
+        return (m.meta.get("created") or {}).get("depth")
+
+
 def match_queries(loc, queries: list) -> dict:
     """{query name: (map indices, [Matches], query camera)} with the Localizer's retrieval and matcher."""
     out = {}
@@ -133,9 +141,12 @@ def run(args: argparse.Namespace) -> int:
     for name, conf in tqdm(variants, desc="variants", unit="variant"):
         conf = dict(conf)
         depth = conf.pop("depth", "sensor")
-        variant_map = Path(conf.pop("map")) if "map" in conf else map_path(depth)
+        given = conf.pop("map", None)
+        variant_map = Path(given) if given else map_path(depth)
         if not variant_map.is_file():
             raise InputError(f"variant {name}: map {variant_map} does not exist")
+        if given:  # report the depth the variant map holds, not the unused "depth" key
+            depth = depth_source(variant_map)
         base = {"device": "cpu", "retrieval": {"topk": args.topk}}
         # matches hold for every map with the same stored RGB: a variant map with other RGB settings is matched anew
         rgb = rgb_settings(variant_map)
@@ -154,10 +165,14 @@ def run(args: argparse.Namespace) -> int:
             per_seed.append((errors, summarize(errors, dataset.recall_thresholds or [(0.05, 5.0)])))
         trans = np.mean([np.minimum(e.trans_m, 1.0) for e, _ in per_seed], axis=0)  # a miss counts as 1 m
         rot = np.mean([np.minimum(e.rot_deg, 180.0) for e, _ in per_seed], axis=0)
-        medians = [s["median_trans_m"] if s["median_trans_m"] is not None else np.inf for _, s in per_seed]
-        row = {"name": name, "depth": depth, "map": str(variant_map), "config": conf,
-               "median_trans_m": float(np.mean(medians)), "median_trans_m_sd": float(np.std(medians)),
-               "median_rot_deg": float(np.mean([s["median_rot_deg"] or np.inf for _, s in per_seed])),
+        # a seed that localizes fewer than half of the queries has no median: then the variant has none (null)
+        medians, rot_medians = [s["median_trans_m"] for _, s in per_seed], [s["median_rot_deg"] for _, s in per_seed]
+        has_median = all(m is not None for m in medians + rot_medians)
+        row = {"name": name, "depth": depth, "map": str(variant_map), "map_bytes": variant_map.stat().st_size,
+               "config": conf,
+               "median_trans_m": float(np.mean(medians)) if has_median else None,
+               "median_trans_m_sd": float(np.std(medians)) if has_median else None,
+               "median_rot_deg": float(np.mean(rot_medians)) if has_median else None,
                "recall": float(np.mean([next(iter(s["recall"].values())) for _, s in per_seed])),
                "per_query_trans_m": trans.tolist(), "per_query_rot_deg": rot.tolist()}
         if reference is None:
@@ -175,8 +190,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 def format_row(row: dict, n: int) -> str:
-    s = (f"{row['name']:<24} {100 * row['median_trans_m']:6.2f} +- {100 * row['median_trans_m_sd']:.2f} cm "
-         f"{row['median_rot_deg']:5.2f} deg recall {row['recall']:.3f}")
+    if row["median_trans_m"] is None:
+        s = f"{row['name']:<24} no median (a seed localized fewer than half of the queries) recall {row['recall']:.3f}"
+    else:
+        s = (f"{row['name']:<24} {100 * row['median_trans_m']:6.2f} +- {100 * row['median_trans_m_sd']:.2f} cm "
+             f"{row['median_rot_deg']:5.2f} deg recall {row['recall']:.3f}")
     if "queries_better" in row:
         s += (f" | paired {100 * row['paired_median_dtrans_m']:+.3f} cm {row['paired_median_drot_deg']:+.3f} deg, "
               f"better on {row['queries_better']}/{n}")
