@@ -1,14 +1,9 @@
 #!/bin/bash
 # usage: sweep.sh SET PRESET NAME:JSON ...   (SET: templering|castle|mic|7s)
 cd "$(dirname "$0")/../../.." && source .venv/bin/activate  # the repository root
-D=../shared/data
+source docs/results/sets.sh
 set_=$1; pre=$2; shift 2
-case $set_ in
-  templering) ds=$D/middlebury-templering/imloc.list; fmt=list; split=""; base=middlebury-templering-all;;
-  castle) ds=$D/strecha-castle-p30/imloc.list; fmt=list; split=""; base=strecha-castle-p30-all;;
-  mic) ds=$D/nerf-synthetic-mic/imloc.list; fmt=list; split=""; base=nerf-synthetic-mic-all;;
-  7s) ds=$D/7scenes-redkitchen; fmt=7scenes; split=s25; base=7scenes-redkitchen-s25;;
-esac
+set_vars $set_ || exit 2
 W=out/ba/maps/$base-$pre-triangulate.imloc.depth-work
 vars=(base='{"depth":"triangulate"}')
 for v in "$@"; do
