@@ -77,10 +77,19 @@ default_conf = {
 # keeps the 8 px it was tuned at (4 px: s25 full 1.32 -> 1.58 cm). docs/RESULTS.md, "What closed the gap".
 REPROJ_ERROR_BY_DEPTH = {"triangulate": 4.0, "sensor": 8.0, "fused": 8.0}
 DEFAULT_REPROJ_ERROR = 8.0  # a map that does not say where its depth came from
-# Cauchy scale of the final refinement (fraction of the threshold; RansacOptions' 0.5 is PoseLib's) by depth source:
-# on triangulated maps 0.25 (1 px at 4 px) is better paired on every exact-pose set for the full preset (templeRing,
-# castle, mic, the synthetic room) and ties on 7-Scenes and on micro (docs/RESULTS.md, "Two-view keypoints")
-FINAL_LOSS_SCALE_BY_DEPTH = {"triangulate": 0.25}
+# Cauchy scale of the final refinement (fraction of the threshold; RansacOptions' 0.5 is PoseLib's) by depth source
+# and by whether the depth is stored at the RGB's size (then a matched keypoint lifts its own triangulated depth;
+# downsized depth, as in micro, blends it with its neighbours' and is noisier). Triangulated, full size: 0.18 beats
+# 0.25 paired on mic, templeRing and the synthetic room and ties on castle and 7-Scenes; downsized: 0.25, which
+# beats 0.5 on the full preset everywhere and ties on micro, where 0.18 loses (docs/RESULTS.md, "Two-view keypoints").
+FINAL_LOSS_SCALE_BY_DEPTH = {("triangulate", True): 0.18, ("triangulate", False): 0.25}
+
+
+def final_loss_scale(source: str | None, settings: dict | None) -> float | None:
+    """The default Cauchy scale for a map's depth source and storage settings; None: RansacOptions' own."""
+    settings = settings or {}
+    full_size = settings.get("depth_size") is not None and settings.get("depth_size") == settings.get("rgb_size")
+    return FINAL_LOSS_SCALE_BY_DEPTH.get((source, full_size))
 
 STAGES = ("retrieval", "decode", "matching", "lifting", "ransac", "total")
 
@@ -163,8 +172,9 @@ class Localizer:
         source = (self.reader.meta.get("created") or {}).get("depth")
         if rconf["max_reproj_error"] is None:  # the effective value is kept in the conf (benchmarks report it)
             rconf["max_reproj_error"] = REPROJ_ERROR_BY_DEPTH.get(source, DEFAULT_REPROJ_ERROR)
-        if "final_loss_scale" not in rconf["options"] and source in FINAL_LOSS_SCALE_BY_DEPTH:
-            rconf["options"] = {**rconf["options"], "final_loss_scale": FINAL_LOSS_SCALE_BY_DEPTH[source]}
+        scale = final_loss_scale(source, self.reader.meta.get("settings"))
+        if "final_loss_scale" not in rconf["options"] and scale is not None:
+            rconf["options"] = {**rconf["options"], "final_loss_scale": scale}
         self.ransac_options = RansacOptions.from_dict(
             {"max_reproj_error": rconf["max_reproj_error"], "seed": self.conf["seed"], **rconf["options"]})
         self._init_retrieval()

@@ -166,7 +166,7 @@ def _check_threshold_by_depth_source(path, models_dir):
     """The Localizer's RANSAC threshold follows the map's depth source unless the config sets one."""
     import shutil
 
-    from imloc.maps.container import MapWriter
+    from imloc.maps.container import MapWriter, open_map
     from imloc.runtime.localizer import (
         DEFAULT_REPROJ_ERROR,
         FINAL_LOSS_SCALE_BY_DEPTH,
@@ -179,9 +179,20 @@ def _check_threshold_by_depth_source(path, models_dir):
     assert main(["describe", str(path), "--models", str(models_dir)]) == 0
     assert Localizer(path, models_dir).conf["ransac"]["max_reproj_error"] == REPROJ_ERROR_BY_DEPTH["triangulate"] == 4
     assert Localizer(path, models_dir, {"ransac": {"max_reproj_error": 6.0}}).conf["ransac"]["max_reproj_error"] == 6
-    # the final refinement's Cauchy scale follows it too; a config that sets it keeps its own
-    assert Localizer(path, models_dir).ransac_options.final_loss_scale == FINAL_LOSS_SCALE_BY_DEPTH["triangulate"]
-    own = Localizer(path, models_dir, {"ransac": {"options": {"final_loss_scale": 0.5}}})
+    # the final refinement's Cauchy scale follows it too, and the stored depth's size: this map's depth is downsized
+    with open_map(path) as m:
+        assert m.settings["depth_size"] < m.settings["rgb_size"]
+    assert Localizer(path, models_dir).ransac_options.final_loss_scale == FINAL_LOSS_SCALE_BY_DEPTH[
+        ("triangulate", False)] == 0.25
+    full_size = path.with_name("full-size-depth.imloc")
+    shutil.copy(path, full_size)
+    writer = MapWriter.edit(full_size)
+    writer.meta["settings"] = {**writer.meta["settings"], "depth_size": writer.meta["settings"]["rgb_size"]}
+    writer.commit()
+    assert Localizer(full_size, models_dir).ransac_options.final_loss_scale == FINAL_LOSS_SCALE_BY_DEPTH[
+        ("triangulate", True)] == 0.18
+    # a config that sets it keeps its own
+    own = Localizer(full_size, models_dir, {"ransac": {"options": {"final_loss_scale": 0.5}}})
     assert own.ransac_options.final_loss_scale == 0.5
     for source, expected in (("sensor", 8.0), (None, DEFAULT_REPROJ_ERROR)):
         other = path.with_name(f"as-{source}.imloc")
