@@ -509,6 +509,12 @@ class _ImageList(Sequence):
         return (self._reader.image(j) for j in range(len(self)))
 
 
+def depth_source(meta: dict) -> str | None:
+    """The depth a map (or a tile set's index) was packed with, from its meta `created.depth`: sensor, triangulate
+    or fused; None when unrecorded."""
+    return (meta.get("created") or {}).get("depth")
+
+
 def open_map(path: str | os.PathLike) -> MapReader:
     """Open a map lazily (header + TOC only). Raises MapFormatError for any malformed file."""
     return MapReader(path)

@@ -152,7 +152,7 @@ class Localizer:
 
     def __init__(self, map_path: str | os.PathLike, models_dir: str | os.PathLike, config: dict | None = None):
         self.conf = merge_conf(default_conf, config, open_keys=("matching",))
-        from imloc.maps.container import open_map
+        from imloc.maps.container import depth_source, open_map
 
         self.map_path, self.models_dir = Path(map_path), Path(models_dir)
         is_tiles = tiles_mod.is_tile_index(self.map_path)
@@ -169,7 +169,7 @@ class Localizer:
         from imloc.runtime.pose import RansacOptions
 
         rconf = self.conf["ransac"]  # validated now: a typo must fail at start-up, not on every query
-        source = (self.reader.meta.get("created") or {}).get("depth")
+        source = depth_source(self.reader.meta)
         if rconf["max_reproj_error"] is None:  # the effective value is kept in the conf (benchmarks report it)
             rconf["max_reproj_error"] = REPROJ_ERROR_BY_DEPTH.get(source, DEFAULT_REPROJ_ERROR)
         scale = final_loss_scale(source, self.reader.meta.get("settings"))

@@ -76,14 +76,6 @@ def rgb_settings(path: Path) -> list:
         return [st.get("rgb_size"), st.get("quality"), st.get("stride"), m.num_images]
 
 
-def depth_source(path: Path) -> str | None:
-    """The depth a map was packed with (`created.depth`: sensor, triangulate, fused), None when unrecorded."""
-    from imloc.maps.container import open_map
-
-    with open_map(path) as m:
-        return (m.meta.get("created") or {}).get("depth")
-
-
 def match_queries(loc, queries: list) -> dict:
     """{query name: (map indices, [Matches], query camera)} with the Localizer's retrieval and matcher."""
     out = {}
@@ -113,6 +105,7 @@ def localize_cached(loc, matches: dict, queries: list) -> dict:
 
 def run(args: argparse.Namespace) -> int:
     from imloc.core.jsonio import emit_json
+    from imloc.maps.container import depth_source, open_map
     from imloc.maps.readers import read_dataset
     from imloc.runtime.localizer import Localizer
     from imloc.tools.evaluation.metrics import compute_errors, summarize
@@ -146,7 +139,8 @@ def run(args: argparse.Namespace) -> int:
         if not variant_map.is_file():
             raise InputError(f"variant {name}: map {variant_map} does not exist")
         if given:  # report the depth the variant map holds, not the unused "depth" key
-            depth = depth_source(variant_map)
+            with open_map(variant_map) as m:
+                depth = depth_source(m.meta)
         base = {"device": "cpu", "retrieval": {"topk": args.topk}}
         # matches hold for every map with the same stored RGB: a variant map with other RGB settings is matched anew
         rgb = rgb_settings(variant_map)
