@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -21,9 +20,7 @@ from imloc.runtime.pose import (
     refine_absolute_pose,
 )
 from imloc.tools.pose_problems import make_scene
-
-sys.path.insert(0, str(Path(__file__).parent))
-from pose_testdata import rig_problem  # noqa: E402
+from pose_testdata import rig_problem
 
 PINS = Path(__file__).with_name("pose_pins.json")
 
