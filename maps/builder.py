@@ -21,8 +21,10 @@ from imloc.core.atomic import fsync_dir
 from imloc.core.errors import DatasetError, ImlocError, InputError
 from imloc.core.geometry import Camera
 from imloc.maps import codecs
-from imloc.maps.container import HEADER, RECORD, EncodedImage, MapWriter, open_map
 from imloc.maps.presets import BudgetEstimator, MapSettings, choose_settings, format_size, next_rung
+from imloc.maps.writer import EncodedImage, MapWriter
+from imloc.runtime.mapfile.format import HEADER, RECORD
+from imloc.runtime.mapfile.reader import open_map
 
 MIN_FRAMES_FOR_POOL = 8  # below this, starting worker processes costs more than it saves
 BUDGET_SAMPLES = 6  # frames encoded per candidate setting by the budget solver

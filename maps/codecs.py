@@ -1,4 +1,5 @@
-"""RGB and depth codecs of the map container (JPEG XL through imagecodecs).
+"""Encoding a map's RGB and depth (JPEG XL through imagecodecs), for map packing; decoding is the device's
+(`imloc.runtime.mapfile.codecs`, the same code tables).
 
 RGB: Lanczos resize so that the longest side equals the preset size (aspect preserved, never
 upscaled), then lossy JPEG XL at a quality (libjxl's quality scale, mapped to a butteraugli
@@ -19,12 +20,14 @@ from __future__ import annotations
 
 import imagecodecs
 import numpy as np
-from imloc.core.errors import InputError, MapFormatError
+from imloc.core.errors import InputError
+from imloc.runtime.mapfile.codecs import (
+    DEPTH_BITS_ALLOWED,  # noqa: F401  (presets and `imloc pack` read it here)
+    LEGACY_DEPTH_RANGE,
+    code_dtype,
+    log_step,
+)
 
-DEPTH_MIN = 0.25  # metres: the fixed range of format version 1 maps
-DEPTH_MAX = 128.0
-LEGACY_DEPTH_RANGE = (DEPTH_MIN, DEPTH_MAX)
-DEPTH_BITS_ALLOWED = (7, 8, 16)
 MIN_RANGE_RATIO = 1.001  # hi / lo of a flat depth map, so the log step stays positive
 RGB_EFFORT = 3  # libjxl effort: 3 is ~4x faster than the default 5 and no larger at our sizes
 DEPTH_EFFORT = 2  # lossless effort 2 is ~35 % smaller than 1 and as fast; 5 saves 20 % more at 10x the time
@@ -58,17 +61,6 @@ def encode_rgb(image: np.ndarray, quality: int, effort: int = RGB_EFFORT) -> byt
     return bytes(imagecodecs.jpegxl_encode(image, level=int(quality), effort=effort, lossless=False, numthreads=1))
 
 
-def decode_rgb(blob: bytes | memoryview, width: int, height: int) -> np.ndarray:
-    """JPEG XL bytes -> uint8 HxWx3; the output is allocated from the expected size, never from the
-    blob's own header, and any mismatch is a MapFormatError."""
-    out = np.empty((height, width, 3), np.uint8)
-    try:
-        imagecodecs.jpegxl_decode(blob, out=out, numthreads=1)
-    except (ValueError, RuntimeError) as e:
-        raise MapFormatError(f"undecodable RGB blob ({width}x{height}): {e}") from None
-    return out
-
-
 def depth_range_of(depth: np.ndarray) -> tuple[float, float]:
     """(lo, hi) of an image's valid depths, as float32 values with lo <= every depth <= hi (the stored
     range); the legacy range for an image without valid depth."""
@@ -88,38 +80,16 @@ def stored_depth_range(depth: np.ndarray, mode: str) -> tuple[float, float]:
     return depth_range_of(depth) if mode == "image" else LEGACY_DEPTH_RANGE
 
 
-def check_depth_range(depth_range: tuple[float, float]) -> tuple[float, float]:
-    lo, hi = (float(v) for v in depth_range)
-    if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo and hi > lo):
-        raise InputError(f"depth range must be finite with 0 < lo < hi, got {depth_range}")
-    return lo, hi
-
-
-def _log_step(bits: int, depth_range: tuple[float, float]) -> tuple[float, float, int]:
-    levels = _levels(bits)
-    lo, hi = check_depth_range(depth_range)
-    return np.log(lo), (np.log(hi) - np.log(lo)) / (levels - 1), levels
-
-
 def quantize_depth(depth: np.ndarray, bits: int = 8, depth_range: tuple[float, float] = LEGACY_DEPTH_RANGE
                    ) -> np.ndarray:
     """float metres HxW -> codes (uint8, uint16 at 16 bits; 0 = invalid, 1..2^bits-1 log-spaced over the range,
     depths outside it clipped)."""
-    log_lo, step, levels = _log_step(bits, depth_range)
+    log_lo, step, levels = log_step(bits, depth_range)
     d = np.asarray(depth, dtype=np.float64)
     valid = np.isfinite(d) & (d > 0)
     logd = np.log(np.where(valid, d, 1.0))
     codes = np.clip(1 + np.rint((logd - log_lo) / step), 1, levels)
-    return np.where(valid, codes, 0).astype(_code_dtype(bits))
-
-
-def dequantize_depth(codes: np.ndarray, bits: int = 8, depth_range: tuple[float, float] = LEGACY_DEPTH_RANGE
-                     ) -> np.ndarray:
-    """codes -> float32 metres, 0.0 where the code is 0."""
-    log_lo, step, levels = _log_step(bits, depth_range)
-    table = np.zeros(levels + 1, np.float32)
-    table[1:] = np.exp(log_lo + np.arange(levels) * step)
-    return table[codes]
+    return np.where(valid, codes, 0).astype(code_dtype(bits))
 
 
 def encode_depth(depth: np.ndarray, bits: int = 8, depth_range: tuple[float, float] = LEGACY_DEPTH_RANGE) -> bytes:
@@ -128,23 +98,6 @@ def encode_depth(depth: np.ndarray, bits: int = 8, depth_range: tuple[float, flo
         raise InputError(f"depth must be HxW, got shape {depth.shape}")
     codes = quantize_depth(depth, bits, depth_range)
     return bytes(imagecodecs.jpegxl_encode(codes, level=101, effort=DEPTH_EFFORT, lossless=True, numthreads=1))
-
-
-def decode_depth(blob: bytes | memoryview, width: int, height: int, bits: int = 8,
-                 depth_range: tuple[float, float] = LEGACY_DEPTH_RANGE) -> np.ndarray:
-    """Lossless JPEG XL codes -> float32 metres HxW (0.0 = invalid)."""
-    codes = np.empty((height, width), _code_dtype(bits))
-    try:
-        imagecodecs.jpegxl_decode(blob, out=codes, numthreads=1)
-    except (ValueError, RuntimeError) as e:
-        raise MapFormatError(f"undecodable depth blob ({width}x{height}): {e}") from None
-    if codes.max(initial=0) > _levels(bits):
-        raise MapFormatError(f"depth codes exceed {bits}-bit range")
-    return dequantize_depth(codes, bits, depth_range)
-
-
-def _code_dtype(bits: int) -> type:
-    return np.uint16 if bits > 8 else np.uint8
 
 
 def resize_depth(
@@ -199,12 +152,6 @@ def _cell_index(n_src: int, n_dst: int) -> np.ndarray:
     k = int((stop - start).max())
     idx = start[:, None] + np.arange(k)[None, :]
     return np.where(idx < stop[:, None], idx, -1)
-
-
-def _levels(bits: int) -> int:
-    if bits not in DEPTH_BITS_ALLOWED:
-        raise InputError(f"depth bits must be one of {DEPTH_BITS_ALLOWED}, got {bits}")
-    return (1 << bits) - 1
 
 
 def _check_rgb(image: np.ndarray) -> np.ndarray:

@@ -8,11 +8,7 @@ the index), or the ones given (`axes=(0, 1)` for x/y). Cells are aligned to the 
 holds its images in the source map's order; records and blobs are copied byte for byte (never re-encoded), so a
 tile's image localizes exactly as in the source map.
 
-Index (UTF-8 JSON, written atomically after the tiles): {"format": "imloc-tiles", "version", "size", "axes",
-"axes_rule", "meta" (the source map's preset/settings/created), "descriptor_sets": {name: dim}, "num_images",
-"tiles": [{"file", "cell": [i, j], "bounds": {"min": [2], "max": [2]} (the cell on the ground plane),
-"centers_min": [3], "centers_max": [3] (box of its camera centres, world), "camera_sizes": distinct original
-[w, h], "images", "bytes", "sha256"}]}.
+The index (`tiles.json`, format in `imloc.runtime.mapfile.tile_index`) is written atomically after the tiles.
 """
 
 from __future__ import annotations
@@ -27,12 +23,9 @@ from imloc.core.atomic import atomic_open, fsync_dir
 from imloc.core.digest import sha256_file
 from imloc.core.errors import InputError, MapFormatError
 from imloc.core.geometry import camera_center
-from imloc.maps.container import EncodedImage, MapReader, MapWriter, open_map
-
-INDEX_FORMAT = "imloc-tiles"
-INDEX_VERSION = 1
-INDEX_NAME = "tiles.json"
-
+from imloc.maps.writer import EncodedImage, MapWriter
+from imloc.runtime.mapfile.reader import MapReader, open_map
+from imloc.runtime.mapfile.tile_index import INDEX_FORMAT, INDEX_NAME, INDEX_VERSION, read_index
 
 
 def reader_centers(reader: MapReader) -> np.ndarray:
@@ -126,37 +119,6 @@ def write_index(path: str | os.PathLike, index: dict) -> Path:
         f.write("\n")
     fsync_dir(path.parent)
     return path
-
-
-def read_index(path: str | os.PathLike) -> dict:
-    """The validated index of a tile set (MapFormatError naming the problem otherwise)."""
-    path = Path(path)
-    try:
-        index = json.loads(path.read_text("utf-8"))
-    except FileNotFoundError:
-        raise MapFormatError(f"{path}: no such tile index") from None
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise MapFormatError(f"{path}: tile index is not valid UTF-8 JSON: {e}") from None
-    if not isinstance(index, dict) or index.get("format") != INDEX_FORMAT:
-        raise MapFormatError(f"{path}: not an imloc tile index (format must be {INDEX_FORMAT!r})")
-    if index.get("version") != INDEX_VERSION:
-        raise MapFormatError(f"{path}: unsupported tile index version {index.get('version')!r}")
-    tiles, sets, meta = index.get("tiles"), index.get("descriptor_sets"), index.get("meta")
-    if not isinstance(tiles, list) or not isinstance(sets, dict) or not isinstance(meta, dict):
-        raise MapFormatError(f"{path}: tile index lacks its tiles, descriptor sets or meta")
-    for k, t in enumerate(tiles):
-        try:
-            ok = (Path(t["file"]).name == t["file"] and type(t["images"]) is int and t["images"] >= 0
-                  and type(t["bytes"]) is int and np.isfinite(np.asarray(t["centers_min"], float)).all()
-                  and np.asarray(t["centers_min"], float).shape == (3,)
-                  and np.asarray(t["centers_max"], float).shape == (3,))
-        except (TypeError, KeyError, ValueError):
-            ok = False
-        if not ok:
-            raise MapFormatError(f"{path}: tile {k} of the index is malformed (file, images, bytes, centres)")
-    if sum(t["images"] for t in tiles) != index.get("num_images"):
-        raise MapFormatError(f"{path}: tile image counts do not add up to num_images")
-    return index
 
 
 def add_images(index_path: str | os.PathLike, images: Sequence[EncodedImage],

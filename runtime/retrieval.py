@@ -1,5 +1,6 @@
 """Image retrieval, torch-free: global descriptors from an exported `retrieval` graph, cosine top-K
-search over a map's stored descriptors, an optional pose-prior mask, and filling a map's descriptor set.
+search over a map's stored descriptors and an optional pose-prior mask (a map's descriptor set is filled by
+map packing: `imloc.maps.describe`).
 
 The resolution policy comes from the model's manifest entry (`config.resize`):
 `{"mode": "longest_side", "size": S, "multiple": M}` scales the longest side to S and rounds each side to
@@ -137,36 +138,3 @@ def retrieve(
     top = np.argpartition(-scores, k - 1)[:k] if k < len(index) else np.arange(len(index))
     top = top[np.argsort(-scores[top], kind="stable")]
     return index[top].astype(np.int64), scores[top].astype(np.float32)
-
-
-def compute_map_descriptors(
-    map_path: str | os.PathLike,
-    models_dir: str | os.PathLike,
-    name: str | None = None,
-    progress: bool = True,
-    providers=None,
-) -> str:
-    """Describe every image of a map (from its stored RGB) and store the set under the model's name,
-    in place (the container rewrites atomically, without re-encoding images). Returns the set's name."""
-    from imloc.maps.container import open_map
-    from tqdm import tqdm
-
-    retriever = Retriever(models_dir, name, providers=providers)
-    with open_map(map_path) as reader:
-        descs = np.zeros((len(reader.images), retriever.dim), dtype=np.float32)
-        for i in tqdm(range(len(reader.images)), desc=f"retrieval {retriever.name}", disable=not progress):
-            cam = reader.images[i].camera
-            descs[i] = retriever.describe(reader.rgb(i), original_size=(cam.width, cam.height))
-    return store_map_descriptors(map_path, retriever, descs)
-
-
-def store_map_descriptors(map_path: str | os.PathLike, retriever: Retriever, descs: np.ndarray) -> str:
-    """Store `descs [N, D]` (map image order) as the map's descriptor set of `retriever`'s model, in place and
-    atomically, with the record of what made them. Returns the set's name."""
-    from imloc.maps.container import MapWriter
-
-    writer = MapWriter.edit(map_path)
-    info = {"model": retriever.name, "resize": retriever.policy, "onnx_sha256": retriever.spec.get("sha256")}
-    writer.add_descriptor_set(retriever.name, descs, info=info)
-    writer.commit()
-    return retriever.name

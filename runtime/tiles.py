@@ -20,8 +20,9 @@ import numpy as np
 from imloc.core.config import merge_conf
 from imloc.core.errors import InputError, MapFormatError
 from imloc.core.geometry import Camera, camera_center
-from imloc.maps.container import MapImage, MapReader, open_map
-from imloc.maps.tiles import INDEX_FORMAT, read_index
+from imloc.runtime.mapfile.format import MapImage
+from imloc.runtime.mapfile.reader import MapReader, open_map
+from imloc.runtime.mapfile.tile_index import INDEX_FORMAT, read_index
 from imloc.runtime.matching import MapImageSource
 
 default_conf = {

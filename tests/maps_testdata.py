@@ -10,7 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 from imloc.core.geometry import Camera
-from imloc.maps.container import HEADER, RECORD, digest
+from imloc.runtime.mapfile.format import HEADER, RECORD, digest
 
 
 @dataclass

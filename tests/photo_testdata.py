@@ -3,7 +3,14 @@
 from pathlib import Path
 
 import numpy as np
-from imloc.maps.exif import EXIF_IFD, FOCAL_LENGTH, FOCAL_LENGTH_35MM, FOCAL_PLANE_UNIT, FOCAL_PLANE_X_RES, ORIENTATION
+from imloc.runtime.exif import (
+    EXIF_IFD,
+    FOCAL_LENGTH,
+    FOCAL_LENGTH_35MM,
+    FOCAL_PLANE_UNIT,
+    FOCAL_PLANE_X_RES,
+    ORIENTATION,
+)
 
 # stored pixels for each orientation tag, such that applying the tag gives the upright image back
 STORE = {1: lambda a: a, 3: lambda a: a[::-1, ::-1], 6: lambda a: np.rot90(a, 1), 8: lambda a: np.rot90(a, -1)}

@@ -134,7 +134,7 @@ def test_engine_choice_errors(monkeypatch):
 
 def test_ray_describes_the_map_like_the_local_engine(scene, ray_address, tmp_path, capsys):
     """Retrieval descriptors computed on the Ray actors (`maps.describe`) give the local engine's map, bit for bit."""
-    from imloc.maps.container import open_map
+    from imloc.runtime.mapfile.reader import open_map
 
     listing, models_dir, _ = scene
     opts = [*PACK, str(listing), "--format", "list", "--preset", "micro", "--depth", "sensor", "--models",

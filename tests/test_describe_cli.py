@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 from imloc.maps.builder import pack
-from imloc.maps.container import open_map
 from imloc.maps.presets import preset
 from imloc.maps.readers import read_dataset
+from imloc.runtime.mapfile.reader import open_map
 from imloc.runtime.retrieval import Retriever
 from imloc.tools.cli import main
 

@@ -8,6 +8,7 @@ from imloc.maps import codecs
 from imloc.maps.depth.densify import cell_medians, keypoints_to_grid
 from imloc.maps.depth.estimator import depth_grid_size
 from imloc.maps.depth.fusion import grid_to_pixels
+from imloc.runtime.mapfile.codecs import decode_depth
 
 
 def _plane(xy):
@@ -91,7 +92,7 @@ def test_grid_depth_is_stored_as_estimated(size):
     frame.load_image = lambda: np.zeros((480, 640, 3), np.uint8)
     enc = encode_frame(frame, MapSettings(rgb_size=64, quality=50, depth_size=size))
     assert enc.depth_size == (w, h)
-    stored = codecs.decode_depth(enc.depth, w, h, enc.depth_bits, enc.depth_range)
+    stored = decode_depth(enc.depth, w, h, enc.depth_bits, enc.depth_range)
     np.testing.assert_array_equal(stored > 0, clean > 0)
     Loader.depth_size = size // 2  # a grid of another depth size is refused, not resampled silently
     with pytest.raises(DatasetError, match="stored grid"):

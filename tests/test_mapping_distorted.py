@@ -9,11 +9,11 @@ import pytest
 from imloc.core.errors import InputError
 from imloc.core.geometry import Camera, pose_errors
 from imloc.maps.codecs import resize_depth
-from imloc.maps.container import open_map
 from imloc.maps.readers import read_dataset
 from imloc.maps.readers.base import Frame
 from imloc.maps.readers.listfile import write_list
 from imloc.maps.readers.undistort import undistort_dataset, undistort_frame
+from imloc.runtime.mapfile.reader import open_map
 from imloc.tools import synthetic
 from imloc.tools.cli import main
 

@@ -136,7 +136,7 @@ def test_triangulated_frames_stride_and_grid(room, models_dir, work):
 
 def test_pack_depth_triangulate_end_to_end(room, models_dir, work):
     from imloc.maps.codecs import resize_depth
-    from imloc.maps.container import open_map
+    from imloc.runtime.mapfile.reader import open_map
     from imloc.tools.cli import main
 
     folder, frames, depths = room
@@ -166,13 +166,14 @@ def _check_threshold_by_depth_source(path, models_dir):
     """The Localizer's RANSAC threshold follows the map's depth source unless the config sets one."""
     import shutil
 
-    from imloc.maps.container import MapWriter, open_map
+    from imloc.maps.writer import MapWriter
     from imloc.runtime.localizer import (
         DEFAULT_REPROJ_ERROR,
         FINAL_LOSS_SCALE_BY_DEPTH,
         REPROJ_ERROR_BY_DEPTH,
         Localizer,
     )
+    from imloc.runtime.mapfile.reader import open_map
     from imloc.runtime.pose import RansacOptions
     from imloc.tools.cli import main
 

@@ -3,7 +3,7 @@
 import json
 
 import pytest
-from imloc.maps import container as C
+from imloc.runtime.mapfile.reader import open_map
 from imloc.tools.cli import main
 
 
@@ -40,7 +40,7 @@ def test_pack_and_info(s50_nano, capsys):
     assert b["rgb"] + b["depth"] + b["descriptors"] + b["metadata"] == b["total"] == s50_nano.stat().st_size
     assert info["resolutions"]["rgb"] == [{"size": [420, 315], "count": 3}]  # nano = micro: RGB 420 px
     assert info["resolutions"]["depth"] == [{"size": [70, 52], "count": 3}]
-    with C.open_map(s50_nano) as m:
+    with open_map(s50_nano) as m:
         assert m.names == sorted(m.names)
         assert (m.depth(0) > 0).mean() > 0.5  # registered sensor depth survived
     rc, out, _ = run_cli(capsys, "info", s50_nano)

@@ -5,22 +5,23 @@ import pytest
 from imloc.core.errors import InputError, MapFormatError
 from imloc.core.geometry import Camera
 from imloc.maps import codecs
+from imloc.runtime.mapfile import codecs as decoding
 
 
 def log_uniform_depths(n=200_000, seed=0):
     rng = np.random.default_rng(seed)
-    d = np.exp(rng.uniform(np.log(codecs.DEPTH_MIN), np.log(codecs.DEPTH_MAX), n))
-    return np.concatenate([d, [codecs.DEPTH_MIN, codecs.DEPTH_MAX]]).astype(np.float32)
+    d = np.exp(rng.uniform(np.log(decoding.DEPTH_MIN), np.log(decoding.DEPTH_MAX), n))
+    return np.concatenate([d, [decoding.DEPTH_MIN, decoding.DEPTH_MAX]]).astype(np.float32)
 
 
 @pytest.mark.parametrize("bits, bound", [(8, 0.014), (7, 0.026)])
 def test_depth_quantisation_error_bound(bits, bound):
     d = log_uniform_depths()
-    back = codecs.dequantize_depth(codecs.quantize_depth(d, bits), bits)
+    back = decoding.dequantize_depth(codecs.quantize_depth(d, bits), bits)
     rel = np.abs(back - d) / d
     assert rel.max() <= bound
     # The bound is tight: half a log step (about 1.24 % at 8 bits) is reached, not undercut by luck.
-    step = np.log(codecs.DEPTH_MAX / codecs.DEPTH_MIN) / ((1 << bits) - 2)
+    step = np.log(decoding.DEPTH_MAX / decoding.DEPTH_MIN) / ((1 << bits) - 2)
     assert rel.max() > 0.9 * (np.exp(step / 2) - 1)
 
 
@@ -29,7 +30,7 @@ def test_depth_codes_invalid_and_clipped():
     codes = codecs.quantize_depth(d, 8)
     assert codes[0].tolist() == [0, 0, 0, 0]
     assert codes[1].tolist() == [1, 1, 255, 255]  # out-of-range valid depths are clipped into the range
-    back = codecs.dequantize_depth(codes, 8)
+    back = decoding.dequantize_depth(codes, 8)
     assert back[0].tolist() == [0.0] * 4
     assert back[1, 0] == pytest.approx(0.25) and back[1, 3] == pytest.approx(128.0)
 
@@ -42,12 +43,12 @@ def test_depth_blob_round_trip_is_lossless_on_codes(bits, own_range):
     d[rng.random(d.shape) < 0.2] = 0
     r = codecs.depth_range_of(d) if own_range else codecs.LEGACY_DEPTH_RANGE
     blob = codecs.encode_depth(d, bits, r)
-    back = codecs.decode_depth(blob, 53, 37, bits, r)
-    expected = codecs.dequantize_depth(codecs.quantize_depth(d, bits, r), bits, r)
+    back = decoding.decode_depth(blob, 53, 37, bits, r)
+    expected = decoding.dequantize_depth(codecs.quantize_depth(d, bits, r), bits, r)
     assert np.array_equal(back, expected)
     assert np.array_equal(back == 0, d == 0)
     with pytest.raises(MapFormatError):
-        codecs.decode_depth(blob, 52, 37, bits)  # size from the TOC disagrees with the blob
+        decoding.decode_depth(blob, 52, 37, bits)  # size from the TOC disagrees with the blob
 
 
 @pytest.mark.parametrize("scale", [1e-3, 0.01, 1.0, 1e3, 1e5])
@@ -59,7 +60,7 @@ def test_own_depth_range_never_clips_and_bounds_the_error(scale):
     lo, hi = codecs.depth_range_of(d)
     assert lo == d.min() and hi == d.max()
     for bits in (8, 16):
-        back = codecs.dequantize_depth(codecs.quantize_depth(d, bits, (lo, hi)), bits, (lo, hi))
+        back = decoding.dequantize_depth(codecs.quantize_depth(d, bits, (lo, hi)), bits, (lo, hi))
         rel = np.abs(back - d) / d
         bound = np.exp(np.log(hi / lo) / ((1 << bits) - 2) / 2) - 1
         assert rel.max() <= bound * 1.001 + 1e-6 and bound < 0.001
@@ -135,14 +136,14 @@ def test_rgb_round_trip_quality():
 
     rng = np.random.default_rng(4)
     img = cv2.GaussianBlur(rng.integers(0, 255, (60, 80, 3), dtype=np.uint8), (0, 0), 2)
-    hi = codecs.decode_rgb(codecs.encode_rgb(img, 90), 80, 60)
+    hi = decoding.decode_rgb(codecs.encode_rgb(img, 90), 80, 60)
     lo_blob = codecs.encode_rgb(img, 30)
-    lo = codecs.decode_rgb(lo_blob, 80, 60)
+    lo = decoding.decode_rgb(lo_blob, 80, 60)
     err_hi, err_lo = np.abs(hi.astype(int) - img).mean(), np.abs(lo.astype(int) - img).mean()
     assert err_hi < 3.0 and err_hi < err_lo
     assert len(lo_blob) < len(codecs.encode_rgb(img, 90))
     assert codecs.encode_rgb(img, 90) == codecs.encode_rgb(img, 90)  # deterministic
     with pytest.raises(MapFormatError):
-        codecs.decode_rgb(lo_blob[: len(lo_blob) // 2], 80, 60)
+        decoding.decode_rgb(lo_blob[: len(lo_blob) // 2], 80, 60)
     with pytest.raises(InputError):
         codecs.encode_rgb(img.astype(np.float32), 90)

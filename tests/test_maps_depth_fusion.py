@@ -115,7 +115,7 @@ def test_bench_accuracy_min_cossim_checks(seven_scenes, tmp_path, capsys):
 def test_pack_fused_on_7scenes(seven_scenes, models_dir, tmp_path):
     """`imloc pack --depth fused` on real data: the stored depth is the triangulated one where that exists
     and covers at least what either source covers alone (nano s50: 3 map images, all 20 as covisible views)."""
-    from imloc.maps.container import open_map
+    from imloc.runtime.mapfile.reader import open_map
 
     work = tmp_path / "tri.imloc.depth-work"
     maps = {}

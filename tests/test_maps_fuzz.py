@@ -5,8 +5,10 @@ import numpy as np
 import pytest
 from imloc.core.errors import MapFormatError
 from imloc.maps import builder
-from imloc.maps import container as C
 from imloc.maps.presets import MapSettings
+from imloc.maps.writer import add_descriptor_set
+from imloc.runtime.mapfile.format import RECORD
+from imloc.runtime.mapfile.reader import open_map
 from maps_testdata import make_frames, rewrite_toc
 
 
@@ -14,13 +16,13 @@ from maps_testdata import make_frames, rewrite_toc
 def original(tmp_path_factory):
     path = tmp_path_factory.mktemp("fuzz") / "orig.imloc"
     builder.pack(make_frames(4, seed=11), path, MapSettings(24, 70, 12), {"preset": "fuzz"}, workers=1, progress=False)
-    C.add_descriptor_set(path, "g", np.random.default_rng(0).normal(size=(4, 8)), {"model": "x"})
+    add_descriptor_set(path, "g", np.random.default_rng(0).normal(size=(4, 8)), {"model": "x"})
     return path.read_bytes(), content(path)
 
 
 def content(path):
     """Everything a map says, decoded and verified (raises MapFormatError on any problem)."""
-    with C.open_map(path) as m:
+    with open_map(path) as m:
         m.verify(decode=True)
         images = [(im.name, im.camera, im.R.tobytes(), im.t.tobytes(), im.rgb_size, im.depth_size) for im in m.images]
         pixels = [(m.rgb(i).tobytes(), m.depth(i).tobytes()) for i in range(len(m))]
@@ -62,21 +64,21 @@ def test_random_byte_mutations(original, tmp_path):
     assert outcomes["rejected"] > 300
 
 
-RECORD_FIELDS = [name for name in C.RECORD.names if name != "reserved"]
+RECORD_FIELDS = [name for name in RECORD.names if name != "reserved"]
 
 
 def edit_field(rng):
     field = RECORD_FIELDS[rng.integers(len(RECORD_FIELDS))]
-    shape = C.RECORD[field].shape
+    shape = RECORD[field].shape
     special = [0, 1, -1, 2**31, 2**32 - 1, 2**63, 2**64 - 1, 7, 255]
 
     def edit(records):
         r = records[int(rng.integers(len(records)))]
-        kind = C.RECORD[field].base.kind
+        kind = RECORD[field].base.kind
         if kind == "f":
             vals = rng.choice([np.nan, np.inf, -1e300, 0.0, -3.0, 1e9], size=shape or None)
         else:
-            info = np.iinfo(C.RECORD[field].base)
+            info = np.iinfo(RECORD[field].base)
             vals = np.array([v for v in special if info.min <= v <= info.max])
             vals = rng.choice(np.concatenate([vals, rng.integers(0, min(info.max, 2**62), 3)]), size=shape or None)
         with np.errstate(invalid="ignore"):  # out-of-range casts are part of the fuzzing

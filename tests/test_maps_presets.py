@@ -5,8 +5,8 @@ from dataclasses import replace
 import pytest
 from imloc.core.errors import InputError
 from imloc.maps import builder, presets
-from imloc.maps import container as C
 from imloc.maps.presets import MapSettings, parse_size
+from imloc.runtime.mapfile.reader import open_map
 from maps_testdata import make_frames
 
 
@@ -58,7 +58,7 @@ def test_budget_fits(tmp_path, frames):
     assert res.num_bytes == (tmp_path / "b.imloc").stat().st_size <= budget
     assert res.settings != presets.preset("full") and res.settings.stride == 1
     assert any("chose" in line for line in logs)
-    with C.open_map(res.path) as m:
+    with open_map(res.path) as m:
         m.verify(decode=True)
         assert m.preset == "budget" and m.settings["budget_bytes"] == budget
         assert m.settings["depth_size"] == res.settings.depth_size

@@ -66,18 +66,18 @@ def test_recall_on_7scenes_s25(models_dir, seven_scenes):
     assert recall["recall@1"] >= 0.9 and recall["recall@5"] >= 0.97
 
 
-def test_compute_map_descriptors_adds_a_set_in_place(models_dir, seven_scenes, tmp_path):
+def test_describe_map_adds_a_set_in_place(models_dir, seven_scenes, tmp_path):
     from imloc.maps.builder import pack
-    from imloc.maps.container import open_map
+    from imloc.maps.describe import describe_map
     from imloc.maps.presets import MapSettings
     from imloc.maps.readers.seven_scenes import read_7scenes
-    from imloc.runtime.retrieval import compute_map_descriptors
+    from imloc.runtime.mapfile.reader import open_map
 
     ds = read_7scenes(seven_scenes, "s50")
     frames = ds.mapping[:6]
     path = tmp_path / "small.imloc"
     pack(frames, path, MapSettings(rgb_size=280, quality=30, depth_size=70), workers=1, progress=False)
-    assert compute_map_descriptors(path, models_dir, progress=False) == DEFAULT_NAME
+    assert describe_map(path, models_dir, progress=False) == DEFAULT_NAME
     with open_map(path) as reader:
         assert reader.descriptor_sets == [DEFAULT_NAME]
         descs = reader.descriptors(DEFAULT_NAME)

@@ -100,8 +100,9 @@ def test_bad_queries(localizer, first_pass, tmp_path):
 
 
 def test_bad_maps_and_models(micro_map, models_dir, tmp_path):
-    from imloc.maps.container import MapWriter, open_map
+    from imloc.maps.writer import MapWriter
     from imloc.runtime.localizer import Localizer
+    from imloc.runtime.mapfile.reader import open_map
 
     with pytest.raises(MapFormatError, match="no descriptors for retrieval model 'netvlad'"):
         Localizer(micro_map, models_dir, {"retrieval": {"model": "netvlad"}})

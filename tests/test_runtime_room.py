@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from imloc.core.errors import InputError, MapFormatError
 from imloc.core.geometry import pose_errors
-from imloc.maps.exif import apply_orientation, camera_from_exif, exif_orientation
 from imloc.maps.readers import read_dataset
+from imloc.runtime.exif import apply_orientation, camera_from_exif, exif_orientation
 from imloc.runtime.images import read_image, read_query
 from imloc.runtime.localizer import Localizer
 from imloc.tools.cli import main

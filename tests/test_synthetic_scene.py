@@ -165,7 +165,7 @@ def test_list_dataset_round_trip(tmp_path):
 
 
 def test_imloc_pack_reads_the_folder(tmp_path):
-    from imloc.maps.container import open_map
+    from imloc.runtime.mapfile.reader import open_map
     from imloc.tools.cli import main
 
     path = synthetic.make_synthetic_scene(tmp_path / "s", seed=1, num_frames=8, size=(160, 120), conf=TINY,

@@ -11,10 +11,10 @@ import pytest
 from imloc.core.digest import sha256_file
 from imloc.core.errors import InputError, MapFormatError
 from imloc.core.geometry import camera_center
-from imloc.maps.container import open_map
 from imloc.maps.readers import read_dataset
 from imloc.maps.tiles import add_images, ground_axes, read_index, tile_map
 from imloc.runtime.localizer import Localizer, Prior
+from imloc.runtime.mapfile.reader import open_map
 from imloc.runtime.tiles import TileSet, is_tile_index
 from imloc.tools.cli import main
 
@@ -131,7 +131,7 @@ def test_lru_bound_and_lazy_open(tiled_room):
 
 
 def test_adding_images_rewrites_only_that_tile(room, tiled_room, tmp_path):
-    from imloc.maps.container import EncodedImage
+    from imloc.maps.writer import EncodedImage
 
     folder = tmp_path / "set"
     shutil.copytree(tiled_room.parent, folder)

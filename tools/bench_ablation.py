@@ -69,7 +69,7 @@ def parse_variants(items: list[str]) -> list[tuple[str, dict]]:
 
 def rgb_settings(path: Path) -> list:
     """What a map's stored RGB depends on (matches computed on one map hold for another with the same)."""
-    from imloc.maps.container import open_map
+    from imloc.runtime.mapfile.reader import open_map
 
     with open_map(path) as m:
         st = m.settings
@@ -105,9 +105,10 @@ def localize_cached(loc, matches: dict, queries: list) -> dict:
 
 def run(args: argparse.Namespace) -> int:
     from imloc.core.jsonio import emit_json
-    from imloc.maps.container import depth_source, open_map
     from imloc.maps.readers import read_dataset
     from imloc.runtime.localizer import Localizer
+    from imloc.runtime.mapfile.format import depth_source
+    from imloc.runtime.mapfile.reader import open_map
     from imloc.tools.evaluation.metrics import compute_errors, summarize
     from tqdm import tqdm
 

@@ -105,15 +105,15 @@ def _mapping_conf(args) -> dict:
 
 def _pack(frames, out: Path, preset_name: str, models: Path, quiet: bool, tag: str) -> None:
     from imloc.maps import builder
+    from imloc.maps.describe import describe_map
     from imloc.maps.presets import preset
-    from imloc.runtime.retrieval import compute_map_descriptors
 
     if out.is_file():
         return
     out.parent.mkdir(parents=True, exist_ok=True)
 
     def finalize(staging: Path) -> None:
-        compute_map_descriptors(staging, models, progress=not quiet)
+        describe_map(staging, models, progress=not quiet)
 
     builder.pack(frames, out, preset(preset_name), meta={"preset": preset_name, "created": {"depth": tag}},
                  progress=not quiet, finalize=finalize)

@@ -72,7 +72,7 @@ if args["limit_heap"]:
     from imloc.tools.cmd_localize import limit_heap_growth  # what `imloc localize` does first
     heap = limit_heap_growth()
 from imloc.core.geometry import Camera
-from imloc.maps.container import open_map
+from imloc.runtime.mapfile.reader import open_map
 from imloc.runtime.images import read_query
 from imloc.runtime.localizer import Localizer
 t1 = time.perf_counter()

@@ -15,8 +15,10 @@ import numpy as np
 from imloc.core.geometry import Camera
 from imloc.core.jsonio import emit_json
 from imloc.maps import codecs
-from imloc.maps.container import EncodedImage, MapWriter, open_map
 from imloc.maps.presets import preset
+from imloc.maps.writer import EncodedImage, MapWriter
+from imloc.runtime.mapfile.codecs import decode_depth, decode_rgb
+from imloc.runtime.mapfile.reader import open_map
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -74,14 +76,14 @@ def codec_costs(frames: list) -> dict:
             h, w = rgb.shape[:2]
             t_resize, _ = _ms(partial(codecs.resize_rgb, img, s.rgb_size))
             t_enc, blob = _ms(partial(codecs.encode_rgb, rgb, s.quality))
-            t_dec, _ = _ms(partial(codecs.decode_rgb, blob, w, h))
+            t_dec, _ = _ms(partial(decode_rgb, blob, w, h))
             bgr = rgb[..., ::-1].copy()
             t_jenc, (_, jpg) = _ms(partial(cv2.imencode, ".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, s.quality]))
             t_jdec, _ = _ms(partial(cv2.imdecode, jpg, cv2.IMREAD_COLOR))
             dw, dh = codecs.stored_size(depth.shape[1], depth.shape[0], s.depth_size)
             t_dres, small = _ms(partial(codecs.resize_depth, depth, dw, dh))
             t_denc, dblob = _ms(partial(codecs.encode_depth, small))
-            t_ddec, _ = _ms(partial(codecs.decode_depth, dblob, dw, dh))
+            t_ddec, _ = _ms(partial(decode_depth, dblob, dw, dh))
             codes = codecs.quantize_depth(small)
             png = cv2.imencode(".png", codes, [cv2.IMWRITE_PNG_COMPRESSION, 9])[1]
             rows.append([t_resize, t_enc, t_dec, len(blob), t_jenc, t_jdec, len(jpg),

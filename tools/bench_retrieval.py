@@ -9,7 +9,7 @@ single nearest counts) and the overlap of the top-5 with the oracle's top-5 (the
 the reference pipeline matches against).
 
 Map images are described as a map stores them when `--map-rgb-size N` is given (resized to N x N, then
-described at their original aspect, exactly as `compute_map_descriptors` does); otherwise from the originals.
+described at their original aspect, exactly as `imloc.maps.describe.describe_map` does); otherwise from the originals.
 """
 
 from __future__ import annotations

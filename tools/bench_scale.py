@@ -29,7 +29,7 @@ import numpy as np
 from imloc.core.geometry import Camera
 from imloc.core.jsonio import emit_json
 from imloc.maps import codecs
-from imloc.maps.container import EncodedImage, MapWriter
+from imloc.maps.writer import EncodedImage, MapWriter
 
 DIM = 640  # the shipped retrieval model's descriptor size (xfeat_gem_pyr)
 SET = "synthetic"
@@ -133,7 +133,7 @@ def rss(key="VmRSS:"):
     for line in open("/proc/self/status"):
         if line.startswith(key):
             return int(line.split()[1]) * 1024
-from imloc.maps.container import open_map
+from imloc.runtime.mapfile.reader import open_map
 before, anon = rss(), rss("RssAnon:")
 t = time.perf_counter()
 m = open_map(sys.argv[1])
@@ -168,8 +168,8 @@ def _median_s(fn, queries) -> float:
 
 
 def measure_retrieval(path: Path, n: int, spacing: float, num_queries: int, backends: list[str]) -> dict:
-    from imloc.maps.container import open_map
     from imloc.runtime import search
+    from imloc.runtime.mapfile.reader import open_map
 
     side = np.sqrt(n) * spacing
     qxy = np.random.default_rng(11).uniform(0, side, (num_queries, 2))

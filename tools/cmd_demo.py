@@ -171,15 +171,16 @@ def pack_map(scene_list: Path, out: Path, preset: str) -> Path:
 
 
 def ensure_descriptors(map_path: Path, models_dir: Path, device: str) -> None:
-    from imloc.maps.container import open_map
+    from imloc.maps.describe import describe_map
     from imloc.runtime import retrieval
     from imloc.runtime.manifest import read_manifest
+    from imloc.runtime.mapfile.reader import open_map
 
     with open_map(map_path) as reader:
         have = set(reader.descriptor_sets)
     name = retrieval.default_retrieval_name(read_manifest(models_dir))
     if name not in have:
-        retrieval.compute_map_descriptors(map_path, models_dir, name, progress=True, providers=device)
+        describe_map(map_path, models_dir, name, progress=True, providers=device)
 
 
 def select_queries(scene_list: Path, num: int, out: Path):
@@ -252,7 +253,7 @@ def evaluate(runs: dict, result_files: dict, queries, maps: dict, conf: dict) ->
 
 
 def _num_images(path: Path) -> int:
-    from imloc.maps.container import open_map
+    from imloc.runtime.mapfile.reader import open_map
 
     with open_map(path) as reader:
         return len(reader.images)

@@ -21,12 +21,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from imloc.maps.describe import describe_map
     from imloc.runtime.models import select_providers
-    from imloc.runtime.retrieval import compute_map_descriptors
 
     if not Path(args.map).is_file():
         raise InputError(f"map file {args.map} not found")
-    name = compute_map_descriptors(
+    name = describe_map(
         args.map, args.models, name=args.retrieval, progress=not args.quiet, providers=select_providers(args.device)
     )
     print(f"stored descriptor set {name!r} in {args.map}")

@@ -146,7 +146,7 @@ def calibration_images(source: str | os.PathLike, fmt: str = "auto", split: str 
     mapping frames (`imloc.maps.readers.read_dataset`), at most `max_images`, evenly spread."""
     source = Path(source)
     if source.suffix == ".imloc":
-        from imloc.maps.container import open_map
+        from imloc.runtime.mapfile.reader import open_map
 
         with open_map(source) as reader:
             keep = _spread(len(reader.images), max_images)

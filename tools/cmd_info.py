@@ -6,8 +6,9 @@ import argparse
 
 import numpy as np
 from imloc.core.jsonio import emit_json
-from imloc.maps.container import FORMAT_VERSION, open_map
 from imloc.maps.presets import format_size
+from imloc.runtime.mapfile.format import FORMAT_VERSION
+from imloc.runtime.mapfile.reader import open_map
 
 
 def register(sub: argparse._SubParsersAction) -> None:

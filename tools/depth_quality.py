@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 from imloc.core.errors import InputError
 from imloc.maps import codecs
+from imloc.runtime.mapfile.codecs import dequantize_depth
 
 BAND_FACTORS = (0.71, 0.84, 1.0, 1.19, 1.41)  # band edges relative to the scene's median depth (2^(k/4))
 ERROR_STEPS = (0.01, 0.02, 0.05)
@@ -298,4 +299,4 @@ def covisibility_check(frames, refs: dict[int, np.ndarray], conf: dict, ranges: 
 def _stored(depth: np.ndarray) -> np.ndarray:
     """`depth` after the map's 8-bit log codes over its own range (`codecs.stored_depth_range`, as the builder)."""
     r = codecs.stored_depth_range(depth, "image")
-    return codecs.dequantize_depth(codecs.quantize_depth(depth, 8, r), 8, r)
+    return dequantize_depth(codecs.quantize_depth(depth, 8, r), 8, r)

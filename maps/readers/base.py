@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 from imloc.core.errors import DatasetError
 from imloc.core.geometry import Camera, qvec_to_rotmat
-from imloc.maps.exif import apply_orientation, displayed_size, exif_orientation
+from imloc.runtime.exif import apply_orientation, displayed_size, exif_orientation
 
 
 @dataclass

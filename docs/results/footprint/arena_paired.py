@@ -4,7 +4,7 @@ from imloc.tools.cmd_localize import limit_heap_growth
 print("heap limited", limit_heap_growth())
 import onnxruntime as ort
 from imloc.runtime.manifest import session_options
-from imloc.maps.container import open_map
+from imloc.runtime.mapfile.reader import open_map
 from imloc.runtime.images import resize_image, to_tensor
 r = open_map("/work/main/out/ba/maps/7scenes-redkitchen-s25-micro-triangulate.imloc")
 x = to_tensor(resize_image(r.rgb(5), 640, 480))

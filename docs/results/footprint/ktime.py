@@ -6,7 +6,7 @@ import sys
 
 import numpy as np
 import onnxruntime as ort
-from imloc.maps.container import open_map
+from imloc.runtime.mapfile.reader import open_map
 from imloc.runtime.images import resize_image, to_tensor
 
 r = open_map('/work/main/out/ba/maps/7scenes-redkitchen-s25-micro-triangulate.imloc')

@@ -5,7 +5,7 @@ import sys
 import time
 
 import numpy as np
-from imloc.maps.container import open_map
+from imloc.runtime.mapfile.reader import open_map
 from imloc.runtime.images import resize_image, to_tensor
 from imloc.runtime.models import load_model
 

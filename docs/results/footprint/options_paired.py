@@ -4,7 +4,7 @@ patterns), interleaved in one process: options_paired.py THREADS."""
 import sys, time
 import numpy as np
 import onnxruntime as ort
-from imloc.maps.container import open_map
+from imloc.runtime.mapfile.reader import open_map
 from imloc.runtime.images import resize_image, to_tensor
 from imloc.runtime.models import session_options
 
