@@ -118,10 +118,10 @@ def test_p3p_kernel_matches_numpy_solver(cl_kernels):
     n = len(x)
     data = Correspondences(x, scene.points3d, np.ones(n), np.full(n, 5e-4), np.eye(3)[None], np.zeros((1, 3)),
                            [slice(0, n)])
-    samples = draw_samples(np.random.default_rng(0), n, 2000)
+    samples = draw_samples(np.random.default_rng(0), n, 2000, AbsolutePoseEstimator.sample_size)
     samples[:5, 2] = samples[:5, 1]  # a few degenerate samples (a repeated point): no solution either way
-    R_np, t_np = AbsolutePoseEstimator(data).generate(samples)
-    R_cl, t_cl = AbsolutePoseEstimator(data, cl_kernels.p3p).generate(samples)
+    R_np, t_np = AbsolutePoseEstimator(data, backends.NUMPY).generate(samples)
+    R_cl, t_cl = AbsolutePoseEstimator(data, cl_kernels).generate(samples)
     assert R_np.shape == R_cl.shape and len(R_np) > 2000
     np.testing.assert_allclose(R_cl, R_np, atol=1e-9)
     np.testing.assert_allclose(t_cl, t_np, atol=1e-9)

@@ -166,9 +166,9 @@ def test_options_from_dict_and_required_iterations():
     opt = RansacOptions.from_dict({"max_reproj_error": 8.0, "seed": 3})
     assert opt.max_reproj_error == 8.0 and opt.to_dict()["seed"] == 3
     # PoseLib's rule: mult * log(1 - p) / log(1 - w^3).
-    assert required_iterations(0.5, opt) == pytest.approx(3 * np.log(1e-4) / np.log(1 - 0.125))
-    assert required_iterations(1.0, opt) == 0
-    assert required_iterations(0.0, opt) == float("inf")
+    assert required_iterations(0.5, opt, 3) == pytest.approx(3 * np.log(1e-4) / np.log(1 - 0.125))
+    assert required_iterations(1.0, opt, 3) == 0
+    assert required_iterations(0.0, opt, 3) == float("inf")
 
 
 def _exact_data(n=400, seed=12):
@@ -233,3 +233,31 @@ def test_weighted_sampling_needs_fewer_samples():
     again = estimate_absolute_pose(scene.points2d, scene.points3d, CAMERA, scene.weights,
                                    RansacOptions(weighted_sampling=True))
     np.testing.assert_array_equal(again.R, ws.R)
+
+
+def test_the_loop_draws_the_estimators_sample_size(monkeypatch):
+    """The loop is generic over estimators (PoseLib's shape): it draws `estimator.sample_size` points per sample;
+    here a 4-point estimator that solves P3P on the first three finds the pose as well."""
+    import imloc.runtime.pose.api as api
+    from imloc.runtime.pose import backends
+    from imloc.runtime.pose.estimators import AbsolutePoseEstimator
+    from imloc.runtime.pose.ransac import run_ransac
+
+    scene = make_scene(600, 0.3, seed=21)
+    seen, widths = [], []
+    real_run = api.run_ransac
+    monkeypatch.setattr(api, "run_ransac", lambda est, *a: seen.append(est.data) or real_run(est, *a))
+    three = estimate_absolute_pose(scene.points2d, scene.points3d, scene.camera)
+
+    class FourPoint(AbsolutePoseEstimator):
+        sample_size = 4
+
+        def generate(self, samples):
+            widths.append(samples.shape[1])
+            assert all(len(set(s)) == 4 for s in samples.tolist())  # distinct points in every sample
+            return super().generate(samples[:, :3])
+
+    four = run_ransac(FourPoint(seen[0], backends.NUMPY), RansacOptions(), backends.NUMPY)
+    assert set(widths) == {4} and four.status == three.status == "ok"
+    dr = np.degrees(np.arccos(np.clip((np.trace(four.R.T @ scene.R) - 1) / 2, -1, 1)))
+    assert dr < 0.1 and abs(int(four.inliers.sum()) - int(three.inliers.sum())) < 10

@@ -14,7 +14,7 @@ from imloc.runtime.pose.blas_threads import single_threaded_blas
 from imloc.runtime.pose.data import Correspondences
 from imloc.runtime.pose.estimators import AbsolutePoseEstimator, GeneralizedAbsolutePoseEstimator
 from imloc.runtime.pose.options import PoseResult, RansacOptions
-from imloc.runtime.pose.ransac import run_ransac
+from imloc.runtime.pose.ransac import refine_from_pose, run_ransac
 from imloc.runtime.status import Status
 
 MIN_CORRESPONDENCES = 4
@@ -137,10 +137,9 @@ def _estimate(points2d_list, points3d_list, cameras, rig_poses, weights, options
         R0, t0 = _rig_pose(initial, 0, "initial pose")
         initial = (R0, t0 + R0 @ origin)  # into the centred frame: R (X' + o) + t
     if not sampling:
-        from imloc.runtime.pose.ransac import refine_from_pose
-
+        kernels = get_kernels("numpy" if backend == "poselib" else backend)
         with single_threaded_blas():
-            res = refine_from_pose(data, initial, opt, get_kernels("numpy" if backend == "poselib" else backend))
+            res = refine_from_pose(AbsolutePoseEstimator(data, kernels), initial, opt, kernels)
     elif backend == "poselib":
         from imloc.runtime.pose.poselib_backend import estimate_with_poselib
 
@@ -148,10 +147,7 @@ def _estimate(points2d_list, points3d_list, cameras, rig_poses, weights, options
         res = estimate_with_poselib(p2, Xs, Ks, [(cam_R[k], cam_t[k]) for k in range(n_cams)], opt, generalized)
     else:
         kernels = get_kernels(backend)
-        if generalized:
-            estimator = GeneralizedAbsolutePoseEstimator(data)
-        else:
-            estimator = AbsolutePoseEstimator(data, kernels.p3p)
+        estimator = GeneralizedAbsolutePoseEstimator(data) if generalized else AbsolutePoseEstimator(data, kernels)
         with single_threaded_blas():
             res = run_ransac(estimator, opt, kernels, initial)
     if res.t is not None:

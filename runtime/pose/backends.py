@@ -1,35 +1,16 @@
-"""Compute backends of the robust loop. A backend is three functions with the meaning of those in
-`numpy_kernels` (score_hypotheses, squared_residuals, normal_equations); the loop itself is shared.
-`poselib` is not a backend of this loop but a reference estimator behind the same public interface."""
+"""Compute backends of the robust loop: each is a `kernels.Kernels` (numpy's, OpenCL's); the loop itself is
+shared. `poselib` is not a backend of this loop but a reference estimator behind the same public interface."""
 
 from __future__ import annotations
 
 import warnings
-from collections.abc import Callable
-from dataclasses import dataclass
 
 from imloc.core.errors import InputError
 from imloc.runtime.pose import numpy_kernels
+from imloc.runtime.pose.kernels import Kernels
 
 BACKENDS = ("numpy", "opencl", "poselib")
-
-
-@dataclass(frozen=True)
-class Kernels:
-    """score_hypotheses(R [M,3,3], t [M,3], data, rows=None) -> (score [M], inlier count [M]);
-    squared_residuals(R, t, data) -> r2 [N]; normal_equations(R, t, data, loss, scale2) -> (cost, H, g)."""
-
-    name: str
-    score_hypotheses: Callable
-    squared_residuals: Callable
-    normal_equations: Callable
-    # Optional P3P on the device: p3p(samples [B, 3], data) -> (R [M, 3, 3], t [M, 3]) of the valid solutions,
-    # in the order of p3p.py (sample-major, 4 slots each). None: numpy's solver.
-    p3p: Callable | None = None
-
-
-NUMPY = Kernels("numpy", numpy_kernels.score_hypotheses, numpy_kernels.squared_residuals,
-                numpy_kernels.normal_equations)
+NUMPY = numpy_kernels.KERNELS
 _opencl_kernels: Kernels | None = None
 _opencl_warned = False
 

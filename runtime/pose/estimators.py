@@ -1,50 +1,51 @@
-"""Estimators for the robust loop: they draw minimal samples and turn them into pose hypotheses.
-Scoring and refinement are shared (they only need `Correspondences`), so an estimator is just
-its data and its minimal solver, as in PoseLib's design."""
+"""Estimators for the robust loop (PoseLib's shape): each carries its data, its minimal sample size and its
+minimal solver, and turns minimal samples into pose hypotheses. Scoring and refinement are the backend's
+(`kernels.Kernels`, on `Correspondences`), so the loop never knows which estimator or backend it runs."""
 
 from __future__ import annotations
 
 import numpy as np
 from imloc.runtime.pose.data import Correspondences
 from imloc.runtime.pose.gp3p import gp3p
-from imloc.runtime.pose.p3p import p3p
-
-SAMPLE_SIZE = 3
+from imloc.runtime.pose.kernels import Kernels
 
 
-def draw_samples(rng: np.random.Generator, n: int, count: int, p: np.ndarray | None = None) -> np.ndarray:
-    """`count` minimal samples of 3 distinct indices in [0, n): [count, 3]; drawn with probabilities p if given."""
+def draw_samples(rng: np.random.Generator, n: int, count: int, sample_size: int,
+                 p: np.ndarray | None = None) -> np.ndarray:
+    """`count` minimal samples of `sample_size` distinct indices in [0, n): [count, sample_size]; drawn with
+    probabilities p if given."""
 
     def draw(size):
         return rng.integers(0, n, size=size) if p is None else rng.choice(n, size=size, p=p)
 
-    s = draw((count, SAMPLE_SIZE))
+    s = draw((count, sample_size))
     for _ in range(1000):
-        dup = (s[:, 0] == s[:, 1]) | (s[:, 0] == s[:, 2]) | (s[:, 1] == s[:, 2])
+        ordered = np.sort(s, axis=1)
+        dup = (ordered[:, 1:] == ordered[:, :-1]).any(axis=1)
         if not dup.any():
             return s
-        s[dup] = draw((int(dup.sum()), SAMPLE_SIZE))
-    return s[~dup]  # only with (almost) all probability mass on fewer than 3 points
+        s[dup] = draw((int(dup.sum()), sample_size))
+    return s[~dup]  # only with (almost) all probability mass on fewer than sample_size points
 
 
 class AbsolutePoseEstimator:
-    """One pinhole camera: P3P (Lambda Twist) on focal-normalised points."""
+    """One pinhole camera: P3P (Lambda Twist) on focal-normalised points, solved by the backend's kernel."""
 
-    def __init__(self, data: Correspondences, device_p3p=None):
+    sample_size = 3
+
+    def __init__(self, data: Correspondences, kernels: Kernels):
         self.data = data
-        self.bearings = np.concatenate([data.x, np.ones((len(data), 1))], axis=1)
-        self.device_p3p = device_p3p  # a backend's P3P on its own copy of the points (same solutions)
+        self.solve = kernels.p3p
 
     def generate(self, samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """samples [B, 3] -> every valid hypothesis R [M, 3, 3], t [M, 3]."""
-        if self.device_p3p is not None:
-            return self.device_p3p(samples, self.data)
-        R, t, valid = p3p(self.bearings[samples], self.data.X[samples])
-        return R[valid], t[valid]
+        return self.solve(samples, self.data)
 
 
 class GeneralizedAbsolutePoseEstimator:
     """A calibrated camera rig: gP3P on rays (origin, direction) expressed in the rig frame."""
+
+    sample_size = 3
 
     def __init__(self, data: Correspondences):
         self.data = data

@@ -1,12 +1,14 @@
-"""The numpy compute kernels of the robust loop: hypothesis scoring, residuals and normal equations.
+"""The numpy compute kernels of the robust loop: hypothesis scoring, residuals, normal equations and P3P.
 
-Every backend implements these three functions with the same meaning (see `backends.py`).
+Every backend implements these functions with the same meaning (`kernels.Kernels`).
 """
 
 from __future__ import annotations
 
 import numpy as np
 from imloc.runtime.pose.data import Correspondences
+from imloc.runtime.pose.kernels import Kernels
+from imloc.runtime.pose.p3p import p3p as p3p_solver
 
 # Hypothesis chunk so that one [3 * chunk, n] block (2 MB) stays in cache: measured 1.5x faster than 16 MB.
 _BLOCK_ELEMENTS = 250_000
@@ -151,3 +153,15 @@ def normal_equations(
         H += HH[:6, :6] + HH[6:, 6:]
         g += Jw[:, :6].T @ rx + Jw[:, 6:].T @ ry
     return cost, H, g
+
+
+def p3p(samples: np.ndarray, data: Correspondences) -> tuple[np.ndarray, np.ndarray]:
+    """Every valid P3P (Lambda Twist) solution of minimal samples [B, 3]: R [M, 3, 3], t [M, 3]."""
+    bearings = data.__dict__.get("_np_bearings")
+    if bearings is None:  # cached per data: the loop solves many batches on the same points
+        bearings = data.__dict__["_np_bearings"] = np.concatenate([data.x, np.ones((len(data), 1))], axis=1)
+    R, t, valid = p3p_solver(bearings[samples], data.X[samples])
+    return R[valid], t[valid]
+
+
+KERNELS = Kernels("numpy", score_hypotheses, squared_residuals, normal_equations, p3p)

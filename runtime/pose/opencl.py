@@ -7,8 +7,8 @@ from __future__ import annotations
 from importlib import resources
 
 import numpy as np
-from imloc.runtime.pose.backends import Kernels
 from imloc.runtime.pose.data import Correspondences
+from imloc.runtime.pose.kernels import Kernels
 
 _TRIU = np.triu_indices(6)
 _CHUNK = 256  # points per work-item

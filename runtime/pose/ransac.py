@@ -9,17 +9,18 @@ import math
 import time
 
 import numpy as np
-from imloc.runtime.pose.backends import Kernels
 from imloc.runtime.pose.data import Correspondences
-from imloc.runtime.pose.estimators import SAMPLE_SIZE, draw_samples
+from imloc.runtime.pose.estimators import draw_samples
+from imloc.runtime.pose.kernels import Kernels
 from imloc.runtime.pose.options import PoseResult, RansacOptions
 from imloc.runtime.pose.refine import refine_pose
 from imloc.runtime.status import Status
 
 
-def required_iterations(inlier_ratio: float, opt: RansacOptions) -> float:
-    """Samples needed so that an all-inlier sample was drawn with probability success_prob (PoseLib rule)."""
-    p_good = inlier_ratio**SAMPLE_SIZE
+def required_iterations(inlier_ratio: float, opt: RansacOptions, sample_size: int) -> float:
+    """Samples of `sample_size` points needed so that an all-inlier one was drawn with probability success_prob
+    (PoseLib rule)."""
+    p_good = inlier_ratio**sample_size
     if p_good >= 1.0:
         return 0.0
     if p_good <= 0.0:
@@ -47,11 +48,13 @@ def _local_optimisation(R, t, score, count, sub: Correspondences, opt: RansacOpt
 
 
 def run_ransac(estimator, opt: RansacOptions, kernels: Kernels, initial: tuple | None = None) -> PoseResult:
-    """Robust pose of `estimator.data` (a `Correspondences`). The estimator provides `generate(samples)`.
+    """Robust pose of `estimator.data` (a `Correspondences`). The estimator provides `sample_size` and
+    `generate(samples)`; scoring and refinement are the kernels'.
     `initial` (R [3, 3], t [3]), in the data's frame: scored (and locally optimised) before any sample."""
     t_start = time.perf_counter()
     timings = {"solve": 0.0, "score": 0.0, "lo": 0.0, "final": 0.0}
     data: Correspondences = estimator.data
+    sample_size = estimator.sample_size
     n = len(data)
     rng = np.random.default_rng(opt.seed)
     sub = _scoring_subset(data, opt, rng)
@@ -71,13 +74,13 @@ def run_ransac(estimator, opt: RansacOptions, kernels: Kernels, initial: tuple |
         if opt.lo_iterations > 0:
             best_R, best_t, best_score, best_count = _local_optimisation(best_R, best_t, best_score, best_count,
                                                                          sub, opt, kernels)
-        needed = _needed(best_R, best_t, best_count, sub, opt, kernels)
+        needed = _needed(best_R, best_t, best_count, sub, opt, kernels, sample_size)
         timings["lo"] += time.perf_counter() - t0
     while iterations < opt.max_iterations:
         count = min(opt.batch_size, opt.max_iterations - iterations)
         if iterations >= opt.min_iterations:
             count = min(count, max(1, math.ceil(needed - iterations)))
-        samples = draw_samples(rng, n, count, sample_p)
+        samples = draw_samples(rng, n, count, sample_size, sample_p)
         iterations += count
         t0 = time.perf_counter()
         R, t = estimator.generate(samples)
@@ -104,38 +107,39 @@ def run_ransac(estimator, opt: RansacOptions, kernels: Kernels, initial: tuple |
                 best_R, best_t, best_score, best_count = _local_optimisation(best_R, best_t, best_score,
                                                                              best_count, sub, opt, kernels)
                 timings["lo"] += time.perf_counter() - t0
-            needed = _needed(best_R, best_t, best_count, sub, opt, kernels)
+            needed = _needed(best_R, best_t, best_count, sub, opt, kernels, sample_size)
         if iterations >= max(opt.min_iterations, needed):
             break
-    return _finish(best_R, best_t, best_score, data, sub, opt, kernels, timings, iterations, t_start)
+    return _finish(best_R, best_t, best_score, estimator, sub, opt, kernels, timings, iterations, t_start)
 
 
-def refine_from_pose(data: Correspondences, initial: tuple, opt: RansacOptions, kernels: Kernels,
+def refine_from_pose(estimator, initial: tuple, opt: RansacOptions, kernels: Kernels,
                      scales: tuple[float, ...] = (4.0, 2.0, 1.0)) -> PoseResult:
     """No sampling: the truncated-loss local optimisation from `initial` (R, t), with the inlier threshold
     shrinking through `scales` (a prediction a few thresholds off still pulls in), then the final stage.
     A wrong prediction ends in too few inliers (status no_consensus), for the caller to fall back."""
     t_start = time.perf_counter()
     timings = {"solve": 0.0, "score": 0.0, "lo": 0.0, "final": 0.0}
-    sub = _scoring_subset(data, opt, np.random.default_rng(opt.seed))
+    sub = _scoring_subset(estimator.data, opt, np.random.default_rng(opt.seed))
     R0, t0_ = (np.asarray(v, dtype=np.float64) for v in initial)
     t0 = time.perf_counter()
     s0, c0 = kernels.score_hypotheses(R0[None], t0_[None], sub)
     R, t, score, _ = _local_optimisation(R0, t0_, float(s0[0]), int(c0[0]), sub, opt, kernels, scales)
     timings["lo"] = time.perf_counter() - t0
-    return _finish(R, t, score, data, sub, opt, kernels, timings, 0, t_start)
+    return _finish(R, t, score, estimator, sub, opt, kernels, timings, 0, t_start)
 
 
-def _needed(R, t, count: int, sub: Correspondences, opt: RansacOptions, kernels: Kernels) -> float:
+def _needed(R, t, count: int, sub: Correspondences, opt: RansacOptions, kernels: Kernels, sample_size: int) -> float:
     if opt.weighted_sampling:
         inl = kernels.squared_residuals(R, t, sub) < sub.thr2
-        return required_iterations(float(sub.w[inl].sum() / sub.w.sum()), opt)
-    return required_iterations(count / len(sub), opt)
+        return required_iterations(float(sub.w[inl].sum() / sub.w.sum()), opt, sample_size)
+    return required_iterations(count / len(sub), opt, sample_size)
 
 
-def _finish(best_R, best_t, best_score: float, data: Correspondences, sub: Correspondences, opt: RansacOptions,
+def _finish(best_R, best_t, best_score: float, estimator, sub: Correspondences, opt: RansacOptions,
             kernels: Kernels, timings: dict, iterations: int, t_start: float) -> PoseResult:
     """Final Cauchy refinement on all inliers of the best model and the verdict."""
+    data: Correspondences = estimator.data
     n = len(data)
 
     def result(status: Status, R=None, t=None, inliers=None, score=math.inf) -> PoseResult:
@@ -158,6 +162,6 @@ def _finish(best_R, best_t, best_score: float, data: Correspondences, sub: Corre
         inliers = kernels.squared_residuals(best_R, best_t, data) < data.thr2
         best_score = float(kernels.score_hypotheses(best_R[None], best_t[None], sub)[0][0])
     timings["final"] = time.perf_counter() - t0
-    if inliers.sum() < max(opt.min_inliers, SAMPLE_SIZE + 1):
+    if inliers.sum() < max(opt.min_inliers, estimator.sample_size + 1):
         return result(Status.NO_CONSENSUS, inliers=inliers, score=best_score)
     return result(Status.OK, best_R, best_t, inliers, best_score)
