@@ -30,6 +30,7 @@ from imloc.core.config import merge_conf
 from imloc.core.digest import sha256_file
 from imloc.core.errors import InputError, ModelError
 from imloc.runtime.manifest import read_manifest, update_manifest
+from imloc.runtime.models import is_multi_graph
 
 default_conf = {
     "format": "qdq",  # qdq | qoperator: QuantizeLinear/DequantizeLinear pairs, or QLinearConv operators
@@ -136,7 +137,7 @@ def quantize_model(models_dir: str | os.PathLike, name: str, images: list[tuple[
         raise ModelError(f"models folder {models_dir} has no model {name!r} to quantize (export it first)")
     if entry.get("precision", "fp32") != "fp32":
         raise ModelError(f"model {name!r} is {entry['precision']}; int8 quantization starts from an fp32 graph")
-    if "parts" in entry.get("config", {}):
+    if is_multi_graph(entry):
         raise ModelError(f"model {name!r} is a multi-graph matcher; int8 covers extractors and retrieval models")
     size_of = input_size_fn(entry)
     src = models_dir / entry["file"]

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from imloc.core.errors import InputError, ModelError
 from imloc.runtime.manifest import read_manifest
-from imloc.runtime.models import OnnxModel
+from imloc.runtime.sessions import OnnxModel
 
 
 def confidence_threshold(layer_index: int, n_layers: int) -> np.float32:

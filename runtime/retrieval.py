@@ -18,7 +18,7 @@ import numpy as np
 from imloc.core.errors import InputError, ModelError
 from imloc.runtime.images import resize_image, to_rgb8, to_tensor
 from imloc.runtime.manifest import read_manifest
-from imloc.runtime.models import PROVIDERS, OnnxModel
+from imloc.runtime.sessions import PROVIDERS, OnnxModel
 
 
 def policy_size(policy: dict, width: int, height: int) -> tuple[int, int]:

@@ -11,7 +11,7 @@ from imloc.export.onnx_export import export_model
 from imloc.export.parity import ReferenceMatcher, compare_matcher, load_rgb, to_input
 from imloc.runtime.lightglue_adaptive import AdaptiveLightGlue, confidence_threshold
 from imloc.runtime.manifest import read_manifest
-from imloc.runtime.models import open_session
+from imloc.runtime.sessions import open_session
 
 FRAMES = ("frame-000000", "frame-000012")
 NAMES = {"lightglue_adaptive": ("lightglue", "disk"), "lighterglue_adaptive": ("lighterglue", "xfeat")}

@@ -15,7 +15,7 @@ from imloc.export.parity import (
     to_input,
 )
 from imloc.runtime.manifest import read_manifest
-from imloc.runtime.models import open_session
+from imloc.runtime.sessions import open_session
 
 FRAMES = ("frame-000000", "frame-000012")
 EXTRACTORS = {"xfeat": ReferenceXFeat, "disk": ReferenceDISK}

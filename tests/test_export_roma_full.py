@@ -26,7 +26,7 @@ from imloc.export.models.roma_export import (  # noqa: E402
     float64_report,
     run_ort,
 )
-from imloc.runtime.models import create_session  # noqa: E402
+from imloc.runtime.sessions import create_session  # noqa: E402
 from roma_helpers import load_frames, random_state  # noqa: E402
 
 REDUCED = {

@@ -19,7 +19,7 @@ from imloc.export.models.roma_export import (  # noqa: E402
     run_ort,
 )
 from imloc.export.models.tiny_roma import build_tiny_roma, load_tiny_roma  # noqa: E402
-from imloc.runtime.models import create_session  # noqa: E402
+from imloc.runtime.sessions import create_session  # noqa: E402
 from roma_helpers import load_frames, random_state  # noqa: E402
 
 

@@ -5,7 +5,7 @@ import pytest
 from imloc.export.onnx_export import export_model
 from imloc.export.parity import ReferenceXFeatStar, compare_match_sets, load_rgb, onnx_xfeat_star, to_input
 from imloc.runtime.manifest import read_manifest
-from imloc.runtime.models import open_session
+from imloc.runtime.sessions import open_session
 
 pytestmark = pytest.mark.slow  # two more exports and a torch XFeat* run: ~30 s on 2 cores
 

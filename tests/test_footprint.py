@@ -61,7 +61,7 @@ def test_help_still_lists_every_command(capsys):
 
 
 def test_optimised_graph_cache_gives_the_same_outputs(models_dir, tmp_path, monkeypatch):
-    from imloc.runtime.models import create_session, optimized_graph_cache
+    from imloc.runtime.sessions import create_session, optimized_graph_cache
 
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     graph = models_dir / "xfeat.onnx"

@@ -453,7 +453,7 @@ def test_pack_pool_not_forked_once_an_onnx_session_is_open(tmp_path):
     onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), str(path))
     code = (
         "import sys; from imloc.core.parallel import fork_pool_is_safe; print(fork_pool_is_safe());"
-        "from imloc.runtime.models import OnnxModel; OnnxModel(sys.argv[1], threads=1);"
+        "from imloc.runtime.sessions import OnnxModel; OnnxModel(sys.argv[1], threads=1);"
         "print(fork_pool_is_safe())"
     )
     out = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True)

@@ -34,7 +34,7 @@ def test_sessions_flush_on_the_calling_thread(tmp_path):
     import onnx
     import onnxruntime as ort
     from imloc.runtime.denormals import keep_fp_state
-    from imloc.runtime.models import OnnxModel, Session, session_options
+    from imloc.runtime.sessions import OnnxModel, Session, session_options
     from onnx import TensorProto, helper
 
     graph = helper.make_graph(

@@ -15,7 +15,7 @@ from imloc.runtime.matching import (
     rescale_xy,
     working_size,
 )
-from imloc.runtime.models import OnnxModel
+from imloc.runtime.sessions import OnnxModel
 from onnx import TensorProto, helper, numpy_helper
 
 FRACTIONS = np.array([[0.1, 0.2], [0.5, 0.5], [0.8, 0.3], [0.3, 0.9]])

@@ -6,7 +6,7 @@ import numpy as np
 import onnx
 import pytest
 from imloc.core.errors import ModelError
-from imloc.runtime.models import OnnxModel, select_providers
+from imloc.runtime.sessions import OnnxModel, select_providers
 from onnx import TensorProto, helper
 
 
@@ -55,3 +55,35 @@ def test_bad_files_and_inputs(tmp_path):
         model()
     with pytest.raises(ModelError, match="unexpected input"):
         model(x=np.zeros((1, 2)), z=np.zeros(1))
+
+
+def test_every_manifest_kind_has_a_loader():
+    from imloc.runtime.manifest import KINDS
+    from imloc.runtime.models import LOADERS, loader_key
+
+    assert set(KINDS) <= set(LOADERS)
+    assert loader_key({"kind": "matcher", "config": {}}) == "matcher"
+    assert loader_key({"kind": "matcher", "config": {"parts": ["a.layer0"]}}) == "matcher/parts"
+    assert set(LOADERS) - set(KINDS) == {"matcher/parts"}
+
+
+def test_load_model_dispatches_from_the_table(tmp_path, monkeypatch):
+    """A one-graph entry opens as an OnnxModel; a parent entry (config.parts) goes to the table's multi-graph loader,
+    also when it carries the dead `runner` field that manifests written before issue 24 hold."""
+    from imloc.runtime import models
+    from imloc.runtime.manifest import update_manifest
+
+    graph = _scale_graph(tmp_path / "scale.onnx")
+    from imloc.core.digest import sha256_file
+
+    io = {"inputs": [{"name": "x", "shape": [1, "N"], "dtype": "float32"}],
+          "outputs": [{"name": "y", "shape": [1, "N"], "dtype": "float32"}], "opset": 17}
+    old_parent = {"parts": ["scale"], "runner": "imloc.runtime.lightglue_adaptive:AdaptiveLightGlue"}
+    update_manifest(tmp_path, {
+        "scale": {"kind": "matcher", "file": graph.name, "config": {}, "sha256": sha256_file(graph), **io},
+        "parent": {"kind": "matcher", "file": graph.name, "config": old_parent, "sha256": sha256_file(graph), **io},
+    })
+    assert isinstance(models.load_model(tmp_path, "scale", device="cpu", threads=1), OnnxModel)
+    calls = []
+    monkeypatch.setitem(models.LOADERS, "matcher/parts", lambda *a: calls.append(a[1]) or "adaptive")
+    assert models.load_model(tmp_path, "parent", device="cpu") == "adaptive" and calls == ["parent"]

@@ -77,7 +77,8 @@ def run(args: argparse.Namespace) -> int:
     from imloc.export.onnx_export import export_model
     from imloc.export.registry import get_spec
     from imloc.runtime.manifest import read_manifest
-    from imloc.runtime.models import open_session
+    from imloc.runtime.models import is_multi_graph
+    from imloc.runtime.sessions import open_session
 
     names = [n for n in args.models.split(",") if n]
     for n in names:
@@ -106,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
     for name in tqdm(names, desc="benchmarking"):
         spec = get_spec(name)
         entry = manifest["models"][name]
-        multi_graph = "parts" in entry["config"]  # adaptive LightGlue: a plan file, no single session
+        multi_graph = is_multi_graph(entry)  # adaptive LightGlue: a plan file, no single session
         session = None if multi_graph else open_session(models_dir, name, manifest, threads=threads)
         row = {"name": name, "kind": spec.kind}
         if name in XFEAT_STAR:

@@ -84,11 +84,11 @@ loc = Localizer(args["map"], args["models"], args["config"])
 t3 = time.perf_counter()
 rss2 = rss()
 touched = [0]
-blob = loc.reader._blob
+blob = loc.reader.blob
 def counting_blob(offset, nbytes, expected, what):
     touched[0] += nbytes
     return blob(offset, nbytes, expected, what)
-loc.reader._blob = counting_blob  # map bytes read per query (RGB and depth blobs; the TOC is read at open)
+loc.reader.blob = counting_blob  # map bytes read per query (RGB and depth blobs; the TOC is read at open)
 queries, first_wall, first_s = [], None, None
 for name, path, camera in args["queries"]:
     touched[0] = 0

@@ -81,7 +81,7 @@ def _step(title: str) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from imloc.runtime.localizer import default_conf as localizer_defaults
-    from imloc.runtime.models import select_providers
+    from imloc.runtime.sessions import select_providers
 
     conf = {**default_conf, "frames": args.frames, "queries": args.queries, "size": _parse_size(args.size),
             "seed": args.seed, "matcher": args.matcher or localizer_defaults["matcher"],

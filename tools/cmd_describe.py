@@ -22,7 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from imloc.maps.describe import describe_map
-    from imloc.runtime.models import select_providers
+    from imloc.runtime.sessions import select_providers
 
     if not Path(args.map).is_file():
         raise InputError(f"map file {args.map} not found")

@@ -207,7 +207,6 @@ def export_graphs(spec: ExportSpec, out_dir: Path, conf: dict, weights_path: Pat
         "pairs_with": spec.pairs_with,
         "adaptive": {k: conf[k] for k in ADAPTIVE_KEYS},
         "parts": list(entries),
-        "runner": "imloc.runtime.lightglue_adaptive:AdaptiveLightGlue",
     }
     plan = out_dir / f"{name}.json"
     plan.write_text(json.dumps({"format": PLAN_FORMAT, "model": name, "config": config,

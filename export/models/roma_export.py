@@ -63,7 +63,7 @@ def export_dense_matcher(matcher: nn.Module, path: str | Path, height: int, widt
 
 
 def run_ort(session, query: np.ndarray, refs: np.ndarray) -> dict[str, np.ndarray]:
-    """Outputs of a dense-matcher `session` (`imloc.runtime.models.create_session`) by name."""
+    """Outputs of a dense-matcher `session` (`imloc.runtime.sessions.create_session`) by name."""
     outs = session.run(OUTPUT_NAMES, {"query": query.astype(np.float32), "refs": refs.astype(np.float32)})
     return dict(zip(OUTPUT_NAMES, outs))
 
