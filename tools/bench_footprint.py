@@ -69,7 +69,7 @@ def rss():
 rss0 = rss()
 heap = False
 if args["limit_heap"]:
-    from imloc.tools.cmd_localize import limit_heap_growth  # what `imloc localize` does first
+    from imloc.runtime.memory import limit_heap_growth  # what `imloc localize` does first
     heap = limit_heap_growth()
 from imloc.core.geometry import Camera
 from imloc.runtime.mapfile.reader import open_map

@@ -17,13 +17,13 @@ the table), error_cdf.png, matches.png.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 from pathlib import Path
 
 import numpy as np
 from imloc.core.errors import ImlocError, InputError
+from imloc.core.jsonio import emit_json
 from imloc.tools import common
 
 default_conf = {
@@ -128,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
     summary["total_seconds"] = time.perf_counter() - t_start
     out = work / "summary.json"
     for path in {out, Path(args.json) if args.json else out}:
-        path.write_text(json.dumps(summary, indent=2) + "\n")
+        emit_json(summary, path, echo=False)
     print(f"plots: {', '.join(str(p) for p in plots.values())}; summary: {out} "
           f"({summary['total_seconds']:.0f} s in all)")
     return 0

@@ -242,35 +242,13 @@ def run_rigs(args: argparse.Namespace) -> int:
     print(f"localized {len(poses)}/{len(jobs)} rigs ({counts['invalid_input']} invalid input) -> "
           f"{args.out or 'stdout'}", file=sys.stdout if args.out else sys.stderr)
     return 1 if counts["invalid_input"] else 0
-# glibc's mmap threshold grows with every large block freed (up to 32 MB), after which the per-query numpy arrays
-# (MNN similarity, images) come from the heap and stay resident as fragments. Fixed at 256 KB, big blocks go back to
-# the system when freed: peak RSS on s25 micro, 10 queries 240 -> 212 MB, poses identical (RESULTS, footprint).
-M_MMAP_THRESHOLD = -3  # mallopt parameter number (malloc.h)
-MMAP_THRESHOLD_BYTES = 256 * 1024
-
-
-def limit_heap_growth() -> bool:
-    """Fix glibc's mmap threshold for this process (a no-op elsewhere, or when MALLOC_MMAP_THRESHOLD_ is set).
-    Returns whether it was applied."""
-    import ctypes
-    import ctypes.util
-    import os
-
-    if os.environ.get("MALLOC_MMAP_THRESHOLD_") or not sys.platform.startswith("linux"):
-        return False
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        return bool(libc.mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES))
-    except (OSError, AttributeError):  # not glibc (musl has no mallopt)
-        return False
-
-
 def run(args: argparse.Namespace) -> int:
     import time
 
     from imloc.core.jsonio import emit_json
     from imloc.runtime.images import read_query
     from imloc.runtime.localizer import STAGES, Localizer
+    from imloc.runtime.memory import limit_heap_growth
     from imloc.tools.evaluation.results import format_result_line, write_results
     from tqdm import tqdm
 
@@ -285,7 +263,7 @@ def run(args: argparse.Namespace) -> int:
         if args.sequence:
             raise InputError("--rigs and --sequence do not combine (rig streams are not supported)")
         return run_rigs(args)
-    limit_heap_growth()
+    limit_heap_growth()  # the device's memory policy, set before any model or map is opened
     jobs = query_jobs(args)[: args.limit]
     localizer = Localizer(args.map, args.models, config_from_args(args))
     if args.sequence:

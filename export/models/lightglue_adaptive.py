@@ -23,7 +23,7 @@ from pathlib import Path
 import onnx
 import torch
 import torch.nn.functional as F
-from imloc.core.atomic import atomic_path
+from imloc.core.atomic import atomic_open, atomic_path
 from imloc.export.models import lighterglue, lightglue
 from imloc.export.models.lightglue import (
     MATCHER_OUTPUTS,
@@ -209,9 +209,10 @@ def export_graphs(spec: ExportSpec, out_dir: Path, conf: dict, weights_path: Pat
         "parts": list(entries),
     }
     plan = out_dir / f"{name}.json"
-    plan.write_text(json.dumps({"format": PLAN_FORMAT, "model": name, "config": config,
-                                "parts": {k: {"file": e["file"], "sha256": e["sha256"]} for k, e in entries.items()}},
-                               indent=2) + "\n")
+    with atomic_open(plan) as f:  # a kept file: a crash leaves the old plan or none, never half of one
+        f.write(json.dumps({"format": PLAN_FORMAT, "model": name, "config": config,
+                            "parts": {k: {"file": e["file"], "sha256": e["sha256"]} for k, e in entries.items()}},
+                           indent=2) + "\n")
     parent = {
         "kind": spec.kind,
         "file": plan.name,
