@@ -6,7 +6,7 @@ Frames are anything with the readers' `Frame` interface: `name`, `camera`, `R`, 
 are undistorted first: `imloc.maps.readers.undistort`; the map's `meta["created"]["undistorted"]` says which).
 A frame whose `depth_loader` is a `GridDepth` (an estimate made on the stored grid, e.g. triangulated depth)
 gives its depth at that grid instead of the camera's pixels; the builder stores it without resampling.
-Encoding runs on a build engine (`imloc.maps.depth.engines`: the local fork pool by default, or Ray).
+Encoding runs on a build engine (`imloc.maps.engines`: the local fork pool by default, or Ray).
 """
 
 from __future__ import annotations
@@ -118,7 +118,7 @@ def encode_frame(frame, settings: MapSettings, require_depth: bool = True) -> En
 
 
 class EncodeTask:
-    """Encoding `frames[i]`, as a build engine task (`imloc.maps.depth.engines`)."""
+    """Encoding `frames[i]`, as a build engine task (`imloc.maps.engines`)."""
 
     def __init__(self, frames: Sequence, settings: MapSettings, require_depth: bool):
         self.frames, self.settings, self.require_depth = list(frames), settings, require_depth
@@ -144,7 +144,7 @@ def encode_frames(
 ) -> Iterator[EncodedImage]:
     """Encoded frames in input order, as they stream from `engine` (default: a local process pool of `workers`,
     by default by frame count)."""
-    from imloc.maps.depth.engines import LocalEngine
+    from imloc.maps.engines import LocalEngine
 
     engine = engine or LocalEngine(workers)
     task = EncodeTask(frames, settings, require_depth)

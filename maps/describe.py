@@ -24,7 +24,7 @@ def describe_image(reader: MapReader, retriever: Retriever, index: int) -> np.nd
 
 
 class DescribeTask:
-    """One map image -> its global descriptor [D] float32 (`maps.depth.engines.Task`). A worker opens the map and the
+    """One map image -> its global descriptor [D] float32 (`maps.engines.Task`). A worker opens the map and the
     retrieval session at its first image and keeps them for the rest."""
 
     def __init__(self, map_path: str | os.PathLike, models_dir: str | os.PathLike, name: str | None, names: list[str]):

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
-from imloc.maps.depth.engines import EXIT_ONCE_ENV
+from imloc.maps import engines
 from imloc.tools.cli import main
 
 NUM_MAP = 8
@@ -73,10 +73,40 @@ def test_ray_build_is_byte_identical(scene, ray_address, tmp_path, capsys):
     assert len(_results(tmp_path / "ray.imloc.depth-work")) == NUM_MAP  # the cache beside the map
 
 
+def exit_once(task, target: str, marker: Path):
+    """`task` whose worker process dies (os._exit) the first time it is given image `target`, across all workers
+    (the marker file is created exactly once). The crash is the test's: the engine ships this wrapper to its actors
+    like any task (a class local to a function is pickled by value)."""
+
+    class ExitOnce:
+        def __init__(self, inner):
+            self.inner = inner
+
+        def name_of(self, index):
+            return self.inner.name_of(index)
+
+        def worker_init(self):
+            self.inner.worker_init()
+
+        def __call__(self, index, state):
+            if self.inner.name_of(index) == target:
+                try:
+                    os.close(os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+                    os._exit(1)
+                except FileExistsError:
+                    pass
+            return self.inner(index, state)
+
+    return ExitOnce(task)
+
+
 def test_a_worker_killed_mid_build_is_retried(scene, ray_address, tmp_path, monkeypatch, capsys):
     listing, models_dir, local = scene
     marker = tmp_path / "exited"
-    monkeypatch.setenv(EXIT_ONCE_ENV, f"frame-0012|{marker}")  # that image's worker exits once, mid-matching
+    run = engines.RayEngine.run
+    # that image's worker exits once, mid-matching (the depth tasks name their images; so do the encoding ones)
+    monkeypatch.setattr(engines.RayEngine, "run",
+                        lambda self, task, *a, **k: run(self, exit_once(task, "frame-0012", marker), *a, **k))
     out = tmp_path / "ray.imloc"
     assert _pack(listing, models_dir, out, "--engine", "ray", "--workers", "2", "--cache", str(tmp_path / "c")) == 0
     assert marker.exists()  # the hook fired: a worker died
@@ -119,7 +149,7 @@ def test_a_killed_driver_resumes_from_the_cache(scene, ray_address, tmp_path, ca
 def test_engine_choice_errors(monkeypatch):
     """One-line errors: Ray missing (the optional extra), Ray options without the Ray engine, bad workers."""
     from imloc.core.errors import InputError
-    from imloc.maps.depth.engines import make_engine
+    from imloc.maps.engines import make_engine
 
     monkeypatch.setitem(sys.modules, "ray", None)  # as if not installed
     with pytest.raises(InputError, match=r'needs Ray: pip install -e "\.\[cluster\]"'):

@@ -3,8 +3,8 @@
 import numpy as np
 import onnx
 import onnxruntime as ort
-from imloc.export.onnx_export import to_float16
 from imloc.export.parity import load_rgb, to_input
+from imloc.export.tracing import to_float16
 from imloc.runtime.manifest import read_manifest
 
 

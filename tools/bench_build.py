@@ -86,7 +86,7 @@ def one_run(frames: list, engine_name: str, workers: int, args, models: Path) ->
     from imloc.maps import builder
     from imloc.maps.depth import triangulated_frames
     from imloc.maps.depth.cache import load_result
-    from imloc.maps.depth.engines import LocalEngine, RayEngine
+    from imloc.maps.engines import LocalEngine, RayEngine
     from imloc.maps.presets import preset
 
     settings = preset(args.preset)
@@ -136,7 +136,7 @@ def run(args: argparse.Namespace) -> int:
     import cv2
     from imloc.core.jsonio import emit_json
     from imloc.maps.depth import merge
-    from imloc.maps.depth.engines import import_ray
+    from imloc.maps.engines import import_ray
 
     if any(w < 1 for w in args.workers):
         raise InputError(f"--workers must be >= 1, got {args.workers}")

@@ -282,12 +282,14 @@ def print_table(summary: dict) -> None:
 
 def write_plots(work: Path, result_files: dict, queries_list: Path, loc, results: list) -> dict[str, Path]:
     """Error CDF of every map (`imloc plot cdf`), and one query's matches to its top map image."""
-    from imloc.tools.cli import build_parser
+    from imloc.tools import cmd_plot  # the command itself, not the CLI (which imports every command, this one too)
 
     cdf = work / "error_cdf.png"
     argv = ["plot", "cdf", *map(str, result_files.values()), "--dataset", str(queries_list), "--format", "list",
             "--labels", *result_files, "--out", str(cdf)]
-    args = build_parser().parse_args(argv)
+    parser = argparse.ArgumentParser(prog="imloc")
+    cmd_plot.register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
     args.func(args)  # errors propagate as ImlocError, like every other step
     frame, result = next(((f, r) for f, r in results if r.success), results[0])
     return {"error_cdf": cdf, "matches": draw_query_matches(loc, frame, result, work / "matches.png")}

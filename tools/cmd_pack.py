@@ -12,7 +12,7 @@ from pathlib import Path
 
 from imloc.core.errors import DatasetError, InputError
 from imloc.maps.codecs import DEPTH_BITS_ALLOWED
-from imloc.maps.depth.engines import ENGINES, make_engine
+from imloc.maps.engines import ENGINES, make_engine
 from imloc.maps.presets import PRESETS, format_size, parse_size, preset
 from imloc.maps.readers import read_dataset
 from imloc.tools.common import DATASET_FORMATS

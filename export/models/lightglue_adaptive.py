@@ -160,7 +160,7 @@ def export_graphs(spec: ExportSpec, out_dir: Path, conf: dict, weights_path: Pat
     """Trace every part into `out_dir`, write the plan file, record parts + parent in the manifest at once.
     Returns the parent entry (named `spec.name`, or `spec.name_fp16`)."""
     from imloc.core.digest import sha256_file
-    from imloc.export.onnx_export import graph_shapes, package_version, to_float16, trace_to_onnx
+    from imloc.export.tracing import graph_shapes, package_version, to_float16, trace_to_onnx
     from imloc.runtime.manifest import update_manifest
 
     name = f"{spec.name}_fp16" if fp16 else spec.name

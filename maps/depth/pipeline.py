@@ -21,8 +21,8 @@ from imloc.maps.builder import GridDepth, select_frames
 from imloc.maps.depth import covisibility as covis_mod
 from imloc.maps.depth.cache import ResultCache, load_result, save_result
 from imloc.maps.depth.config import merge
-from imloc.maps.depth.engines import LocalEngine
 from imloc.maps.depth.estimator import DepthEstimator
+from imloc.maps.engines import LocalEngine
 
 
 @dataclass

@@ -29,7 +29,6 @@ ENGINES = ("local", "ray")
 MAX_ATTEMPTS = 3  # per image: a task whose worker died this often is an error, not bad luck
 IN_FLIGHT_PER_ACTOR = 2  # one running, one queued: an actor never waits for the driver's round trip
 # Test hook for the fault tests: "IMAGE|MARKER" makes the worker running IMAGE exit, once (MARKER records it).
-EXIT_ONCE_ENV = "IMLOC_RAY_EXIT_ONCE"
 
 
 class Task(Protocol):
@@ -124,25 +123,14 @@ def import_ray():
     return ray
 
 
-def _exit_once(name: str, spec: str) -> None:
-    target, _, marker = spec.partition("|")
-    if name != target:
-        return
-    try:
-        os.close(os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY))  # exactly once, across all workers
-    except FileExistsError:
-        return
-    os._exit(1)
-
-
 class _Worker:
     """Ray actor body: keeps the current task (fetched once from the object store) and the worker state."""
 
-    def __init__(self, exit_once: str | None):
+    def __init__(self):
         import cv2
 
         cv2.setNumThreads(1)  # a fresh process: safe here, and the actors already use every CPU
-        self.key, self.task, self.state, self.exit_once = None, None, {}, exit_once
+        self.key, self.task, self.state = None, None, {}
 
     def run(self, key: str, boxed: list, index: int):
         if key != self.key:  # boxed: a list, so Ray does not fetch the task for every call
@@ -150,8 +138,6 @@ class _Worker:
 
             self.key, self.task = key, ray.get(boxed[0])
             self.task.worker_init()
-        if self.exit_once:
-            _exit_once(self.task.name_of(index), self.exit_once)
         return self.task(index, self.state)
 
     def ping(self) -> None:
@@ -193,7 +179,6 @@ class RayEngine:
         self.retried: list[str] = []
         self.tasks_run = 0
         self._actors: list | None = None
-        self._exit_once = os.environ.get(EXIT_ONCE_ENV)
 
     def actors(self) -> list:
         if self._actors is None:
@@ -201,7 +186,7 @@ class RayEngine:
             opts = {"num_cpus": 1, "num_gpus": 1 if self.gpus else 0, "max_restarts": -1, "max_task_retries": 0,
                     "runtime_env": {"env_vars": {"OPENBLAS_NUM_THREADS": threads, "OMP_NUM_THREADS": threads}}}
             cls = self.ray.remote(**opts)(_Worker)
-            self._actors = [cls.remote(self._exit_once) for _ in range(self.workers)]
+            self._actors = [cls.remote() for _ in range(self.workers)]
         return self._actors
 
     def ping_s(self, n: int = 50) -> float:
