@@ -179,20 +179,8 @@ def run(args: argparse.Namespace) -> int:
     from imloc.core.geometry import scene_depth_from_poses
     from imloc.core.jsonio import emit_json
     from imloc.maps.readers import read_dataset
-    from imloc.tools.evaluation.results import write_results
 
-    if args.min_cossim is not None and not -1.0 <= args.min_cossim <= 1.0:
-        raise InputError(f"--min-cossim must be in [-1, 1], got {args.min_cossim}")
-    if args.min_cossim is not None and any(m != "xfeat+mnn" for m in args.matchers):
-        raise InputError("--min-cossim applies to the mutual-nearest-neighbour matcher (xfeat+mnn) only")
-    if args.baseline_max_error is not None and not args.baseline_max_error > 0:
-        raise InputError(f"--baseline-max-error must be positive, got {args.baseline_max_error}")
-    if args.topk < 1:
-        raise InputError(f"--topk must be at least 1, got {args.topk}")
-    if args.max_queries is not None and args.max_queries < 1:
-        raise InputError(f"--max-queries must be at least 1, got {args.max_queries}")
-    if args.plot is not None and args.plot.suffix.lower() != ".png":
-        raise InputError(f"--plot must name a .png file, got {args.plot}")
+    check_options(args)
     plan = parse_methods(args.methods, args.matchers)
     dataset = read_dataset(args.dataset, args.format, args.split)
     args.format = dataset.format
@@ -217,29 +205,8 @@ def run(args: argparse.Namespace) -> int:
             except ImlocError as e:  # e.g. a dataset without sensor depth: the row says why
                 runs[f"{method}/{matcher}"] = {"error": str(e)}
 
-    rows, curves = [], {}
     depth = scene_depth_from_poses(np.array([f.R for f in dataset.mapping]), np.array([f.t for f in dataset.mapping]))
-    options = "".join(f"-{k}{v}" for k, v in matching_options(args).items())  # keep runs with other options apart
-    if args.baseline_max_error is not None:
-        options += f"-baseline{args.baseline_max_error:g}px"
-    results_dir = args.work / "results" / _safe(f"{dataset.name}-{args.split or 'all'}{options}")
-    for method, matcher in plan:
-        name = method if matcher is None else f"{method}/{matcher}"
-        r = runs.get(name)
-        if r is None and method == "top1":
-            continue
-        if "error" in r:
-            rows.append({"name": name, "error": r["error"]})
-            continue
-        row, errors = summarize_run(name, r, dataset, queries)
-        if depth and row["median_trans_m"] is not None:
-            row["median_trans_rel"] = row["median_trans_m"] / depth
-        path = results_dir / f"{_safe(name)}.txt"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        write_results(path, r["poses"])
-        row["results"] = str(path)
-        rows.append(row)
-        curves[name] = errors
+    rows, curves = method_rows(plan, runs, args, dataset, queries, depth)
     out = {
         "benchmark": "accuracy",
         "dataset": dataset.name,
@@ -264,6 +231,52 @@ def run(args: argparse.Namespace) -> int:
     print_table(rows, file=sys.stderr)
     emit_json(out, args.json)
     return 0
+
+
+def check_options(args: argparse.Namespace) -> None:
+    """One InputError for an option out of range or one that does not apply."""
+    if args.min_cossim is not None and not -1.0 <= args.min_cossim <= 1.0:
+        raise InputError(f"--min-cossim must be in [-1, 1], got {args.min_cossim}")
+    if args.min_cossim is not None and any(m != "xfeat+mnn" for m in args.matchers):
+        raise InputError("--min-cossim applies to the mutual-nearest-neighbour matcher (xfeat+mnn) only")
+    if args.baseline_max_error is not None and not args.baseline_max_error > 0:
+        raise InputError(f"--baseline-max-error must be positive, got {args.baseline_max_error}")
+    if args.topk < 1:
+        raise InputError(f"--topk must be at least 1, got {args.topk}")
+    if args.max_queries is not None and args.max_queries < 1:
+        raise InputError(f"--max-queries must be at least 1, got {args.max_queries}")
+    if args.plot is not None and args.plot.suffix.lower() != ".png":
+        raise InputError(f"--plot must name a .png file, got {args.plot}")
+
+
+def method_rows(plan: list, runs: dict, args: argparse.Namespace, dataset, queries: list,
+                depth: float | None) -> tuple[list[dict], dict]:
+    """(one summary row per method, {method: per-query errors}); each method's poses written as hloc results."""
+    from imloc.tools.evaluation.results import write_results
+
+    rows, curves = [], {}
+    options = "".join(f"-{k}{v}" for k, v in matching_options(args).items())  # keep runs with other options apart
+    if args.baseline_max_error is not None:
+        options += f"-baseline{args.baseline_max_error:g}px"
+    results_dir = args.work / "results" / _safe(f"{dataset.name}-{args.split or 'all'}{options}")
+    for method, matcher in plan:
+        name = method if matcher is None else f"{method}/{matcher}"
+        r = runs.get(name)
+        if r is None and method == "top1":
+            continue
+        if "error" in r:
+            rows.append({"name": name, "error": r["error"]})
+            continue
+        row, errors = summarize_run(name, r, dataset, queries)
+        if depth and row["median_trans_m"] is not None:
+            row["median_trans_rel"] = row["median_trans_m"] / depth
+        path = results_dir / f"{_safe(name)}.txt"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_results(path, r["poses"])
+        row["results"] = str(path)
+        rows.append(row)
+        curves[name] = errors
+    return rows, curves
 
 
 def _finite(values: np.ndarray) -> list:

@@ -71,14 +71,9 @@ def median_time_torch_ftz(fn, repeats: int) -> float:
 
 
 def run(args: argparse.Namespace) -> int:
-    import numpy as np
     import torch
     from imloc.export import parity
-    from imloc.export.onnx_export import export_model
     from imloc.export.registry import get_spec
-    from imloc.runtime.manifest import read_manifest
-    from imloc.runtime.models import is_multi_graph
-    from imloc.runtime.sessions import open_session
 
     names = [n for n in args.models.split(",") if n]
     for n in names:
@@ -94,94 +89,14 @@ def run(args: argparse.Namespace) -> int:
 
     tmp = tempfile.TemporaryDirectory(prefix="imloc-bench-export-")
     models_dir = Path(args.models_dir) if args.models_dir else Path(tmp.name)
-    have = set(read_manifest(models_dir)["models"]) if (models_dir / "manifest.json").exists() else set()
-    needed = set(names) | {get_spec(n).pairs_with for n in names if get_spec(n).kind == "matcher"}
-    if needed & set(XFEAT_STAR):
-        needed |= set(XFEAT_STAR)
-    for n in tqdm(sorted(needed - have), desc="exporting", disable=not needed - have):
-        export_model(n, models_dir, log=lambda m: None)
-    manifest = read_manifest(models_dir)
-
+    bench = _Bench(args, models_dir, _exported(names, models_dir), images, threads)
     results = []
-    features: dict[str, list] = {}
     for name in tqdm(names, desc="benchmarking"):
-        spec = get_spec(name)
-        entry = manifest["models"][name]
-        multi_graph = is_multi_graph(entry)  # adaptive LightGlue: a plan file, no single session
-        session = None if multi_graph else open_session(models_dir, name, manifest, threads=threads)
-        row = {"name": name, "kind": spec.kind}
         if name in XFEAT_STAR:
-            if any(r["name"] == "xfeat_star" for r in results):
-                continue
-            k = manifest["models"]["xfeat_dense"]["config"]["num_keypoints"]
-            ref = parity.ReferenceXFeatStar(k)
-            ex = open_session(models_dir, "xfeat_dense", manifest, threads=threads)
-            mt = open_session(models_dir, "xfeat_dense_match", manifest, threads=threads)
-            row = {"name": "xfeat_star", "kind": "extractor+matcher", "num_keypoints": k}
-            with torch.inference_mode():
-                row["torch_s"] = median_time(lambda f=ref: f(*images), args.repeats)
-            row["ort_s"] = median_time(lambda e=ex, m=mt: parity.onnx_xfeat_star(e, m, *images), args.repeats)
-            row.update(parity.compare_match_sets(parity.onnx_xfeat_star(ex, mt, *images), ref(*images)))
-            row["speedup"] = row["torch_s"] / row["ort_s"]
-            row["precision"] = entry["precision"]
-            results.append(row)
+            if not any(r["name"] == "xfeat_star" for r in results):
+                results.append(bench.xfeat_star())
             continue
-        if spec.kind == "extractor":
-            k = entry["config"]["num_keypoints"]
-            ref = parity.ReferenceXFeat(None, k) if name.startswith("xfeat") else parity.ReferenceDISK(None, k)
-            feed = {"image": images[0]}
-            with torch.inference_mode():
-                row["torch_s"] = median_time(lambda f=ref: f(images[0]), args.repeats)
-                row["torch_ftz_s"] = median_time_torch_ftz(lambda f=ref: f(images[0]), args.repeats)
-            row["ort_s"] = median_time(lambda s=session, f=feed: s.run(None, f), args.repeats)
-            row.update(parity.compare_extractor(session.run(None, feed), ref(images[0])))
-            row["resolution"] = [480, 640]
-            if not args.no_unpadded:
-                with tempfile.TemporaryDirectory() as plain_dir:
-                    export_model(name, plain_dir, pad=False, log=lambda m: None)
-                    plain = open_session(plain_dir, name, threads=threads)
-                    row["ort_unpadded_s"] = median_time(lambda s=plain, f=feed: s.run(None, f), args.repeats)
-        elif spec.kind == "matcher":
-            pair = spec.pairs_with
-            if pair not in features:
-                ex = open_session(models_dir, pair, manifest, threads=threads)
-                feats = []
-                for image in images:
-                    kp, sc, de = ex.run(None, {"image": image})
-                    keep = sc[0] > 0
-                    feats.append((kp[:, keep], de[:, keep]))
-                features[pair] = feats
-            (k0, d0), (k1, d1) = features[pair]
-            size = np.array([[640.0, 480.0]], np.float32)
-            args6 = (k0, k1, d0, d1, size, size.copy())
-            feed = dict(zip(["kpts0", "kpts1", "desc0", "desc1", "size0", "size1"], args6))
-            base = name.removesuffix("_adaptive")
-            adaptive = parity.ReferenceMatcher(base, None, adaptive=True)
-            row["num_keypoints"] = [int(k0.shape[1]), int(k1.shape[1])]
-            row["torch_s"] = median_time(lambda f=adaptive, a=args6: f(*a), args.repeats)
-            row["torch_ftz_s"] = median_time_torch_ftz(lambda f=adaptive, a=args6: f(*a), args.repeats)
-            if multi_graph:
-                from imloc.runtime.lightglue_adaptive import AdaptiveLightGlue
-
-                runner = AdaptiveLightGlue(models_dir, name, device="cpu", threads=threads)
-                row["ort_s"] = median_time(lambda r=runner, f=feed: r(**f), args.repeats)
-                out = runner(**feed)
-                row.update(parity.compare_matcher([out["matches0"], out["mscores0"]], adaptive(*args6)))
-                row.update({k: runner.last_stats[k] for k in ("layers", "points0", "points1")})
-            else:
-                fixed = parity.ReferenceMatcher(name, None)
-                row["torch_fixed_s"] = median_time(lambda f=fixed, a=args6: f(*a), args.repeats)
-                row["ort_s"] = median_time(lambda s=session, f=feed: s.run(None, f), args.repeats)
-                row.update(parity.compare_matcher(session.run(None, feed), fixed(*args6)))
-                adaptive_m0 = adaptive(*args6)[0]
-                row["adaptive_torch_num_matches"] = int((adaptive_m0 > -1).sum())
-        else:
-            raise InputError(f"bench export does not handle kind {spec.kind!r} ({name}) yet")
-        row["speedup"] = row["torch_s"] / row["ort_s"]
-        if "torch_ftz_s" in row:
-            row["speedup_vs_torch_ftz"] = row["torch_ftz_s"] / row["ort_s"]
-        row["precision"] = entry["precision"]
-        results.append(row)
+        results.append(bench.model(name))
 
     report = {
         "benchmark": "export",
@@ -195,3 +110,133 @@ def run(args: argparse.Namespace) -> int:
     emit_json(report, args.json)
     tmp.cleanup()
     return 0
+
+
+def _exported(names: list[str], models_dir: Path) -> dict:
+    """The models folder's manifest after exporting what `names` need and it lacks (matchers' extractors too)."""
+    from imloc.export.onnx_export import export_model
+    from imloc.export.registry import get_spec
+    from imloc.runtime.manifest import read_manifest
+
+    have = set(read_manifest(models_dir)["models"]) if (models_dir / "manifest.json").exists() else set()
+    needed = set(names) | {get_spec(n).pairs_with for n in names if get_spec(n).kind == "matcher"}
+    if needed & set(XFEAT_STAR):
+        needed |= set(XFEAT_STAR)
+    for n in tqdm(sorted(needed - have), desc="exporting", disable=not needed - have):
+        export_model(n, models_dir, log=lambda m: None)
+    return read_manifest(models_dir)
+
+
+class _Bench:
+    """One benchmark run: the exported models, the two frames, and the extractor features matchers reuse."""
+
+    def __init__(self, args: argparse.Namespace, models_dir: Path, manifest: dict, images: list, threads: int):
+        self.args, self.models_dir, self.manifest, self.images, self.threads = args, models_dir, manifest, images, \
+            threads
+        self.features: dict[str, list] = {}
+
+    def session(self, name: str, models_dir: Path | None = None):
+        from imloc.runtime.sessions import open_session
+
+        if models_dir is not None:
+            return open_session(models_dir, name, threads=self.threads)
+        return open_session(self.models_dir, name, self.manifest, threads=self.threads)
+
+    def xfeat_star(self) -> dict:
+        import torch
+        from imloc.export import parity
+
+        images, repeats = self.images, self.args.repeats
+        k = self.manifest["models"]["xfeat_dense"]["config"]["num_keypoints"]
+        ref = parity.ReferenceXFeatStar(k)
+        ex, mt = self.session("xfeat_dense"), self.session("xfeat_dense_match")
+        row = {"name": "xfeat_star", "kind": "extractor+matcher", "num_keypoints": k}
+        with torch.inference_mode():
+            row["torch_s"] = median_time(lambda f=ref: f(*images), repeats)
+        row["ort_s"] = median_time(lambda e=ex, m=mt: parity.onnx_xfeat_star(e, m, *images), repeats)
+        row.update(parity.compare_match_sets(parity.onnx_xfeat_star(ex, mt, *images), ref(*images)))
+        row["speedup"] = row["torch_s"] / row["ort_s"]
+        row["precision"] = self.manifest["models"]["xfeat_dense"]["precision"]
+        return row
+
+    def model(self, name: str) -> dict:
+        from imloc.export.registry import get_spec
+
+        spec = get_spec(name)
+        entry = self.manifest["models"][name]
+        row = {"name": name, "kind": spec.kind}
+        if spec.kind == "extractor":
+            self.extractor(name, entry, row)
+        elif spec.kind == "matcher":
+            self.matcher(name, spec.pairs_with, entry, row)
+        else:
+            raise InputError(f"bench export does not handle kind {spec.kind!r} ({name}) yet")
+        row["speedup"] = row["torch_s"] / row["ort_s"]
+        if "torch_ftz_s" in row:
+            row["speedup_vs_torch_ftz"] = row["torch_ftz_s"] / row["ort_s"]
+        row["precision"] = entry["precision"]
+        return row
+
+    def extractor(self, name: str, entry: dict, row: dict) -> None:
+        import torch
+        from imloc.export import parity
+        from imloc.export.onnx_export import export_model
+
+        image, repeats = self.images[0], self.args.repeats
+        session = self.session(name)
+        k = entry["config"]["num_keypoints"]
+        ref = parity.ReferenceXFeat(None, k) if name.startswith("xfeat") else parity.ReferenceDISK(None, k)
+        feed = {"image": image}
+        with torch.inference_mode():
+            row["torch_s"] = median_time(lambda f=ref: f(image), repeats)
+            row["torch_ftz_s"] = median_time_torch_ftz(lambda f=ref: f(image), repeats)
+        row["ort_s"] = median_time(lambda s=session, f=feed: s.run(None, f), repeats)
+        row.update(parity.compare_extractor(session.run(None, feed), ref(image)))
+        row["resolution"] = [480, 640]
+        if not self.args.no_unpadded:
+            with tempfile.TemporaryDirectory() as plain_dir:
+                export_model(name, plain_dir, pad=False, log=lambda m: None)
+                plain = self.session(name, Path(plain_dir))
+                row["ort_unpadded_s"] = median_time(lambda s=plain, f=feed: s.run(None, f), repeats)
+
+    def pair_features(self, extractor: str) -> list:
+        if extractor not in self.features:
+            ex = self.session(extractor)
+            feats = []
+            for image in self.images:
+                kp, sc, de = ex.run(None, {"image": image})
+                keep = sc[0] > 0
+                feats.append((kp[:, keep], de[:, keep]))
+            self.features[extractor] = feats
+        return self.features[extractor]
+
+    def matcher(self, name: str, extractor: str, entry: dict, row: dict) -> None:
+        import numpy as np
+        from imloc.export import parity
+        from imloc.runtime.models import is_multi_graph
+
+        repeats = self.args.repeats
+        (k0, d0), (k1, d1) = self.pair_features(extractor)
+        size = np.array([[640.0, 480.0]], np.float32)
+        args6 = (k0, k1, d0, d1, size, size.copy())
+        feed = dict(zip(["kpts0", "kpts1", "desc0", "desc1", "size0", "size1"], args6))
+        adaptive = parity.ReferenceMatcher(name.removesuffix("_adaptive"), None, adaptive=True)
+        row["num_keypoints"] = [int(k0.shape[1]), int(k1.shape[1])]
+        row["torch_s"] = median_time(lambda f=adaptive, a=args6: f(*a), repeats)
+        row["torch_ftz_s"] = median_time_torch_ftz(lambda f=adaptive, a=args6: f(*a), repeats)
+        if is_multi_graph(entry):  # adaptive LightGlue: a plan file, no single session
+            from imloc.runtime.lightglue_adaptive import AdaptiveLightGlue
+
+            runner = AdaptiveLightGlue(self.models_dir, name, device="cpu", threads=self.threads)
+            row["ort_s"] = median_time(lambda r=runner, f=feed: r(**f), repeats)
+            out = runner(**feed)
+            row.update(parity.compare_matcher([out["matches0"], out["mscores0"]], adaptive(*args6)))
+            row.update({k: runner.last_stats[k] for k in ("layers", "points0", "points1")})
+        else:
+            session = self.session(name)
+            fixed = parity.ReferenceMatcher(name, None)
+            row["torch_fixed_s"] = median_time(lambda f=fixed, a=args6: f(*a), repeats)
+            row["ort_s"] = median_time(lambda s=session, f=feed: s.run(None, f), repeats)
+            row.update(parity.compare_matcher(session.run(None, feed), fixed(*args6)))
+            row["adaptive_torch_num_matches"] = int((adaptive(*args6)[0] > -1).sum())
+

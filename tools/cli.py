@@ -13,6 +13,7 @@ import sys
 from types import ModuleType
 
 from imloc.core.errors import ImlocError
+from imloc.core.extras import missing_extra
 
 # Subcommand name -> module, in the order `imloc --help` lists them.
 COMMAND_MODULES = {
@@ -55,12 +56,24 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    parser = build_parser(argv[0] if argv else None)  # the command comes first: `imloc COMMAND ...`
+    command = argv[0] if argv else None  # the command comes first: `imloc COMMAND ...`
+    try:
+        parser = build_parser(command)
+    except ModuleNotFoundError as e:  # a command module that needs an extra this install lacks
+        if (err := missing_extra(e)) is None:
+            raise
+        print(f"imloc {command}: error: {err}", file=sys.stderr)
+        return 2
     args = parser.parse_args(argv)
     try:
         rc = args.func(args)
     except ImlocError as e:
         print(f"imloc {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as e:
+        if (err := missing_extra(e)) is None:
+            raise
+        print(f"imloc {args.command}: error: {err}", file=sys.stderr)
         return 2
     except FileNotFoundError as e:
         print(f"imloc {args.command}: error: no such file: {e.filename or e}", file=sys.stderr)

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 from imloc.core.errors import DatasetError, ImlocError, InputError
-from imloc.tools.common import DATASET_FORMATS
+from imloc.tools.common import DATASET_FORMATS, progress_bar
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -202,18 +202,16 @@ def rig_jobs(args: argparse.Namespace) -> list[tuple[str, list[tuple[Path, objec
 
 
 def run_rigs(args: argparse.Namespace) -> int:
-    from imloc.core.jsonio import emit_json
     from imloc.runtime.images import read_query
     from imloc.runtime.localizer import Localizer
-    from imloc.tools.evaluation.results import format_result_line, write_results
-    from tqdm import tqdm
 
     jobs = rig_jobs(args)[: args.limit]
     localizer = Localizer(args.map, args.models, config_from_args(args))
     max_pixels = localizer.conf["image"]["max_pixels"]
     results: dict[str, dict] = {}
     counts: Counter = Counter()
-    for name, cams, calib in tqdm(jobs, desc="localize rigs", unit="rig", disable=args.quiet, file=sys.stderr):
+    for name, cams, calib in progress_bar(jobs, desc="localize rigs", unit="rig", disable=args.quiet,
+                                          file=sys.stderr):
         try:
             loaded = [read_query(p, c, max_pixels) for p, c in cams]
             res = localizer.localize_rig([im for im, _ in loaded], [c for _, c in loaded], calib).to_dict()
@@ -223,6 +221,21 @@ def run_rigs(args: argparse.Namespace) -> int:
         res["images"] = [str(p) for p, _ in cams]
         results[name] = res
         counts[res["status"]] += 1
+    poses = write_poses(args, results)
+    sidecar = sidecar_path(args)
+    summary = {"num_rigs": len(jobs), "num_localized": len(poses), "num_invalid_input": counts["invalid_input"],
+               "statuses": dict(counts)}
+    write_sidecar(sidecar, {"map": str(args.map), "models": str(args.models), "results": str(args.out or "-"),
+                            "config": localizer.conf, "summary": summary, "rigs": results})
+    print(f"localized {len(poses)}/{len(jobs)} rigs ({counts['invalid_input']} invalid input) -> "
+          f"{args.out or 'stdout'}", file=sys.stdout if args.out else sys.stderr)
+    return 1 if counts["invalid_input"] else 0
+
+
+def write_poses(args: argparse.Namespace, results: dict[str, dict]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """The localized results' poses, written to --out as hloc results, or printed alone on stdout (pipeable)."""
+    from imloc.tools.evaluation.results import format_result_line, write_results
+
     poses = {n: (np.array(r["R"]), np.array(r["t"])) for n, r in results.items() if r["status"] == "ok"}
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -230,27 +243,29 @@ def run_rigs(args: argparse.Namespace) -> int:
     else:
         for name, (R, t) in poses.items():
             print(format_result_line(name, R, t))
-    sidecar = args.status_json or (args.out.with_name(args.out.name + ".json") if args.out else None)
-    summary = {"num_rigs": len(jobs), "num_localized": len(poses), "num_invalid_input": counts["invalid_input"],
-               "statuses": dict(counts)}
+    return poses
+
+
+def sidecar_path(args: argparse.Namespace) -> Path | None:
+    return args.status_json or (args.out.with_name(args.out.name + ".json") if args.out else None)
+
+
+def write_sidecar(sidecar: Path | None, report: dict) -> None:
+    from imloc.core.jsonio import emit_json
+
     if sidecar is not None:
         try:
-            emit_json({"map": str(args.map), "models": str(args.models), "results": str(args.out or "-"),
-                       "config": localizer.conf, "summary": summary, "rigs": results}, sidecar, echo=False, indent=1)
+            emit_json(report, sidecar, echo=False, indent=1)
         except OSError as e:
             raise ImlocError(f"cannot write {sidecar}: {e}") from None
-    print(f"localized {len(poses)}/{len(jobs)} rigs ({counts['invalid_input']} invalid input) -> "
-          f"{args.out or 'stdout'}", file=sys.stdout if args.out else sys.stderr)
-    return 1 if counts["invalid_input"] else 0
+
+
 def run(args: argparse.Namespace) -> int:
     import time
 
     from imloc.core.jsonio import emit_json
-    from imloc.runtime.images import read_query
-    from imloc.runtime.localizer import STAGES, Localizer
+    from imloc.runtime.localizer import Localizer
     from imloc.runtime.memory import limit_heap_growth
-    from imloc.tools.evaluation.results import format_result_line, write_results
-    from tqdm import tqdm
 
     if args.workers < 1:
         raise InputError(f"--workers must be at least 1, got {args.workers}")
@@ -273,13 +288,34 @@ def run(args: argparse.Namespace) -> int:
         t0 = time.perf_counter()
         localizer.warm_up()
         warm_s = time.perf_counter() - t0
-    sidecar = args.status_json or (args.out.with_name(args.out.name + ".json") if args.out else None)
-    max_pixels = localizer.conf["image"]["max_pixels"]
+    results, counts = localize_jobs(args, localizer, jobs, motions)
+    ordered = {name: results[name] for name, _, _ in jobs}
+    poses = write_poses(args, ordered)
+    summary = query_summary(args, jobs, ordered, poses, counts, warm_s)
+    sidecar = sidecar_path(args)
+    write_sidecar(sidecar, {"map": str(args.map), "models": str(args.models), "results": str(args.out or "-"),
+                            "config": localizer.conf, "retrieval_model": localizer.retrieval_model,
+                            "summary": summary, "queries": ordered})
+    invalid = counts["invalid_input"]
+    not_localized = len(jobs) - len(poses) - invalid
+    line = (f"localized {len(poses)}/{len(jobs)} queries ({not_localized} read but not localized, {invalid} invalid "
+            f"input) -> {args.out or 'stdout'}" + (f" (status: {sidecar})" if sidecar else ""))
+    print(line, file=sys.stdout if args.out else sys.stderr)
+    if not args.quiet and args.out is not None:
+        emit_json(summary)
+    return 1 if invalid else 0
 
+
+def localize_jobs(args: argparse.Namespace, localizer, jobs: list, motions: dict) -> tuple[dict[str, dict], Counter]:
+    """Every query job localized (or tracked, with --sequence) on `args.workers` threads sharing `localizer`:
+    ({name: result dict}, status counts). A bad image is reported on stderr and counted, not raised."""
+    from imloc.runtime.images import read_query
+
+    max_pixels = localizer.conf["image"]["max_pixels"]
     results: dict[str, dict] = {}
     counts: Counter = Counter()
     lock = threading.Lock()
-    bar = tqdm(total=len(jobs), desc="localize", unit="query", disable=args.quiet, file=sys.stderr)
+    bar = progress_bar(total=len(jobs), desc="localize", unit="query", disable=args.quiet, file=sys.stderr)
 
     def one(job):
         name, path, camera = job
@@ -300,41 +336,22 @@ def run(args: argparse.Namespace) -> int:
     with ThreadPoolExecutor(args.workers) as pool:
         list(pool.map(one, jobs))
     bar.close()
+    return results, counts
 
-    ordered = {name: results[name] for name, _, _ in jobs}
-    poses = {n: (np.array(r["R"]), np.array(r["t"])) for n, r in ordered.items() if r["status"] == "ok"}
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        write_results(args.out, poses)
-    else:  # results alone on stdout (pipeable), the summary on stderr
-        for name, (R, t) in poses.items():
-            print(format_result_line(name, R, t))
+
+def query_summary(args: argparse.Namespace, jobs: list, ordered: dict, poses: dict, counts: Counter,
+                  warm_s: float | None) -> dict:
+    from imloc.runtime.localizer import STAGES
+
     timed = [r["times"] for r in ordered.values() if "times" in r]
-    invalid = counts["invalid_input"]
     summary = {
         "num_queries": len(jobs),
         "num_localized": len(poses),
-        "num_invalid_input": invalid,
+        "num_invalid_input": counts["invalid_input"],
         "statuses": dict(counts),
         "warm_up_s": warm_s,
         "stages_median_s": {s: float(np.median([t[s] for t in timed])) if timed else None for s in STAGES},
     }
     if args.sequence:
         summary["served_without_retrieval"] = sum(bool(r.get("served_without_retrieval")) for r in ordered.values())
-    report = {"map": str(args.map), "models": str(args.models), "results": str(args.out or "-"),
-              "config": localizer.conf, "retrieval_model": localizer.retrieval_model, "summary": summary,
-              "queries": ordered}
-    if sidecar is not None:
-        try:
-            emit_json(report, sidecar, echo=False, indent=1)
-        except OSError as e:
-            raise ImlocError(f"cannot write {sidecar}: {e}") from None
-    not_localized = len(jobs) - len(poses) - invalid
-    line = (f"localized {len(poses)}/{len(jobs)} queries ({not_localized} read but not localized, {invalid} invalid "
-            f"input) -> {args.out or 'stdout'}" + (f" (status: {sidecar})" if sidecar else ""))
-    print(line, file=sys.stdout if args.out else sys.stderr)
-    if not args.quiet and args.out is not None:
-        emit_json(summary)
-    return 1 if invalid else 0
-
-
+    return summary

@@ -84,52 +84,13 @@ def load_map_frames(path: str, fmt: str, split: str | None) -> list:
 def run(args: argparse.Namespace) -> int:
     from imloc.maps import builder
 
-    if args.depth not in DEPTH_SOURCES:
-        raise InputError(f"unknown depth source {args.depth!r}; known: {', '.join(DEPTH_SOURCES)}")
-    if args.retrieval not in (None, "none") and not args.models:
-        raise InputError("--retrieval needs --models DIR")
-    out = Path(args.out)
-    if out.is_dir():
-        raise InputError(f"--out {out} is a folder; give a file name such as {out / 'scene.imloc'}")
-    budget = parse_size(args.budget) if args.budget else None
-    if args.depth_bits not in DEPTH_BITS_ALLOWED:
-        raise InputError(f"--depth-bits must be one of {DEPTH_BITS_ALLOWED}, got {args.depth_bits}")
-    if args.depth_range != "image" and not args.preset:
-        raise InputError("--depth-range fixed needs --preset (the budget ladder stores each image's own range)")
-    settings = replace(preset(args.preset), depth_bits=args.depth_bits, depth_range=args.depth_range) \
-        if args.preset else None
-    mapping_conf = {}
-    if args.covisible_depths is not None:
-        if args.depth == "sensor":
-            raise InputError("--covisible-depths applies to --depth triangulate or fused")
-        mapping_conf["covisibility"] = {"depth_range": tuple(args.covisible_depths)}
-    if args.cache is not None and args.depth == "sensor":
-        raise InputError("--cache applies to --depth triangulate or fused")
+    out, budget, settings, mapping_conf = _checked_options(args)
     frames = load_map_frames(args.path, args.format, args.split)
     engine = make_engine(args.engine, args.workers, args.ray_address, args.ray_gpus)
     if args.ray_gpus:  # the actors hold a GPU each: the matcher's sessions run there
         mapping_conf["device"] = "cuda"
-
     if args.depth in ("triangulate", "fused"):
-        from imloc.maps import depth as mapping
-
-        # Contract (see docs/ARCHITECTURE.md, "Map format"): frames whose load_depth() gives estimated depth.
-        estimated = mapping.triangulated_frames(
-            frames,
-            models_dir=args.models,
-            progress=not args.quiet,
-            depth_size=settings.depth_size if settings else None,
-            stride=settings.stride if settings else 1,
-            cache_dir=Path(args.cache) if args.cache else out.parent / f"{out.name}.depth-work",
-            workers=args.workers,
-            conf=mapping_conf,
-            engine=engine,
-        )
-        if args.depth == "fused":  # imloc.maps.depth.fusion: why and what it measured
-            from imloc.maps.depth.fusion import fused_frames
-
-            estimated = fused_frames(frames, estimated)
-        frames = estimated
+        frames = _estimated_depth_frames(args, frames, settings, out, mapping_conf, engine)
 
     finalize = None
     if args.models and args.retrieval != "none":  # describe with --retrieval, or the manifest's default model
@@ -155,6 +116,62 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if engine.name == "ray":
             engine.close()
+    _report(result, engine, described=finalize is not None)
+    return 0
+
+
+def _checked_options(args: argparse.Namespace) -> tuple[Path, int | None, object, dict]:
+    """(output path, byte budget or None, the preset's settings or None, mapping config) after checking the
+    options against each other (one InputError for a bad combination)."""
+    if args.depth not in DEPTH_SOURCES:
+        raise InputError(f"unknown depth source {args.depth!r}; known: {', '.join(DEPTH_SOURCES)}")
+    if args.retrieval not in (None, "none") and not args.models:
+        raise InputError("--retrieval needs --models DIR")
+    out = Path(args.out)
+    if out.is_dir():
+        raise InputError(f"--out {out} is a folder; give a file name such as {out / 'scene.imloc'}")
+    budget = parse_size(args.budget) if args.budget else None
+    if args.depth_bits not in DEPTH_BITS_ALLOWED:
+        raise InputError(f"--depth-bits must be one of {DEPTH_BITS_ALLOWED}, got {args.depth_bits}")
+    if args.depth_range != "image" and not args.preset:
+        raise InputError("--depth-range fixed needs --preset (the budget ladder stores each image's own range)")
+    settings = replace(preset(args.preset), depth_bits=args.depth_bits, depth_range=args.depth_range) \
+        if args.preset else None
+    mapping_conf = {}
+    if args.covisible_depths is not None:
+        if args.depth == "sensor":
+            raise InputError("--covisible-depths applies to --depth triangulate or fused")
+        mapping_conf["covisibility"] = {"depth_range": tuple(args.covisible_depths)}
+    if args.cache is not None and args.depth == "sensor":
+        raise InputError("--cache applies to --depth triangulate or fused")
+    return out, budget, settings, mapping_conf
+
+
+def _estimated_depth_frames(args: argparse.Namespace, frames: list, settings, out: Path, mapping_conf: dict,
+                            engine) -> list:
+    """The frames with triangulated (or fused) depth behind their `load_depth()`."""
+    from imloc.maps import depth as mapping
+
+    # Contract (see docs/ARCHITECTURE.md, "Map format"): frames whose load_depth() gives estimated depth.
+    estimated = mapping.triangulated_frames(
+        frames,
+        models_dir=args.models,
+        progress=not args.quiet,
+        depth_size=settings.depth_size if settings else None,
+        stride=settings.stride if settings else 1,
+        cache_dir=Path(args.cache) if args.cache else out.parent / f"{out.name}.depth-work",
+        workers=args.workers,
+        conf=mapping_conf,
+        engine=engine,
+    )
+    if args.depth == "fused":  # imloc.maps.depth.fusion: why and what it measured
+        from imloc.maps.depth.fusion import fused_frames
+
+        estimated = fused_frames(frames, estimated)
+    return estimated
+
+
+def _report(result, engine, described: bool) -> None:
     if engine.name == "ray":  # the cluster's side of the build: actors, tasks, retries after a worker died
         print(f"imloc pack: {engine.summary()}", file=sys.stderr)
     per = result.num_bytes / max(result.num_images, 1)
@@ -162,11 +179,10 @@ def run(args: argparse.Namespace) -> int:
         f"wrote {result.path}: {result.num_images} images, {format_size(result.num_bytes)} "
         f"({format_size(int(per))} per image); {result.settings.describe()}"
     )
-    if finalize is None:  # localize needs global descriptors: say so now, not at the first query
+    if not described:  # localize needs global descriptors: say so now, not at the first query
         print(f"imloc pack: warning: {result.path} has no retrieval descriptors (no --models, or --retrieval none); "
               f"`imloc localize` refuses it until `imloc describe {result.path} --models DIR` adds them",
               file=sys.stderr)
-    return 0
 
 
 def _version() -> str:

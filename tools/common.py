@@ -88,3 +88,33 @@ def ensure_map(path: Path, dataset: Path, fmt: str, split: str | None, preset: s
         last = (done.stderr.strip().splitlines() or ["no message"])[-1]
         raise InputError(f"`imloc {' '.join(argv)}` failed: {last}")
     return path
+
+
+def progress_bar(iterable=None, **kwargs):
+    """tqdm's progress bar (`kwargs` are tqdm's); where tqdm is not installed (the device install), a silent stand-in
+    with the methods `imloc localize` calls, so localizing needs nothing of the workstation install."""
+    try:
+        from tqdm import tqdm
+    except ModuleNotFoundError:
+        return _NoProgressBar(iterable)
+    return tqdm(iterable, **kwargs)
+
+
+class _NoProgressBar:
+    def __init__(self, iterable=None):
+        self.iterable = iterable
+
+    def __iter__(self):
+        return iter(self.iterable if self.iterable is not None else ())
+
+    def update(self, n: int = 1) -> None:
+        pass
+
+    def set_postfix(self, **values) -> None:
+        pass
+
+    def write(self, text: str, file=None) -> None:
+        print(text, file=file or sys.stderr)
+
+    def close(self) -> None:
+        pass
