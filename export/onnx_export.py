@@ -8,12 +8,11 @@ import time
 from pathlib import Path
 
 import onnx
-import torch
 from imloc.core.atomic import atomic_path
 from imloc.core.digest import sha256_file
 from imloc.core.errors import ModelError
 from imloc.export.registry import get_spec
-from imloc.export.tracing import OPSET, graph_shapes, package_version, to_float16, trace_to_onnx
+from imloc.export.tracing import OPSET, graph_shapes, provenance, to_float16, trace_to_onnx
 from imloc.runtime.manifest import update_manifest
 
 
@@ -87,10 +86,7 @@ def export_model(
         "precision": "fp16" if fp16 else "fp32",
         "padded_convs": padded_convs,
         "sha256": sha256_file(final),
-        "weights": Path(weights_path).name,
-        "weights_sha256": sha256_file(weights_path),
-        "package_version": package_version(),
-        "exported_with": {"torch": torch.__version__, "onnx": onnx.__version__},
+        **provenance(weights_path),
     }
     update_manifest(out_dir, {entry_name: entry})
     size_mb = final.stat().st_size / 1e6

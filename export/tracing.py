@@ -9,6 +9,7 @@ from pathlib import Path
 
 import onnx
 import torch
+from imloc.core.digest import sha256_file
 from imloc.core.errors import ModelError
 from imloc.export.spec import ExportSpec
 
@@ -22,6 +23,13 @@ def package_version() -> str:
         return version("imloc-edge")
     except PackageNotFoundError:
         return "0+unknown"
+
+
+def provenance(weights_path: str | Path) -> dict:
+    """What a manifest entry records about where its graph came from: the weights file and the package versions."""
+    return {"weights": Path(weights_path).name, "weights_sha256": sha256_file(weights_path),
+            "package_version": package_version(),
+            "exported_with": {"torch": torch.__version__, "onnx": onnx.__version__}}
 
 
 def trace_to_onnx(module: torch.nn.Module, inputs: tuple, spec: ExportSpec, path: Path, opset: int = OPSET) -> None:

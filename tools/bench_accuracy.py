@@ -311,6 +311,7 @@ def plot_cdf(curves: dict, dataset, split: str | None, path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from imloc.tools.cmd_plot import error_axes
 
     thresholds = dataset.recall_thresholds or [(0.05, 5.0)]
     fig, (ax_t, ax_r) = plt.subplots(1, 2, figsize=(11, 4.5), constrained_layout=True)
@@ -327,15 +328,7 @@ def plot_cdf(curves: dict, dataset, split: str | None, path: Path) -> None:
             v = np.sort(values[np.isfinite(values)])
             y = np.arange(1, len(v) + 1) / n
             ax.step(np.r_[0, v, 1e9], np.r_[0, y, y[-1] if len(y) else 0], where="post", label=name, **style)
-    for ax, limit, idx, unit in ((ax_t, max_t, 0, "translation error (m)"), (ax_r, max_r, 1, "rotation error (deg)")):
-        for th in sorted({t[idx] for t in thresholds}):
-            if th <= limit:
-                ax.axvline(th, color="0.6", linestyle="--", linewidth=0.8)
-        ax.set_xlim(0, limit)
-        ax.set_ylim(0, 1.02)
-        ax.set_xlabel(unit)
-        ax.set_ylabel("fraction of queries")
-        ax.grid(alpha=0.3)
+    error_axes(ax_t, ax_r, max_t, max_r, thresholds)
     ax_t.legend(loc="lower right", fontsize=7)
     n = len(next(iter(curves.values())).names) if curves else 0
     fig.suptitle(f"{dataset.name} {split or ''}: {n} queries")

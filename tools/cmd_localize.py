@@ -127,7 +127,7 @@ def query_jobs(args: argparse.Namespace) -> list[tuple[str, Path, object]]:
 def read_rig_list(path: Path) -> list[tuple[str, list[tuple[Path, object]], list[np.ndarray]]]:
     """A rig list -> [(rig name, [(image path, Camera)], [rig_from_camera 4x4])] in first-appearance order."""
     from imloc.core.geometry import CAMERA_MODELS
-    from imloc.maps.readers.base import camera_from_colmap, rigid_from_qt
+    from imloc.maps.readers.base import camera_from_fields, rigid_from_qt
 
     path = Path(path)
     if not path.is_file():
@@ -145,12 +145,9 @@ def read_rig_list(path: Path) -> list[tuple[str, list[tuple[Path, object]], list
         if len(fields) != expected:
             raise InputError(f"{where}: {fields[2]} needs {expected} fields (parameters then 7 pose values), "
                              f"got {len(fields)}")
+        camera = camera_from_fields(fields[2], fields[3], fields[4], fields[5:-7], where, InputError)
         try:
-            camera = camera_from_colmap(fields[2], int(fields[3]), int(fields[4]),
-                                        tuple(float(x) for x in fields[5:-7]))
             R, t = rigid_from_qt(fields[-7:], f"{where} (camera_from_rig)")
-        except ValueError:
-            raise InputError(f"{where}: width/height must be integers and parameters numbers") from None
         except ImlocError as e:
             raise InputError(f"{where}: {e}") from None
         T = np.eye(4)

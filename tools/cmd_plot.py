@@ -44,6 +44,19 @@ def _cdf(values: np.ndarray, total: int) -> tuple[np.ndarray, np.ndarray]:
     return x, y
 
 
+def error_axes(ax_t, ax_r, max_t: float, max_r: float, thresholds: list[tuple[float, float]]) -> None:
+    """The two error-CDF axes (translation, rotation): limits, a dashed line at each recall threshold, labels."""
+    for ax, limit, index, unit in ((ax_t, max_t, 0, "translation error (m)"), (ax_r, max_r, 1, "rotation error (deg)")):
+        for th in sorted({t[index] for t in thresholds}):
+            if th <= limit:
+                ax.axvline(th, color="0.6", linestyle="--", linewidth=0.8)
+        ax.set_xlim(0, limit)
+        ax.set_ylim(0, 1.02)
+        ax.set_xlabel(unit)
+        ax.set_ylabel("fraction of queries")
+        ax.grid(alpha=0.3)
+
+
 def _x_limit(curves: list[np.ndarray], given: float | None, threshold: float) -> float:
     if given is not None:
         if not given > 0:
@@ -78,16 +91,7 @@ def run_cdf(args: argparse.Namespace) -> int:
         text += f", {int(err.missing.sum())}/{n} missing)" if err.missing.any() else ")"
         ax_t.plot(*_cdf(err.trans_m, n), label=text)
         ax_r.plot(*_cdf(err.rot_deg, n), label=label)
-    for ax, limit, index in ((ax_t, max_t, 0), (ax_r, max_r, 1)):
-        for th in sorted({t[index] for t in thresholds}):
-            if th <= limit:
-                ax.axvline(th, color="0.6", linestyle="--", linewidth=0.8)
-        ax.set_xlim(0, limit)
-        ax.set_ylim(0, 1.02)
-        ax.set_ylabel("fraction of queries")
-        ax.grid(alpha=0.3)
-    ax_t.set_xlabel("translation error (m)")
-    ax_r.set_xlabel("rotation error (deg)")
+    error_axes(ax_t, ax_r, max_t, max_r, thresholds)
     ax_t.legend(loc="upper left", fontsize=8)
     split = f" {args.split}" if args.split else ""
     fig.suptitle(f"{dataset.name}{split}: {len(dataset.queries)} queries")

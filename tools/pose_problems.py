@@ -6,7 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from imloc.core.geometry import Camera
+from imloc.core.geometry import Camera, qvec_to_rotmat
 
 CAMERA = Camera("PINHOLE", 640, 480, (525.0, 525.0, 319.5, 239.5))
 
@@ -23,15 +23,8 @@ class Scene:
 
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:
-    q = rng.standard_normal(4)
-    w, x, y, z = q / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    """A uniformly random rotation: a normalised Gaussian quaternion."""
+    return qvec_to_rotmat(rng.standard_normal(4))
 
 
 def backproject(camera: Camera, uv: np.ndarray, depth: np.ndarray) -> np.ndarray:

@@ -160,7 +160,7 @@ def export_graphs(spec: ExportSpec, out_dir: Path, conf: dict, weights_path: Pat
     """Trace every part into `out_dir`, write the plan file, record parts + parent in the manifest at once.
     Returns the parent entry (named `spec.name`, or `spec.name_fp16`)."""
     from imloc.core.digest import sha256_file
-    from imloc.export.tracing import graph_shapes, package_version, to_float16, trace_to_onnx
+    from imloc.export.tracing import graph_shapes, provenance, to_float16, trace_to_onnx
     from imloc.runtime.manifest import update_manifest
 
     name = f"{spec.name}_fp16" if fp16 else spec.name
@@ -173,10 +173,7 @@ def export_graphs(spec: ExportSpec, out_dir: Path, conf: dict, weights_path: Pat
         "resolution": list(resolution),
         "precision": "fp16" if fp16 else "fp32",
         "padded_convs": 0,
-        "weights": Path(weights_path).name,
-        "weights_sha256": sha256_file(weights_path),
-        "package_version": package_version(),
-        "exported_with": {"torch": torch.__version__, "onnx": onnx.__version__},
+        **provenance(weights_path),
     }
     entries = {}
     for part in build_parts(module.net, conf):

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
-from imloc.core.errors import DatasetError
+from imloc.core.errors import DatasetError, ImlocError
 from imloc.core.geometry import Camera, qvec_to_rotmat
 from imloc.runtime.exif import apply_orientation, displayed_size, exif_orientation
 
@@ -194,3 +194,15 @@ def shift_principal_point(model: str, params: tuple[float, ...], offset: float) 
 def camera_from_colmap(model: str, width: int, height: int, params: tuple[float, ...]) -> Camera:
     """A Camera from COLMAP-convention intrinsics (principal point shifted by -0.5)."""
     return Camera(model, width, height, shift_principal_point(model, tuple(float(v) for v in params), -0.5))
+
+
+def camera_from_fields(model: str, width: str, height: str, params: Sequence[str], where: str,
+                       error: type[ImlocError] = DatasetError) -> Camera:
+    """`camera_from_colmap` of a text line's fields (width, height integers; params numbers); `error` naming
+    `where` when they are not, or the camera is invalid."""
+    try:
+        return camera_from_colmap(model, int(width), int(height), tuple(float(x) for x in params))
+    except ValueError:
+        raise error(f"{where}: width/height must be integers and parameters numbers") from None
+    except ImlocError as e:
+        raise error(f"{where}: {e}") from None

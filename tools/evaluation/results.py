@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 from imloc.core.atomic import atomic_open
-from imloc.core.errors import ImlocError, InputError
+from imloc.core.errors import InputError
 from imloc.core.geometry import CAMERA_MODELS, Camera, qvec_to_rotmat, rotmat_to_qvec
-from imloc.maps.readers.base import camera_from_colmap, shift_principal_point
+from imloc.maps.readers.base import camera_from_fields, shift_principal_point
 
 QUATERNION_TOLERANCE = 1e-3  # |norm - 1| allowed; hloc writes 15+ digits, so anything worse is a bug upstream
 
@@ -94,14 +94,7 @@ def read_query_list(path: str | os.PathLike) -> list[tuple[str, Camera]]:
         expected = 4 + len(CAMERA_MODELS[model])
         if len(fields) != expected:
             raise InputError(f"{where}: {model} needs {expected - 4} parameters, got {len(fields) - 4}")
-        try:
-            width, height = int(fields[2]), int(fields[3])
-            params = tuple(float(x) for x in fields[4:])
-            camera = camera_from_colmap(model, width, height, params)
-        except ValueError:
-            raise InputError(f"{where}: width/height must be integers and parameters numbers") from None
-        except ImlocError as e:
-            raise InputError(f"{where}: {e}") from None
+        camera = camera_from_fields(model, fields[2], fields[3], fields[4:], where, InputError)
         if name in seen:
             raise InputError(f"{where}: {name} appears twice")
         seen.add(name)
