@@ -127,16 +127,13 @@ def query_jobs(args: argparse.Namespace) -> list[tuple[str, Path, object]]:
 def read_rig_list(path: Path) -> list[tuple[str, list[tuple[Path, object]], list[np.ndarray]]]:
     """A rig list -> [(rig name, [(image path, Camera)], [rig_from_camera 4x4])] in first-appearance order."""
     from imloc.core.geometry import CAMERA_MODELS
-    from imloc.maps.readers.base import camera_from_fields, rigid_from_qt
+    from imloc.maps.readers.base import camera_from_fields, numbered_fields, rigid_from_qt
 
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"rig list {path} not found")
     rigs: dict[str, tuple[list, list]] = {}
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
-        fields = line.split()
-        if not fields or fields[0].startswith("#"):
-            continue
+    for number, fields in numbered_fields(path):
         where = f"{path.name} line {number}"
         if len(fields) < 5 or fields[2] not in CAMERA_MODELS:
             raise InputError(f"{where}: expected 'RIG IMAGE MODEL WIDTH HEIGHT PARAMS... QW QX QY QZ TX TY TZ'"
@@ -162,15 +159,12 @@ def read_rig_list(path: Path) -> list[tuple[str, list[tuple[Path, object]], list
 
 def read_motions(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """A motion file -> {frame name: (R, t)} current_from_previous camera."""
-    from imloc.maps.readers.base import rigid_from_qt
+    from imloc.maps.readers.base import numbered_fields, rigid_from_qt
 
     if not path.is_file():
         raise InputError(f"motion file {path} not found")
     out = {}
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
-        fields = line.split()
-        if not fields or fields[0].startswith("#"):
-            continue
+    for number, fields in numbered_fields(path):
         where = f"{path.name} line {number}"
         if len(fields) != 8:
             raise InputError(f"{where}: expected 'NAME QW QX QY QZ TX TY TZ', got {len(fields)} fields")

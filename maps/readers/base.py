@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -206,3 +206,11 @@ def camera_from_fields(model: str, width: str, height: str, params: Sequence[str
         raise error(f"{where}: width/height must be integers and parameters numbers") from None
     except ImlocError as e:
         raise error(f"{where}: {e}") from None
+
+
+def numbered_fields(path: Path) -> Iterator[tuple[int, list[str]]]:
+    """(line number from 1, whitespace-split fields) of a text file's lines, blank and `#` comment lines skipped."""
+    for number, line in enumerate(Path(path).read_text().splitlines(), start=1):
+        fields = line.split()
+        if fields and not fields[0].startswith("#"):
+            yield number, fields

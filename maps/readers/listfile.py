@@ -29,7 +29,7 @@ from pathlib import Path
 
 from imloc.core.errors import DatasetError, ImlocError
 from imloc.core.geometry import CAMERA_MODELS, Camera
-from imloc.maps.readers.base import Dataset, Frame, read_depth_file, rigid_from_qt, sort_frames
+from imloc.maps.readers.base import Dataset, Frame, numbered_fields, read_depth_file, rigid_from_qt, sort_frames
 from imloc.maps.readers.protocols import scene_thresholds
 
 ROLES = ("mapping", "query")
@@ -82,10 +82,7 @@ def read_list(path: Path, split: str | None = None) -> Dataset:
         raise DatasetError("the list format has no named splits: roles (mapping/query) are in the file")
     frames: dict[str, list[Frame]] = {r: [] for r in ROLES}
     seen: set[str] = set()
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
-        fields = line.split()
-        if not fields or fields[0].startswith("#"):
-            continue
+    for number, fields in numbered_fields(path):
         role, frame = _parse_line(fields, f"{path.name} line {number}", path.parent)
         if frame.name in seen:
             raise DatasetError(f"{path.name} line {number}: name {frame.name} appears twice")

@@ -17,7 +17,7 @@ import numpy as np
 from imloc.core.atomic import atomic_open
 from imloc.core.errors import InputError
 from imloc.core.geometry import CAMERA_MODELS, Camera, qvec_to_rotmat, rotmat_to_qvec
-from imloc.maps.readers.base import camera_from_fields, shift_principal_point
+from imloc.maps.readers.base import camera_from_fields, numbered_fields, shift_principal_point
 
 QUATERNION_TOLERANCE = 1e-3  # |norm - 1| allowed; hloc writes 15+ digits, so anything worse is a bug upstream
 
@@ -26,10 +26,7 @@ def _lines(path: Path) -> Iterable[tuple[int, list[str]]]:
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path} not found")
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
-        line = line.strip()
-        if line and not line.startswith("#"):
-            yield number, line.split()
+    yield from numbered_fields(path)
 
 
 class Results(dict):
