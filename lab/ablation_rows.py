@@ -1,4 +1,5 @@
-"""Print `imloc bench ablation` JSONs as the rows of docs/RESULTS.md ("Two-view keypoints")."""
+"""Print `imloc bench ablation` JSON reports as the rows of docs/RESULTS.md ("Two-view keypoints", "Storage
+settings against the targets"). usage: python lab/ablation_rows.py REPORT.json ..."""
 
 import json
 import sys

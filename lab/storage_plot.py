@@ -1,6 +1,8 @@
-"""Map bytes against accuracy per development set: the storage variants of `run.sh` against the hloc-style baseline.
+"""Map bytes against accuracy per development set: the storage variants against the hloc-style baseline
+(docs/RESULTS.md "Storage settings against the targets", docs/results/storage_vs_baseline.png).
 
-usage: python docs/results/storage/plot.py OUT.png   (reads abl_*.json and baseline.json beside this file)
+usage, from the checkout: python lab/storage_plot.py docs/results/storage OUT.png
+(reads the abl_*.json reports of `imloc bench ablation` and baseline.json in the given folder)
 x: map bytes; y: the variant's seed-averaged median translation error over the baseline's (the better of its 12 px
 and 4 px runs). The boxes are issue #11's targets: full at most 1x the error at 5x fewer bytes, micro 1.5x at 50x.
 """
@@ -14,24 +16,26 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-HERE = Path(__file__).parent
 SETS = {"synroom": "synthetic room", "templering": "templeRing", "castle": "castle-P30", "mic": "NeRF mic",
         "7s": "7-Scenes s25"}
 
 
-def variants(set_key: str) -> dict[str, list[tuple[str, float, float]]]:
+def variants(folder: Path, set_key: str) -> dict[str, list[tuple[str, float, float]]]:
     """{preset: [(name, bytes, median m)]}, each map once (the base row repeats across runs)."""
     out: dict[str, dict] = {}
-    for path in sorted(HERE.glob(f"abl_{set_key}_*.json")):
+    for path in sorted(folder.glob(f"abl_{set_key}_*.json")):
         report = json.loads(path.read_text())
         for row in report["variants"]:
+            if not row.get("map_bytes") and not Path(row["map"]).is_file():
+                sys.exit(f"{path.name}: variant {row['name']} has no map_bytes and its map {row['map']} is not here "
+                         "(run from the folder the sweep ran in)")
             size = row.get("map_bytes") or Path(row["map"]).stat().st_size
             out.setdefault(report["preset"], {})[row["map"]] = (row["name"], size, row["median_trans_m"])
     return {preset: list(rows.values()) for preset, rows in out.items()}
 
 
-def main(out_png: str) -> None:
-    baseline = json.loads((HERE / "baseline.json").read_text())
+def main(folder: Path, out_png: str) -> None:
+    baseline = json.loads((folder / "baseline.json").read_text())
     fig, grid = plt.subplots(2, 3, figsize=(14, 8.5))
     axes = grid.ravel()
     for ax, (key, title) in zip(axes, SETS.items()):
@@ -42,7 +46,7 @@ def main(out_png: str) -> None:
         ax.scatter([ref_b], [1.0], marker="*", s=160, color="k", zorder=3)
         ax.annotate("hloc", (ref_b, 1.0), textcoords="offset points", xytext=(-12, 8), fontsize=8)
         for preset, colour in (("full", "tab:blue"), ("micro", "tab:orange")):
-            for name, size, m in variants(key).get(preset, []):
+            for name, size, m in variants(folder, key).get(preset, []):
                 if m is None:
                     continue
                 base = name == "base"
@@ -70,4 +74,6 @@ def main(out_png: str) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1])
+    if len(sys.argv) != 3:
+        sys.exit("usage: python lab/storage_plot.py JSON_FOLDER OUT.png")
+    main(Path(sys.argv[1]), sys.argv[2])

@@ -1,0 +1,58 @@
+"""Every lab script (lab/, unshipped) runs once on tiny inputs, so what reproduces a RESULTS figure keeps working."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+LAB = ROOT / "lab"
+
+
+def run(script: str, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(LAB / script), *args], capture_output=True, text=True, cwd=ROOT,
+                          timeout=300)
+
+
+def _report(preset: str, rows: list[tuple[str, int, float]]) -> dict:
+    return {"preset": preset, "num_queries": 4, "variants": [
+        {"name": n, "map": f"out/{n}.imloc", "map_bytes": b, "median_trans_m": m, "median_rot_deg": 0.1,
+         "recall": 1.0, "paired_median_dtrans_m": 0.0, "queries_better": 2} for n, b, m in rows]}
+
+
+def test_every_lab_script_is_tested():
+    tested = {"storage_plot.py", "ablation_rows.py"}
+    assert {p.name for p in LAB.glob("*.py")} == tested
+    assert not list((ROOT / "docs").rglob("*.py")) and not list((ROOT / "docs").rglob("*.sh"))  # none left in docs
+
+
+def test_storage_plot(tmp_path):
+    runs = [{"median_trans_m": 0.01, "map_bytes": 5_000_000}]
+    baseline = {k: {"runs": runs} for k in ("synroom", "templering", "castle", "mic", "7s")}
+    (tmp_path / "baseline.json").write_text(json.dumps(baseline))
+    (tmp_path / "abl_synroom_full_q.json").write_text(json.dumps(
+        _report("full", [("base", 900_000, 0.009), ("q75", 700_000, 0.011)])))
+    (tmp_path / "abl_synroom_micro_rgb.json").write_text(json.dumps(_report("micro", [("base", 90_000, 0.012)])))
+    out = tmp_path / "plot.png"
+    done = run("storage_plot.py", str(tmp_path), str(out))
+    assert done.returncode == 0, done.stderr
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_storage_plot_names_a_missing_map(tmp_path):
+    (tmp_path / "baseline.json").write_text(json.dumps({k: {"runs": [{"median_trans_m": 0.01, "map_bytes": 1}]}
+                                                        for k in ("synroom", "templering", "castle", "mic", "7s")}))
+    report = _report("full", [("base", 0, 0.01)])
+    (tmp_path / "abl_castle_full_x.json").write_text(json.dumps(report))
+    done = run("storage_plot.py", str(tmp_path), str(tmp_path / "p.png"))
+    assert done.returncode == 1 and "no map_bytes" in done.stderr and "Traceback" not in done.stderr
+
+
+def test_ablation_rows(tmp_path):
+    path = tmp_path / "abl.json"
+    path.write_text(json.dumps(_report("full", [("base", 1, 0.0123), ("d280", 1, 0.0150)])))
+    done = run("ablation_rows.py", str(path))
+    assert done.returncode == 0, done.stderr
+    assert "base" in done.stdout and "1.230 cm" in done.stdout and "d280" in done.stdout and "2 better" in done.stdout
