@@ -91,8 +91,8 @@ class Camera:
             return xy.copy()
         import cv2  # here, not at the top: the rest of core stays free of OpenCV
 
-        # OpenCV's default is a fixed 5 iterations: up to 0.4 px off in the corners at k1 = -0.25 (640x480, f 500);
-        # the image side (cv2.initUndistortRectifyMap) is exact, so iterate to convergence to match it
+        # OpenCV's default 5 iterations stop short in the corners, while the image side (cv2.initUndistortRectifyMap)
+        # is exact: iterate to convergence to match it (docs/RESULTS "Figures from comments")
         criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-9)
         K = self.K
         return cv2.undistortPoints(xy.reshape(-1, 1, 2), K, self.dist_coeffs, None, None, K, criteria).reshape(-1, 2)

@@ -80,7 +80,8 @@ class _Graph:
 
     def add_padded(self, source: str, array: np.ndarray, fill: float = 0.0) -> str:
         """`add` for a padded copy of initializer `source`: weights shared by several nodes (a module run twice)
-        stay one initializer after padding (RoMa's VGG and refiners had 61 MB of duplicates)."""
+        stay one initializer after padding (RoMa's VGG and refiners had megabytes of duplicates: RESULTS "Figures
+        from comments")."""
         key = (source, array.shape, fill)
         if key not in self.padded_copies:
             self.padded_copies[key] = self.add(source, array)

@@ -8,10 +8,10 @@ retrieval: the model's resize policy), writes `{name}_int8.onnx` and records it 
 calibration source and image count, which convolutions stayed fp32). The runtime picks it by that record
 (`Localizer` config `precision`).
 
-Which convolutions are quantized (measured on a 2-core AMD EPYC, AVX2 without VNNI, ORT 1.32, 640x480):
-MLAS' int8 convolution loses to the fp32 NCHWc kernels on layers with few input channels (XFeat block1, 4->8
-channels at full resolution: 11 ms fp32, 38 ms int8), so convolutions with fewer than `min_channels` input
-channels stay fp32; XFeat's detection heads stay fp32 because their logits decide which keypoints win.
+Which convolutions are quantized: MLAS' int8 convolution loses to the fp32 NCHWc kernels on layers with few input
+channels (XFeat block1 at full resolution, RESULTS "Figures from comments"), so convolutions with fewer than
+`min_channels` input channels stay fp32; XFeat's detection heads stay fp32 because their logits decide which
+keypoints win.
 """
 
 from __future__ import annotations

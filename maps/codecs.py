@@ -29,8 +29,8 @@ from imloc.runtime.mapfile.codecs import (
 )
 
 MIN_RANGE_RATIO = 1.001  # hi / lo of a flat depth map, so the log step stays positive
-RGB_EFFORT = 3  # libjxl effort: 3 is ~4x faster than the default 5 and no larger at our sizes
-DEPTH_EFFORT = 2  # lossless effort 2 is ~35 % smaller than 1 and as fast; 5 saves 20 % more at 10x the time
+RGB_EFFORT = 3  # libjxl effort: faster than the default 5, no larger at our sizes (RESULTS "Figures from comments")
+DEPTH_EFFORT = 2  # lossless effort: smaller than 1 and as fast; 5 saves a little more at far more time (same)
 
 
 def stored_size(width: int, height: int, longest: int) -> tuple[int, int]:

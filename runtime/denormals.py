@@ -1,8 +1,8 @@
 """Flush denormal floats to zero while ONNX Runtime runs on the calling thread (x86-64 Linux).
 
 Softmax over thousands of keypoints underflows to denormal numbers (exp(x - max) below 1.2e-38), and
-x86 cores take a microcode assist on every denormal operand or result: LightGlue on two real 7-Scenes
-frames ran 2.5x slower than on random inputs of the same size (measured, docs/COMPONENTS.md "Export", "Denormals").
+x86 cores take a microcode assist on every denormal operand or result: LightGlue on real frames runs far slower
+than on random inputs of the same size (docs/COMPONENTS.md "Export", "Denormals").
 ONNX Runtime's `session.set_denormal_as_zero` sets FTZ/DAZ on its pool threads, but the thread that calls
 `run` does a share of every parallel op (all of it with one thread); `flush_denormals()` sets the two MXCSR
 bits on that thread for the duration of a call and restores them afterwards. Creating a session with that

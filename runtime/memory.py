@@ -10,9 +10,9 @@ import ctypes.util
 import os
 import sys
 
-# glibc's mmap threshold grows with every large block freed (up to 32 MB), after which the per-query numpy arrays
-# (MNN similarity, images) come from the heap and stay resident as fragments. Fixed at 256 KB, big blocks go back to
-# the system when freed: peak RSS on s25 micro, 10 queries 240 -> 212 MB, poses identical (RESULTS, footprint).
+# glibc's mmap threshold grows with every large block freed, after which the per-query numpy arrays (MNN similarity,
+# images) come from the heap and stay resident as fragments; fixed, big blocks go back to the system when freed
+# (peak RSS lower, poses identical: RESULTS "Footprint and int8 models").
 M_MMAP_THRESHOLD = -3  # mallopt parameter number (malloc.h)
 MMAP_THRESHOLD_BYTES = 256 * 1024
 

@@ -31,7 +31,8 @@ BACKENDS = ("auto", "usearch", "faiss", "exact")
 
 def available_backend(preferred: str = "auto") -> str:
     """The index library that will be used: `preferred` when importable ("exact" when it is not)."""
-    for name in (("faiss", "usearch") if preferred == "auto" else (preferred,)):  # faiss built 2x faster here
+    # faiss first: it builds faster (RESULTS "Maps at city scale")
+    for name in (("faiss", "usearch") if preferred == "auto" else (preferred,)):
         if name == "exact":
             return "exact"
         try:

@@ -55,13 +55,12 @@ def session_options(threads: int | None = None, inter_threads: int = 1, spinning
     """The ONNX Runtime options every session of the project uses on CPU (see `imloc bench export`): full graph
     optimisation, sequential execution, intra-op threads = all cores unless given, denormals flushed on the pool
     threads (`imloc.runtime.denormals` does the calling thread), and no spin-waiting workers: they burn the cores
-    other sessions and threads need (measured: LighterGlue 1024 keypoints on a loaded 2-core machine 3.7 s
-    spinning vs 2.3 s not; on an idle machine it makes no difference).
+    other sessions and threads need on a loaded machine (RESULTS "Figures from comments").
 
     Memory (RESULTS "Footprint and int8 models"): all CPU sessions of the process share ONE arena
     (`session.use_env_allocators`, registered once) instead of one arena each, which kept every model's peak
-    activations resident; memory patterns are off (they pre-plan one block per run on top of the arena). Together
-    on s25 micro, 10 queries: peak RSS 314 -> 240 MB, poses bit-identical."""
+    activations resident; memory patterns are off (they pre-plan one block per run on top of the arena). Together they
+    lower the peak RSS, poses bit-identical."""
     options = ort.SessionOptions()
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
@@ -95,8 +94,8 @@ def _register_shared_cpu_arena() -> None:
 def optimized_graph_cache(path: str | os.PathLike, providers: list[str] | None) -> Path | None:
     """Where the CPU-optimised form of the graph at `path` is cached (ONNX Runtime's `optimized_model_filepath`):
     the user cache, keyed by the graph file (path, size, mtime), the ORT version and this CPU (the NCHWc layout it
-    picks is hardware-specific). Loading it skips graph optimisation (xfeat 192 -> 45 ms, xfeat_gem_pyr 77 -> 26 ms
-    on a loaded 2-core EPYC; outputs bit-identical). None: not cached (other providers, IMLOC_ORT_CACHE=0)."""
+    picks is hardware-specific). Loading it skips graph optimisation (outputs bit-identical; the start-time saving:
+    RESULTS "Footprint and int8 models"). None: not cached (other providers, IMLOC_ORT_CACHE=0)."""
     import hashlib
     import platform
 

@@ -9,8 +9,8 @@ is a Localizer config (`{"ransac": {"max_reproj_error": 6.0}}`) plus an optional
 from the same frames (e.g. `imloc pack --depth-range fixed` or `--depth-bits 16`). Matches are cached per stored
 RGB setting: maps that share their RGB share them; a variant map with other RGB settings is matched anew.
 The first variant is the reference: for each other one the paired per-query difference of seed-averaged errors
-is reported (median, and how many queries it improves). Medians of a few dozen queries move by ~0.1 cm with the
-seed alone (docs/RESULTS.md), hence the seeds and the pairing.
+is reported (median, and how many queries it improves). Medians of a few dozen queries move with the RANSAC seed
+alone (docs/RESULTS.md), hence the seeds and the pairing.
 """
 
 from __future__ import annotations

@@ -2,8 +2,8 @@
 `register(subparsers) -> None`, which adds its parser and sets `func(args) -> int | None`.
 
 Only the module of the command being run is imported (`imloc localize` does not load the benchmarks, the
-baselines or the exporter: measured 386 -> 269 modules,
-docs/RESULTS.md "Footprint and int8 models"); `--help` and bad commands load all."""
+baselines or the exporter: a third fewer modules, docs/RESULTS.md "Footprint and int8 models"); `--help` and bad
+commands load all."""
 
 from __future__ import annotations
 

@@ -108,7 +108,8 @@ def _taps(coord: torch.Tensor, size_full, size) -> tuple[torch.Tensor, torch.Ten
 
 def bicubic_sample(feats: torch.Tensor, kpts: torch.Tensor, h, w) -> torch.Tensor:
     """grid_sample(feats, positions, bicubic, zero padding, align_corners=False) at [1,K,2] full-resolution
-    pixels, as 16 gathered taps and their weights: ORT's cubic GridSample was 12 % of the graph's time."""
+    pixels, as 16 gathered taps and their weights: ORT's cubic GridSample was slower (RESULTS "Figures from
+    comments")."""
     c, hf, wf = feats.shape[1], feats.shape[2], feats.shape[3]
     ix, wx = _taps(kpts[0, :, 0], w, wf)
     iy, wy = _taps(kpts[0, :, 1], h, hf)
@@ -116,7 +117,7 @@ def bicubic_sample(feats: torch.Tensor, kpts: torch.Tensor, h, w) -> torch.Tenso
     weight = (wy[:, :, None] * wx[:, None, :]).reshape(-1, 1, 16)
     # rows of a [h*w, C] table: contiguous copies (a Gather on the last axis is several times slower in ORT)
     values = feats.reshape(c, -1).t().index_select(0, index).reshape(-1, 16, c)
-    # the 16-tap sum as K [1,16]@[16,C] products: ORT MatMul 1.5 ms vs Mul + ReduceSum 4.8 ms (K = 4096)
+    # the 16-tap sum as K [1,16]@[16,C] products: ORT's MatMul beats Mul + ReduceSum (RESULTS, same section)
     return (weight @ values).reshape(1, -1, c)  # [1, K, C]
 
 

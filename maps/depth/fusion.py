@@ -1,13 +1,12 @@
 """Fused map depth: multi-view triangulated depth where it exists, registered sensor depth elsewhere.
 
 Why: on 7-Scenes redkitchen the Kinect depth, registered to the colour camera, disagrees with the depth that
-the colour images and the map poses imply (triangulation from the map images): median |sensor / triangulated
-- 1| is 3-5 % per pixel and the per-image median ratio ranges 0.90-1.11 (s25). Localizing queries with
+the colour images and the map poses imply (triangulation from the map images), by a few percent per pixel and an
+image-dependent scale (RESULTS "Figures from comments"). Localizing queries with
 points from the triangulated depth puts them closer to the poses (their pseudo ground truth comes from the
 same tracking), but triangulation leaves holes (pixels no other view matches), which cost recall on sparse maps.
-Taking the triangulated value where there is one and the sensor's elsewhere keeps both: measured with the
-same matches (xfeat+mnn, top-5, 3 RANSAC seeds) full map median translation error s25 1.45 -> 1.23 cm (31 of
-40 queries better), s50 1.82 -> 1.71 cm (43 of 60), s10 0.68 -> 0.67 cm (63 of 100); docs/RESULTS.md.
+Taking the triangulated value where there is one and the sensor's elsewhere keeps both: the full map's median
+error drops on s25, s50 and s10 with the same matches (RESULTS "Figures from comments").
 Torch-free: the estimated frames come from `imloc.maps.depth.triangulated_frames`, on the stored grid; fusing
 happens at the sensor's pixels (the builder then downsizes the fused depth to whichever grid the map stores, as
 for sensor depth), so the estimate is first spread over the pixels each of its cells stands for.

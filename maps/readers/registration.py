@@ -8,14 +8,11 @@ colour camera (metres), 0 where nothing lands.
 Hole fill: the depth camera's longer focal (585 vs 525 px on a Kinect) packs ~1.24 depth samples
 per colour pixel, so rounding leaves few empty pixels. `fill="nearest"` (default) writes each point
 to its nearest colour pixel; `fill="splat"` writes it to the 2x2 pixels around its subpixel
-projection (still z-buffered). Measured on 7-Scenes redkitchen (40 frame pairs 5 and 12 frames
-apart, registered depth lifted and projected into the other frame with the GT poses):
-nearest: median relative disagreement 0.372 %, 96.8 % of pixels within 2 %, 0.97 % interior holes,
-54 ms per frame; splat: 0.373 %, 96.4 %, 0.66 % holes, 150 ms (idle 2-core machine; reproduce with
-`pytest -m slow tests/test_readers_7scenes.py -k hole_fill -s`). The splat fattens foreground edges
-by a pixel for a third fewer (already rare) holes, so nearest is the default. A depth sensor with
-a shorter focal than the colour camera is registered onto a colour grid of its own density and
-upsampled (nearest), so it does not come out as a sparse dot pattern.
+projection (still z-buffered). Both agree as well with the other frames' depth on 7-Scenes (RESULTS "Figures
+from comments"; reproduce with `pytest -m slow tests/test_readers_7scenes.py -k hole_fill -s`); the splat fattens
+foreground edges by a pixel for a third fewer (already rare) holes at about three times the cost, so nearest is
+the default. A depth sensor with a shorter focal than the colour camera is registered onto a colour grid of its
+own density and upsampled (nearest), so it does not come out as a sparse dot pattern.
 """
 
 from __future__ import annotations

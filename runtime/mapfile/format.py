@@ -80,7 +80,8 @@ MAX_DESCRIPTOR_DIM = 1 << 16
 # (a flat, fully invalid 560x420 depth map is ~20 bytes; real images are far below this ratio).
 FREE_PIXELS = 1 << 20
 MAX_PIXELS_PER_BYTE = 1 << 14
-VALIDATE_CHUNK = 4096  # records validated at a time: bounds open's scratch memory (~1 MB); 256 was 2.5-7x slower at 20K
+# Records validated at a time: bounds open's scratch memory and stays fast (RESULTS "Figures from comments").
+VALIDATE_CHUNK = 4096
 
 Fail = Callable[[str], MapFormatError]  # what -> the error naming the file
 

@@ -118,7 +118,7 @@ def _estimate(points2d_list, points3d_list, cameras, rig_poses, weights, options
         cam_t.append(tk)
         Ks.append(K)
     # Work relative to the centroid: map coordinates far from the origin (projected CRS, 1e6 m) would
-    # otherwise cost digits in R X + t (measured: 0.067 deg instead of 0.003 deg at a (6.5e5, 5.3e6) m offset).
+    # otherwise cost digits in R X + t (RESULTS "Figures from comments").
     X_all = np.concatenate(Xs)
     origin = X_all.mean(axis=0) if len(X_all) else np.zeros(3)
     Xs = [X - origin for X in Xs]

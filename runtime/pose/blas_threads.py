@@ -1,8 +1,7 @@
 """Run the pose loop with single-threaded BLAS. Its matrix products are small (3M x 4 by 4 x n, 6 x n by
-n x 6), where OpenBLAS threads cost more than they give, badly so on a busy machine (measured: 18 ms
-instead of 1.2 ms for a 120 x 4 by 4 x 10 000 product with another process on the 2 cores). PoseLib is
-single-threaded too. Uses numpy's bundled OpenBLAS through ctypes (threadpoolctl does the same); a no-op
-where that library is not found."""
+n x 6), where OpenBLAS threads cost more than they give, badly so on a busy machine (RESULTS "Figures from
+comments"). PoseLib is single-threaded too. Uses numpy's bundled OpenBLAS through ctypes (threadpoolctl does the
+same); a no-op where that library is not found."""
 
 from __future__ import annotations
 

@@ -10,7 +10,7 @@ from imloc.runtime.pose.data import Correspondences
 from imloc.runtime.pose.kernels import Kernels
 from imloc.runtime.pose.p3p import p3p as p3p_solver
 
-# Hypothesis chunk so that one [3 * chunk, n] block (2 MB) stays in cache: measured 1.5x faster than 16 MB.
+# Hypothesis chunk so that one [3 * chunk, n] block stays in cache (RESULTS "Figures from comments").
 _BLOCK_ELEMENTS = 250_000
 
 

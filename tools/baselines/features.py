@@ -12,7 +12,7 @@ from imloc.core.errors import InputError
 from imloc.runtime.matching import FrameImageSource, Matches, SparseMatcher, build_matcher, matcher_class
 
 # The baselines at their own best mutual-NN threshold, XFeat's 0.82: the product's strict 0.9 pairs cost the hloc-style
-# map points and recall (7-Scenes s50 recall 0.900 -> 0.817, docs/RESULTS.md "Matcher threshold")
+# map points and recall (docs/RESULTS.md "Matcher threshold")
 BASELINE_MATCHING = {"min_cossim": 0.82, "strict_cossim": None}
 
 
