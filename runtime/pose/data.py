@@ -3,7 +3,7 @@ confidences, and for camera rigs the camera each point was seen by."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -21,6 +21,8 @@ class Correspondences:
     cam_R: np.ndarray
     cam_t: np.ndarray
     cam_slices: list[slice]
+    # what a backend derives from these rows once and reuses across batches (design matrices, device buffers)
+    cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     def __len__(self) -> int:
         return len(self.x)

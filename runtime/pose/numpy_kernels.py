@@ -59,7 +59,7 @@ def score_hypotheses(
 
 def _design(data: Correspondences, sl: slice) -> np.ndarray:
     """[12, n] rows X~, u X~, v X~ (X~ homogeneous world point, (u, v) its image point), cached per data."""
-    cache = data.__dict__.setdefault("_np_design", {})
+    cache = data.cache.setdefault("numpy_design", {})
     key = (sl.start, sl.stop)
     if key not in cache:
         n = sl.stop - sl.start
@@ -157,9 +157,9 @@ def normal_equations(
 
 def p3p(samples: np.ndarray, data: Correspondences) -> tuple[np.ndarray, np.ndarray]:
     """Every valid P3P (Lambda Twist) solution of minimal samples [B, 3]: R [M, 3, 3], t [M, 3]."""
-    bearings = data.__dict__.get("_np_bearings")
+    bearings = data.cache.get("numpy_bearings")
     if bearings is None:  # cached per data: the loop solves many batches on the same points
-        bearings = data.__dict__["_np_bearings"] = np.concatenate([data.x, np.ones((len(data), 1))], axis=1)
+        bearings = data.cache["numpy_bearings"] = np.concatenate([data.x, np.ones((len(data), 1))], axis=1)
     R, t, valid = p3p_solver(bearings[samples], data.X[samples])
     return R[valid], t[valid]
 

@@ -57,7 +57,7 @@ class _Device:
         return self.cl.Buffer(self.ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(a))
 
     def buffers(self, data: Correspondences) -> dict:
-        cached = getattr(data, "_cl_buffers", None)
+        cached = data.cache.get("opencl_buffers")
         if cached is None:
             cached = {
                 "X": self.to_device(data.X.astype(np.float64)),
@@ -67,7 +67,7 @@ class _Device:
                 "cam": self.to_device(data.cam_index.astype(np.int32)),
                 "cam_R": self.to_device(data.cam_R.reshape(-1).astype(np.float64)),
             }
-            data._cl_buffers = cached
+            data.cache["opencl_buffers"] = cached
         return cached
 
 
@@ -121,10 +121,10 @@ def make_opencl_kernels() -> Kernels:
     def normal_equations(R, t, data, loss, scale2):
         n = len(data)
         b = dev.buffers(data)
-        s_buf = getattr(data, "_cl_scale2", None)
+        s_buf = data.cache.get("opencl_scale2")
         if s_buf is None or s_buf[0] is not scale2:
             s_buf = (scale2, dev.to_device(np.asarray(scale2, dtype=np.float64)))
-            data._cl_scale2 = s_buf
+            data.cache["opencl_scale2"] = s_buf
         nchunks = max(1, min(1024, n // _CHUNK))
         rig = dev.to_device(np.concatenate([R.reshape(-1), t]).astype(np.float64))
         poses = dev.to_device(_camera_poses(R[None], t[None], data).reshape(-1))
