@@ -22,7 +22,16 @@ from imloc.core.errors import DatasetError, ImlocError, InputError
 from imloc.core.geometry import Camera
 from imloc.maps import codecs
 from imloc.maps.container import HEADER, RECORD, EncodedImage, MapWriter, open_map
-from imloc.maps.presets import BudgetEstimator, MapSettings, choose_settings, format_size, next_rung
+from imloc.maps.imagefile import REDUCTIONS
+from imloc.maps.presets import (
+    BudgetEstimator,
+    MapSettings,
+    budget_ladder,
+    choose_settings,
+    format_size,
+    next_rung,
+)
+from imloc.maps.readers.base import Frame
 
 MIN_FRAMES_FOR_POOL = 8  # below this, starting worker processes costs more than it saves
 BUDGET_SAMPLES = 6  # frames encoded per candidate setting by the budget solver
@@ -81,16 +90,17 @@ def encode_arrays(
     depth: np.ndarray | None,
     settings: MapSettings,
 ) -> EncodedImage:
-    """Resize and encode one image (and its depth, at the same field of view) for the map."""
+    """Resize and encode one image (and its depth, at the same field of view) for the map. `image`: at the camera's
+    size, or decoded reduced at an exact 1/r of it (`Frame.load_image(min_side=)`)."""
     if camera.has_distortion:  # readers of the map take every stored camera as a pinhole (Camera.scaled)
         raise InputError(
             f"{name}: camera {camera.model} has distortion; the map stores pinhole images: undistort the frame "
             "first (imloc.maps.readers.undistort.undistort_frame; imloc pack does)"
         )
     h, w = image.shape[:2]
-    if (w, h) != (camera.width, camera.height):
+    if not any((w * r, h * r) == (camera.width, camera.height) for r in (1, *REDUCTIONS)):
         raise DatasetError(f"{name}: image is {w}x{h} but its camera is {camera.width}x{camera.height}")
-    rgb = codecs.resize_rgb(image, settings.rgb_size)
+    rgb = codecs.resize_rgb(image, settings.rgb_size, (camera.width, camera.height))
     enc = EncodedImage(name, camera, R, t, codecs.encode_rgb(rgb, settings.quality), (rgb.shape[1], rgb.shape[0]))
     if depth is not None:
         if depth.ndim != 2:
@@ -112,7 +122,10 @@ def encode_frame(frame, settings: MapSettings, require_depth: bool = True) -> En
     depth = load_frame_depth(frame)
     if depth is None and require_depth:
         raise DatasetError(f"map frame {frame.name} has no depth (the dataset has no sensor depth?)")
-    return encode_arrays(frame.name, frame.camera, frame.R, frame.t, frame.load_image(), depth, settings)
+    # decoded no larger than the stored RGB needs: a reader's 12 MP JPEG is reduced inside the decoder (other frames,
+    # duck-typed ones included, give the image at their camera's size)
+    image = frame.load_image(min_side=settings.rgb_size) if isinstance(frame, Frame) else frame.load_image()
+    return encode_arrays(frame.name, frame.camera, frame.R, frame.t, image, depth, settings)
 
 
 class EncodeTask:
@@ -221,7 +234,9 @@ def sample_frames(frames: Sequence, k: int = BUDGET_SAMPLES) -> list:
 
 def budget_estimator(frames: Sequence, descriptor_bytes_per_image: int = 0, depth_bits: int = 8) -> BudgetEstimator:
     """An estimator from a few evenly spread frames (their images and depths stay in memory)."""
-    samples = [(f.load_image(), load_frame_depth(f)) for f in sample_frames(frames)]
+    largest = max(s.rgb_size for s in budget_ladder(depth_bits))  # decoded no larger than the ladder stores
+    samples = [(f.load_image(min_side=largest) if isinstance(f, Frame) else f.load_image(), load_frame_depth(f))
+               for f in sample_frames(frames)]
     name_bytes = int(np.mean([len(f.name.encode("utf-8")) for f in frames]))
     per_image = RECORD.itemsize + name_bytes + descriptor_bytes_per_image
     return BudgetEstimator(samples, len(frames), per_image, HEADER.size + META_ALLOWANCE, depth_bits)

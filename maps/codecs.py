@@ -39,12 +39,13 @@ def stored_size(width: int, height: int, longest: int) -> tuple[int, int]:
     return max(1, round(width * scale)), max(1, round(height * scale))
 
 
-def resize_rgb(image: np.ndarray, longest: int) -> np.ndarray:
-    """uint8 HxWx3 -> uint8 hxwx3 with max(h, w) == longest (Lanczos; no upscaling)."""
+def resize_rgb(image: np.ndarray, longest: int, full_size: tuple[int, int] | None = None) -> np.ndarray:
+    """uint8 HxWx3 -> uint8 hxwx3 with max(h, w) == longest (Lanczos; no upscaling). `full_size`: the (w, h) the
+    image stands for when it was decoded reduced; the stored size follows from it, as for the full image."""
     import cv2
 
     h, w = image.shape[:2]
-    tw, th = stored_size(w, h, longest)
+    tw, th = stored_size(*(full_size or (w, h)), longest)
     if (tw, th) == (w, h):
         return np.ascontiguousarray(image)
     return cv2.resize(image, (tw, th), interpolation=cv2.INTER_LANCZOS4)

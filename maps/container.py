@@ -386,6 +386,10 @@ class MapReader:
         rec = self.records[i]
         return self._blob(int(rec["rgb_offset"]), int(rec["rgb_nbytes"]), bytes(rec["rgb_digest"]), f"RGB of image {i}")
 
+    def rgb_digest(self, i: int | str) -> bytes:
+        """The blake2b-128 digest of image `i`'s RGB blob, from the TOC (what the blob is checked against)."""
+        return bytes(self.records[self._index(i)]["rgb_digest"])
+
     def depth_bytes(self, i: int | str) -> bytes | None:
         i = self._index(i)
         rec = self.records[i]

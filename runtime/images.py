@@ -16,55 +16,68 @@ import numpy as np
 from imloc.core.config import merge_conf
 from imloc.core.errors import InputError
 from imloc.core.geometry import Camera
-from imloc.maps.exif import apply_orientation, camera_from_exif, exif_orientation
+from imloc.maps.exif import camera_from_exif
+from imloc.maps.imagefile import read_displayed, stored_image_size
 
 default_conf = {
     "min_size": 16,  # smaller images carry no usable features
     "max_pixels": 100_000_000,  # refuse before decoding: 100 MP RGB is already 300 MB
-    "max_size": 1600,  # longest side the localizer works at; bigger queries are downscaled
 }
 
 
-def read_image(path: str | os.PathLike, max_pixels: int = default_conf["max_pixels"]) -> np.ndarray:
-    """Read an image file as uint8 RGB `H x W x 3`; grayscale and 16-bit images are converted."""
+def read_image(path: str | os.PathLike, max_pixels: int = default_conf["max_pixels"],
+               min_side: int | None = None) -> np.ndarray:
+    """Read an image file as uint8 RGB `H x W x 3`; grayscale and 16-bit images are converted. `min_side`: the
+    longest side the caller needs; a JPEG is decoded smaller where that still holds (`read_query` also scales the
+    camera; this returns the image alone, as displayed at whatever size it was decoded)."""
+    return _decode(Path(path), max_pixels, min_side)[0]
+
+
+def read_query(path: str | os.PathLike, camera: Camera | None = None,
+               max_pixels: int = default_conf["max_pixels"], min_side: int | None = None) -> tuple[np.ndarray, Camera]:
+    """(image, camera) of a query file; without `camera`, intrinsics from its EXIF (InputError when it has none).
+    `camera` describes the file at its full size. With `min_side` (the localizer's working side, `Localizer.
+    query_side`) a large JPEG is decoded reduced (`imloc.maps.imagefile`) and the camera scaled to match, so a
+    12 MP photo never exists at full size."""
     path = Path(path)
+    image, r = _decode(path, max_pixels, min_side)
+    full_w, full_h = image.shape[1] * r, image.shape[0] * r
+    if camera is None:
+        camera = camera_from_exif(path, full_w, full_h)
+    if r > 1:
+        check_camera_size(camera, full_w, full_h)
+        camera = camera.scaled(image.shape[1], image.shape[0], keep_distortion=True)
+    return image, camera
+
+
+def _decode(path: Path, max_pixels: int, min_side: int | None) -> tuple[np.ndarray, int]:
     if not path.is_file():
-        raise InputError(f"query image not found: {path}")
+        what = "a folder, not an image file" if path.is_dir() else "not found"
+        raise InputError(f"query image {what}: {path}")
     if path.stat().st_size == 0:
         raise InputError(f"query image is an empty file: {path}")
-    _check_header_size(path, max_pixels)
-    data = np.fromfile(str(path), dtype=np.uint8)
-    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
+    stored = _check_header_size(path, max_pixels)
+    image, r = read_displayed(path, min_side, cv2.IMREAD_UNCHANGED, stored)
     if image is None:
         raise InputError(f"cannot decode query image (not an image, truncated or unsupported format): {path}")
     if image.ndim == 3 and image.shape[2] in (3, 4):  # OpenCV decodes to BGR(A)
         image = cv2.cvtColor(image, cv2.COLOR_BGRA2RGBA if image.shape[2] == 4 else cv2.COLOR_BGR2RGB)
-    # as displayed, the rule map frames follow (imloc.maps.exif): a portrait phone photo goes in upright
-    return to_rgb8(apply_orientation(image, exif_orientation(path)), name=str(path))
+    # as displayed, the rule map frames follow (imloc.maps.imagefile): a portrait phone photo goes in upright
+    return to_rgb8(image, name=str(path)), r
 
 
-def read_query(path: str | os.PathLike, camera: Camera | None = None,
-               max_pixels: int = default_conf["max_pixels"]) -> tuple[np.ndarray, Camera]:
-    """(image, camera) of a query file; without `camera`, intrinsics from its EXIF (InputError when it has none)."""
-    image = read_image(path, max_pixels)
-    if camera is None:
-        camera = camera_from_exif(path, image.shape[1], image.shape[0])
-    return image, camera
+def _check_header_size(path: Path, max_pixels: int) -> tuple[int, int] | None:
+    """The stored (w, h) from the header alone (None: not a format Pillow knows; OpenCV gets to try, with its own
+    pixel limit), so that a decompression bomb is refused cheaply."""
+    from PIL import Image
 
-
-def _check_header_size(path: Path, max_pixels: int) -> None:
-    """Read only the header (Pillow opens lazily) so that a decompression bomb is refused cheaply."""
-    try:
-        from PIL import Image
-
-        Image.MAX_IMAGE_PIXELS = None  # we apply our own limit below, with a clearer message
-        with Image.open(path) as im:
-            w, h = im.size
-    except Exception:  # not a format Pillow knows: OpenCV gets to try, with its own pixel limit
-        return
-    if w * h > max_pixels:
+    Image.MAX_IMAGE_PIXELS = None  # we apply our own limit below, with a clearer message
+    size = stored_image_size(path)
+    if size is not None and size[0] * size[1] > max_pixels:
+        w, h = size
         raise InputError(f"query image {path} is {w}x{h} = {w * h / 1e6:.0f} MP, above the limit of "
                          f"{max_pixels / 1e6:.0f} MP; downscale it first")
+    return size
 
 
 def to_rgb8(image: np.ndarray, name: str = "query image") -> np.ndarray:
@@ -105,9 +118,13 @@ def check_image(image: np.ndarray, conf: dict | None = None, name: str = "query 
 
 def check_camera(camera: Camera, image: np.ndarray) -> None:
     """The camera must describe this image: same size (intrinsics of another size silently give wrong poses)."""
+    check_camera_size(camera, image.shape[1], image.shape[0])
+
+
+def check_camera_size(camera: Camera, w: int, h: int) -> None:
+    """`check_camera` for an image of `w` x `h`."""
     if not isinstance(camera, Camera):
         raise InputError(f"camera must be an imloc.core.geometry.Camera, got {type(camera).__name__}")
-    h, w = image.shape[:2]
     if (camera.width, camera.height) != (w, h):
         raise InputError(
             f"camera is {camera.width}x{camera.height} but the image is {w}x{h}; "
@@ -115,15 +132,12 @@ def check_camera(camera: Camera, image: np.ndarray) -> None:
         )
 
 
-def resize_to_max_size(image: np.ndarray, camera: Camera, max_size: int | None) -> tuple[np.ndarray, Camera, float]:
-    """Downscale so that the longest side is at most `max_size`; returns (image, its camera, scale)."""
-    h, w = image.shape[:2]
-    if not max_size or max(h, w) <= max_size:
-        return image, camera, 1.0
-    scale = max_size / max(h, w)
-    nw, nh = max(1, round(w * scale)), max(1, round(h * scale))
-    small = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
-    return small, camera.scaled(nw, nh, keep_distortion=True), scale  # distortion is undistorted at RANSAC
+def resize_with_camera(image: np.ndarray, camera: Camera, width: int, height: int) -> tuple[np.ndarray, Camera]:
+    """The image resized to `width` x `height` (`resize_image`) and its camera (pixel-centre convention; a distorted
+    camera keeps its coefficients, which act on normalised coordinates and are undistorted at RANSAC)."""
+    if image.shape[1::-1] == (width, height):
+        return image, camera
+    return resize_image(image, width, height), camera.scaled(width, height, keep_distortion=True)
 
 
 def resize_image(image: np.ndarray, width: int, height: int) -> np.ndarray:

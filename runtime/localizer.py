@@ -266,7 +266,7 @@ class Localizer:
     def localize(self, image: np.ndarray | str | os.PathLike, camera: Camera, prior: Prior | None = None) -> Result:
         times = dict.fromkeys(STAGES, 0.0)
         t_start = time.perf_counter()
-        image, camera = self._prepare(image, camera)
+        image, camera = self.prepare(image, camera)
 
         t0 = time.perf_counter()
         retrieved = self._retrieve(image, prior)
@@ -336,14 +336,22 @@ class Localizer:
         decode_s = time.perf_counter() - t0
         return self.matcher.match_many(self.matcher.extract_query(image), indices, rgbs), decode_s
 
-    def _prepare(self, image, camera: Camera) -> tuple[np.ndarray, Camera]:
+    @property
+    def query_side(self) -> int:
+        """Longest side queries are brought to: the matcher's working size (where its pixel thresholds hold). Readers
+        of query files decode at least this large (`images.read_query(..., min_side=)`) and no larger than needed."""
+        return self.matcher.working_side
+
+    def prepare(self, image: np.ndarray | str | os.PathLike, camera: Camera) -> tuple[np.ndarray, Camera]:
+        """(image, camera) of a query at the matcher's working size: a file is decoded (reduced where the codec can),
+        the image checked against its camera, then resized once with the camera scaled to match, so every pixel
+        threshold downstream (RANSAC, refinement, spread) is in pixels of the image the features come from."""
         iconf = self.conf["image"]
         if isinstance(image, (str, os.PathLike)):
-            image = images_mod.read_image(image, iconf["max_pixels"])
+            image, camera = images_mod.read_query(image, camera, iconf["max_pixels"], self.query_side)
         image = images_mod.check_image(image, iconf)
         images_mod.check_camera(camera, image)
-        image, camera, _ = images_mod.resize_to_max_size(image, camera, iconf["max_size"])
-        return image, camera
+        return images_mod.resize_with_camera(image, camera, *self.matcher.query_size(image.shape[1], image.shape[0]))
 
     def _retrieve(self, image: np.ndarray, prior: Prior | None) -> list[tuple[int, float]]:
         from imloc.runtime.retrieval import pose_prior_mask, retrieve

@@ -28,6 +28,7 @@ from typing import final
 import numpy as np
 from imloc.core.config import merge_conf
 from imloc.core.errors import ModelError
+from imloc.runtime import feature_store
 from imloc.runtime.images import resize_image, to_tensor
 from imloc.runtime.models import OnnxModel
 
@@ -50,6 +51,24 @@ class Matches:
     def empty() -> Matches:
         z = np.zeros((0, 2), np.float32)
         return Matches(z, z.copy(), np.zeros(0, np.float32), np.zeros(0, bool))
+
+
+# Map images are matched at most this much larger than their stored RGB (and never larger than the photo): a map image
+# upsampled further has no detail the query could match, and a photo kept larger only costs time and holds its
+# pixel thresholds to finer pixels than the map's features have. Its measurement: docs/RESULTS.md "Working size".
+MAX_UPSAMPLING = 1.83
+
+
+def working_side_cap(stored_side: int, multiple: int = 32) -> int:
+    """MAX_UPSAMPLING x a stored image side, rounded to `multiple`: the most any image is worked at for a map whose
+    RGB is stored at `stored_side` (map building triangulates its depth at this size too)."""
+    return max(multiple, int(round(stored_side * MAX_UPSAMPLING / multiple)) * multiple)
+
+
+def working_side(original_side: int, stored_side: int, multiple: int = 32) -> int:
+    """Longest side a map image stored at `stored_side` (taken at `original_side`) and the queries matched against
+    it are worked at: the original, or `working_side_cap(stored_side)` when that is smaller."""
+    return int(min(original_side, working_side_cap(stored_side, multiple)))
 
 
 def working_size(width: int, height: int, max_size: int | None, multiple: int = 1) -> tuple[int, int]:
@@ -89,6 +108,11 @@ class MapImageSource:
     def rgb(self, index: int) -> np.ndarray:
         with self._lock:  # one file handle behind the reader: serialize reads
             return self.reader.rgb(index)
+
+    def rgb_digest(self, index: int) -> bytes | None:
+        """The stored RGB's blob digest (what map-side features depend on; `feature_store`)."""
+        with self._lock:
+            return self.reader.rgb_digest(index)
 
     def depth(self, index: int) -> np.ndarray:
         """Decoded depth, cached: small (micro 70x70 float32 = 20 KB) and needed by every query."""
@@ -150,6 +174,15 @@ class Matcher(ABC):
     def warm_up(self, indices: list[int]) -> None:
         """Compute the map-side features (or tensors) of `indices` now, under the key every query uses."""
 
+    @property
+    @abstractmethod
+    def working_side(self) -> int:
+        """Longest side of the query image as the pipeline works on it (its pixel thresholds hold there)."""
+
+    @abstractmethod
+    def query_size(self, width: int, height: int) -> tuple[int, int]:
+        """(w, h) a query of `width` x `height` is brought to before `extract_query` (`Localizer.prepare`)."""
+
     def prefetch(self, indices: list[int]) -> dict[int, np.ndarray]:
         """Decoded RGB of the map images in `indices` that `match_many` will need (those not cached)."""
         return {i: self.maps.rgb(i) for i in indices if not self.is_cached(i)}
@@ -164,8 +197,8 @@ class SparseMatcher(Matcher):
     """Extractor + matcher graph (or mutual nearest neighbours), one map image at a time."""
 
     default_conf = {
-        # working size (longest side) of both images; None: the map images' longest side, so that map features are
-        # extracted once whatever size the queries have (warm-up then covers every query)
+        # working size (longest side) of both images; None: from the map (`working_side` of each image's original and
+        # stored sides, the largest over the map), so map features are extracted once whatever size the queries have
         "max_size": None,
         "size_multiple": None,  # sides divisible by this; None: the extractor's manifest config (XFeat 32, DISK 16)
         "min_score": 0.1,  # matcher confidence threshold (LightGlue's filter_threshold)
@@ -179,6 +212,8 @@ class SparseMatcher(Matcher):
         "min_strict_matches": 200,
         "max_keypoints": None,  # keep the best N keypoints per image (matcher cost grows with N0 * N1)
         "cache_map_features": True,
+        # map-side features also kept on disk across processes (runtime.feature_store; IMLOC_FEATURE_CACHE)
+        "persist_map_features": True,
     }
 
     def __init__(self, extractor: OnnxModel, matcher: OnnxModel | None, maps: MapImageSource, conf: dict | None = None):
@@ -189,15 +224,29 @@ class SparseMatcher(Matcher):
         self._cache: dict[int, dict] = {}
         self._cache_lock = threading.Lock()
         self._map_max_size: int | None = None
+        folder = feature_store.default_folder() if self.conf["persist_map_features"] else None
+        # only map images with a digest of their stored RGB (maps, not dataset frames) can be looked up on disk
+        self._store = feature_store.FeatureStore(folder) if folder and hasattr(maps, "rgb_digest") else None
+        self._feature_names: set[str] | None = None
+        self._extractor_id = (extractor.spec.get("sha256"), extractor.spec.get("file"))  # what the features come from
 
     @property
     def working_max_size(self) -> int:
-        """Longest side both images are extracted at: `max_size`, or the largest original side over the map images."""
+        """Longest side both images are extracted at: `max_size`, or the largest `working_side` over the map images
+        (their original and stored sides)."""
         if self.conf["max_size"]:
             return int(self.conf["max_size"])
         if self._map_max_size is None:  # a benign race: every thread computes the same value
-            self._map_max_size = max(max(self.maps.original_size(i)) for i in range(len(self.maps)))
+            self._map_max_size = max(working_side(max(self.maps.original_size(i)), max(self.maps.size(i)),
+                                                  self._multiple) for i in range(len(self.maps)))
         return self._map_max_size
+
+    @property
+    def working_side(self) -> int:
+        return max(self._fixed_hw) if self._fixed_hw is not None else self.working_max_size
+
+    def query_size(self, width: int, height: int) -> tuple[int, int]:
+        return self._target_size(width, height, self.working_max_size)
 
     # -- features --------------------------------------------------------------------------------------
     def _target_size(self, width: int, height: int, max_size: int | None) -> tuple[int, int]:
@@ -234,13 +283,27 @@ class SparseMatcher(Matcher):
             feats = self._cache.get(key)
         if feats is not None:
             return feats
-        if image is None:
-            image = self.maps.rgb(index)
-        feats = self._extract(image, self._target_size(*self.maps.original_size(index), max_size))
+        wh = self._target_size(*self.maps.original_size(index), max_size)
+        store_key = self._store_key(index, wh) if self._store is not None else None
+        feats = self._store.load(store_key, self._feature_names) if store_key else None
+        if feats is None:
+            feats = self._extract(self.maps.rgb(index) if image is None else image, wh)
+            if store_key:
+                self._store.save(store_key, feats)
+        self._feature_names = set(feats)
         if self.conf["cache_map_features"]:
             with self._cache_lock:
                 self._cache[key] = feats
         return feats
+
+    def _store_key(self, index: int, wh: tuple[int, int]) -> str | None:
+        """File name of map image `index`'s features at size `wh`: its stored RGB, the extractor graph, the size and
+        the options that shape the features (None: the source has no digest for it)."""
+        digest = self.maps.rgb_digest(index)
+        if digest is None:
+            return None
+        return feature_store.feature_key(type(self).__name__, digest, *self._extractor_id, wh,
+                                         self.conf["max_keypoints"])
 
     def is_cached(self, index: int) -> bool:
         key = (index, self.working_max_size)  # the size every query is extracted at
@@ -354,6 +417,13 @@ class DenseMatcher(Matcher):
         self.bidirectional = self.conf["bidirectional"] and "warp_rev" in model.output_names
         self._cache: dict[int, np.ndarray] = {}
         self._cache_lock = threading.Lock()
+
+    @property
+    def working_side(self) -> int:
+        return max(self.hw)
+
+    def query_size(self, width: int, height: int) -> tuple[int, int]:
+        return working_size(width, height, self.working_side)  # aspect kept; the graph's own resize comes after
 
     def extract_query(self, image: np.ndarray) -> dict:
         return {"tensor": to_tensor(resize_image(image, self.hw[1], self.hw[0])), "wh": image.shape[1::-1]}

@@ -18,6 +18,7 @@ import numpy as np
 import onnxruntime as ort
 from imloc.core.errors import ModelError
 from imloc.core.parallel import note_thread_pools_started
+from imloc.core.userdirs import user_cache
 from imloc.runtime.denormals import flush_denormals, keep_fp_state
 from imloc.runtime.manifest import model_entry, read_manifest
 
@@ -103,7 +104,7 @@ def optimized_graph_cache(path: str | os.PathLike, providers: list[str] | None) 
     if os.environ.get("IMLOC_ORT_CACHE", "1") == "0" or list(providers or ["CPUExecutionProvider"]) != [
             "CPUExecutionProvider"]:
         return None
-    root = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "imloc" / "ort"
+    root = user_cache("ort")
     stat = Path(path).stat()
     key = hashlib.sha256(f"{Path(path).resolve()}|{stat.st_size}|{stat.st_mtime_ns}".encode()).hexdigest()[:16]
     cpu = hashlib.sha256(f"{ort.__version__}|{platform.machine()}|{_cpu_flags()}".encode()).hexdigest()[:12]

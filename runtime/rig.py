@@ -176,7 +176,7 @@ def localize_rig(loc: Localizer, images: Sequence, cameras: Sequence[Camera], ri
     merged: dict[int, float] = {}
     for k, (image, camera) in enumerate(zip(images, cameras)):
         try:
-            image, camera = loc._prepare(image, camera)
+            image, camera = loc.prepare(image, camera)
         except InputError as e:
             raise InputError(f"rig camera {k}: {e}") from None
         t0 = time.perf_counter()

@@ -189,6 +189,11 @@ class TileSet:
             reader, j = self._at(i)
             return reader.depth(j)
 
+    def rgb_digest(self, i: int) -> bytes:
+        with self._lock:
+            reader, j = self._at(i)
+            return reader.rgb_digest(j)
+
     def original_size(self, i: int) -> tuple[int, int]:
         """(w, h) image `i` was taken at; from the index when its tile has one size (the tile stays closed)."""
         k, j = self.locate(i)
@@ -219,11 +224,19 @@ class TileSet:
 
 
 class TileImageSource(MapImageSource):
-    """`MapImageSource` over a tile set: original sizes from the index, so the matcher's working size (the
-    largest original side of the map) opens no tile."""
+    """`MapImageSource` over a tile set: original and stored sizes from the index (the stored one by the builder's
+    rule from the source map's `settings.rgb_size`), so the matcher's working size opens no tile."""
 
     def original_size(self, index: int) -> tuple[int, int]:
         return self.reader.original_size(index)
+
+    def size(self, index: int) -> tuple[int, int]:
+        from imloc.maps.codecs import stored_size
+
+        rgb_size = (self.reader.index["meta"].get("settings") or {}).get("rgb_size")
+        if not isinstance(rgb_size, int):  # an index without the source map's settings: read the tile's record
+            return super().size(index)
+        return stored_size(*self.original_size(index), rgb_size)
 
 
 class _Lazy(Sequence):

@@ -165,7 +165,7 @@ class Tracker:
             rigid_pair(motion, "motion")  # bad input is an error whatever the state
         if predicted is None:
             return self._global(image, camera, "no_previous_pose", t_start, {})
-        prepared, cam = loc._prepare(image, camera)
+        prepared, cam = loc.prepare(image, camera)
         times = {"selection": 0.0, "retrieval": 0.0, "decode": 0.0, "matching": 0.0, "lifting": 0.0, "ransac": 0.0}
         t0 = time.perf_counter()
         selected, boxes = self.select(*predicted, cam)

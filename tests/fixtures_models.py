@@ -28,10 +28,21 @@ def _export_missing(folder: Path, names: list[str]) -> Path:
     return folder
 
 
-@pytest.fixture(scope="session")
-def models_dir(tmp_path_factory) -> Path:
-    """Folder with manifest.json + xfeat, lighterglue, disk, lightglue .onnx (fp32, 480x640 defaults)."""
+def _folder(tmp_path_factory) -> Path:
     reuse = os.environ.get("IMLOC_TEST_MODELS")
     folder = Path(reuse) if reuse else tmp_path_factory.mktemp("models")
     folder.mkdir(parents=True, exist_ok=True)
-    return _export_missing(folder, FIXTURE_MODELS)
+    return folder
+
+
+@pytest.fixture(scope="session")
+def models_dir(tmp_path_factory) -> Path:
+    """Folder with manifest.json + xfeat, lighterglue, disk, lightglue .onnx (fp32, 480x640 defaults)."""
+    return _export_missing(_folder(tmp_path_factory), FIXTURE_MODELS)
+
+
+@pytest.fixture(scope="session")
+def default_models(tmp_path_factory) -> Path:
+    """The folder of `models_dir` holding at least what the Localizer's defaults use (xfeat, xfeat_gem_pyr): on a
+    machine with only those (a GPU machine that cannot export), tests that need no more run."""
+    return _export_missing(_folder(tmp_path_factory), ["xfeat", "xfeat_gem_pyr"])

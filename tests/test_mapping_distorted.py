@@ -28,7 +28,7 @@ LENSES = {  # a barrel OPENCV lens (a phone's wide camera) and a pincushion SIMP
 class _ArrayFrame(Frame):
     image: np.ndarray | None = None
 
-    def load_image(self) -> np.ndarray:
+    def load_image(self, min_side=None) -> np.ndarray:
         return self.image
 
 
@@ -138,7 +138,7 @@ def test_query_undistortion_inverts_the_lens_exactly():
     """The localizer's point undistortion meets the map's exact remap: converged, also in strong corners (OpenCV's
     default 5 iterations leave 0.4 px there) and for a query the localizer downscales first."""
     import cv2
-    from imloc.runtime.images import resize_to_max_size
+    from imloc.runtime.images import resize_with_camera
 
     cam = Camera("OPENCV", 640, 480, (500.0, 500.0, 319.5, 239.5, -0.25, 0.05, 0.001, -0.001))
     rng = np.random.default_rng(0)
@@ -146,7 +146,8 @@ def test_query_undistortion_inverts_the_lens_exactly():
     xy = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), cam.K, cam.dist_coeffs)[0].reshape(-1, 2)
     und = cam.undistort_points(xy)
     np.testing.assert_allclose(und, rays[:, :2] * 500.0 + [319.5, 239.5], atol=1e-6)
-    _, small, scale = resize_to_max_size(np.zeros((480, 640, 3), np.uint8), cam, 320)
+    _, small = resize_with_camera(np.zeros((480, 640, 3), np.uint8), cam, 320, 240)
+    scale = 0.5
     assert small.model == "OPENCV" and small.distortion == cam.distortion
     und_small = small.undistort_points((xy + 0.5) * scale - 0.5)
     np.testing.assert_allclose(und_small, (und + 0.5) * scale - 0.5, atol=1e-6)

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from imloc.core.errors import InputError
 from imloc.core.geometry import Camera
-from imloc.runtime.images import check_camera, check_image, read_image, resize_to_max_size, to_rgb8
+from imloc.runtime.images import check_camera, check_image, read_image, resize_with_camera, to_rgb8
 
 
 def test_read_color_gray_and_16bit(tmp_path):
@@ -66,6 +66,6 @@ def test_bad_intrinsics(params):
 
 def test_resize_large_query_scales_camera():
     cam = Camera("PINHOLE", 4000, 3000, (3000.0, 3000.0, 1999.5, 1499.5))
-    small, scam, s = resize_to_max_size(np.zeros((3000, 4000, 3), np.uint8), cam, 1000)
-    assert small.shape == (750, 1000, 3) and (scam.width, scam.height) == (1000, 750) and s == 0.25
+    small, scam = resize_with_camera(np.zeros((3000, 4000, 3), np.uint8), cam, 1000, 750)
+    assert small.shape == (750, 1000, 3) and (scam.width, scam.height) == (1000, 750)
     assert scam.K[0, 0] == pytest.approx(750.0) and scam.K[0, 2] == pytest.approx(499.5)

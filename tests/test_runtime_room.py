@@ -34,7 +34,7 @@ class CountingExtractor:
 
 def test_after_warm_up_no_query_extracts_map_features(room, dataset):
     _, map_path, models = room
-    loc = Localizer(map_path, models, {"retrieval": {"topk": 3}})
+    loc = Localizer(map_path, models, {"retrieval": {"topk": 3}, "matching": {"persist_map_features": False}})
     counter = CountingExtractor(loc.matcher.extractor)
     loc.matcher.extractor = counter
     loc.warm_up()
@@ -47,6 +47,35 @@ def test_after_warm_up_no_query_extracts_map_features(room, dataset):
         assert res.success, (w, h, res.status, res.message)
         assert pose_errors(res.R, res.t, q.R, q.t)[0] < 0.05
     assert counter.calls == len(loc.names) + 3  # one extraction per query: its own
+
+
+def test_persisted_map_features_serve_a_new_process(room, dataset, tmp_path, monkeypatch):
+    """A Localizer's warm-up writes every map image's features to the store; a new Localizer (a fresh process on a
+    device) then extracts only its queries, with the same poses; a damaged file is recomputed and rewritten."""
+    _, map_path, models = room
+    monkeypatch.setenv("IMLOC_FEATURE_CACHE", str(tmp_path / "features"))
+    first = Localizer(map_path, models)
+    first.warm_up()
+    files = sorted((tmp_path / "features").glob("*.npz"))
+    assert len(files) == len(first.names)
+    q = dataset.queries[0]
+    want = first.localize(q.load_image(), q.camera)
+    second = Localizer(map_path, models)
+    counter = CountingExtractor(second.matcher.extractor)
+    second.matcher.extractor = counter
+    got = second.localize(q.load_image(), q.camera)
+    assert counter.calls == 1  # the query alone
+    assert got.status == want.status and np.array_equal(got.R, want.R) and np.array_equal(got.t, want.t)
+    data = bytearray(files[0].read_bytes())
+    data[len(data) // 2] ^= 0xFF  # one flipped byte in the middle of an array: its digest fails
+    files[0].write_bytes(bytes(data))
+    third = Localizer(map_path, models)
+    counter = CountingExtractor(third.matcher.extractor)
+    third.matcher.extractor = counter
+    third.warm_up()
+    assert counter.calls == 1  # that image alone is extracted again
+    assert third.matcher.map_features(0, third.matcher.working_max_size)["descriptors"].shape[1] == 64
+    assert np.load(files[0], allow_pickle=False)["_blake2b"].shape == (16,)  # rewritten whole
 
 
 @pytest.mark.parametrize("orientation", [1, 3, 6, 8])

@@ -76,15 +76,19 @@ def rgb_settings(path: Path) -> list:
         return [st.get("rgb_size"), st.get("quality"), st.get("stride"), m.num_images]
 
 
-def match_queries(loc, queries: list) -> dict:
-    """{query name: (map indices, [Matches], query camera)} with the Localizer's retrieval and matcher."""
-    out = {}
+def match_queries(loc, queries: list) -> tuple[dict, list[float]]:
+    """({query name: (map indices, [Matches], query camera)} with the Localizer's retrieval and matcher, and the
+    seconds of query extraction + matching per query, map features cached as on a running device)."""
+    out, seconds = {}, []
+    loc.warm_up()
     for q in queries:
-        image, camera = loc._prepare(q.load_image(), q.camera)
+        image, camera = loc.prepare(q.load_image(), q.camera)
         indices = [i for i, _ in loc._retrieve(image, None)]
+        t0 = time.perf_counter()
         query = loc.matcher.extract_query(image)
         out[q.name] = (indices, [loc.matcher.match(query, i) for i in indices], camera)
-    return out
+        seconds.append(time.perf_counter() - t0)
+    return out, seconds
 
 
 def localize_cached(loc, matches: dict, queries: list) -> dict:
@@ -130,6 +134,7 @@ def run(args: argparse.Namespace) -> int:
 
     gt = [(q.name, q.R, q.t) for q in queries]
     cached: dict[str, dict] = {}
+    match_seconds: dict[str, list[float]] = {}
     rows, reference = [], None
     for name, conf in tqdm(variants, desc="variants", unit="variant"):
         conf = dict(conf)
@@ -150,7 +155,7 @@ def run(args: argparse.Namespace) -> int:
             t0 = time.perf_counter()
             source = base_map if rgb_settings(base_map) == rgb else variant_map
             loc = Localizer(source, models, {**base, "matching": conf.get("matching", {})})
-            cached[key] = match_queries(loc, queries)
+            cached[key], match_seconds[key] = match_queries(loc, queries)
             print(f"matched {len(queries)} queries ({key}) in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
         per_seed = []
         for seed in range(args.seeds):
@@ -168,6 +173,7 @@ def run(args: argparse.Namespace) -> int:
                "median_trans_m_sd": float(np.std(medians)) if has_median else None,
                "median_rot_deg": float(np.mean(rot_medians)) if has_median else None,
                "recall": float(np.mean([next(iter(s["recall"].values())) for _, s in per_seed])),
+               "match_s": float(np.median(match_seconds[key])),  # query extraction + matching, median per query
                "per_query_trans_m": trans.tolist(), "per_query_rot_deg": rot.tolist()}
         if reference is None:
             reference = (trans, rot)

@@ -10,6 +10,10 @@ Every measurement runs in a fresh Python process, so imports, session creation a
   (`model_rss_bytes`), map bytes read per query (RGB and depth blobs), and accuracy against the ground truth.
 - `cli` child (unless `--no-cli`): `imloc localize ... --limit 1` and the whole query set, as a user runs it:
   wall time to exit and peak resident memory.
+- `large_query` (unless `--no-large-query`): the first query as a camera's photo, upsampled to `--large-size`
+  (default 4000x3000, 12 MP) and saved as a JPEG (quality 92) with its intrinsics scaled, against the same query
+  at its own size: `imloc localize` on each alone (wall time to exit, peak RSS) and, in a fresh process, the decode
+  time (`read_query` at the localizer's working side) and the warm query time of each, with their ratios.
 The JSON holds, per precision, at least `peak_rss_bytes`, `first_pose_s`, `query_s: {"1": .., "2": ..}` and
 `model_bytes` (extractor + retrieval graph files); `load_avg` says how busy the machine was.
 """
@@ -48,6 +52,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-cli", action="store_true", help="skip the `imloc localize` children")
     p.add_argument("--no-heap-limit", action="store_true",
                    help="API children: leave glibc's mmap threshold alone (imloc localize fixes it)")
+    p.add_argument("--no-large-query", action="store_true", help="skip the 12 MP photo measurement")
+    p.add_argument("--large-size", type=int, nargs=2, default=[4000, 3000], metavar=("W", "H"),
+                   help="size of the large query photo (default 4000 3000)")
     p.add_argument("--python", default=sys.executable,
                    help="interpreter for the children (another checkout's venv measures that code: a baseline)")
     p.add_argument("--json", default=None, metavar="FILE", help="also write the JSON to FILE")
@@ -171,6 +178,67 @@ def api_child(map_path: Path, models: Path, config: dict, queries: list, limit_h
     }
 
 
+# A fresh interpreter: decode (as `imloc localize` does: reduced at decode to the working side) and localize one
+# photo `repeats` times after a warm-up query; prints one JSON line.
+LARGE_CHILD = r"""
+import json, sys, time
+args = json.loads(sys.argv[1])
+from imloc.core.geometry import Camera
+from imloc.runtime.images import read_query
+from imloc.runtime.localizer import Localizer
+loc = Localizer(args["map"], args["models"], args["config"])
+out = {}
+for key, path, camera in args["photos"]:
+    loc.localize(*read_query(path, Camera.from_dict(camera), min_side=loc.query_side))  # map features cached
+    decode, query = [], []
+    for _ in range(args["repeats"]):
+        t0 = time.perf_counter()
+        image, cam = read_query(path, Camera.from_dict(camera), min_side=loc.query_side)
+        t1 = time.perf_counter()
+        res = loc.localize(image, cam)
+        decode.append(t1 - t0)
+        query.append(time.perf_counter() - t1)
+    out[key] = {"decode_s": sorted(decode)[len(decode) // 2], "query_s": sorted(query)[len(query) // 2],
+                "decoded_size": list(image.shape[1::-1]), "status": str(res.status)}
+print(json.dumps(out))
+"""
+
+
+def large_query(args: argparse.Namespace, config: dict, frame, repeats: int = 5) -> dict:
+    """The first query as a large JPEG photo against itself at its own size (see the module docstring)."""
+    import cv2
+    from imloc.runtime.images import read_image
+    from imloc.tools.evaluation.results import write_query_list
+
+    width, height = args.large_size
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        small = read_image(frame.image_path)
+        large = cv2.resize(small, (width, height), interpolation=cv2.INTER_CUBIC)
+        cv2.imwrite(str(folder / "large.jpg"), cv2.cvtColor(large, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 92])
+        cv2.imwrite(str(folder / "small.png"), cv2.cvtColor(small, cv2.COLOR_RGB2BGR))
+        cams = {"large": frame.camera.scaled(width, height), "small": frame.camera}
+        files = {"large": folder / "large.jpg", "small": folder / "small.png"}
+        out: dict = {"size": [width, height], "file_bytes": files["large"].stat().st_size}
+        payload = json.dumps({"map": str(args.map), "models": str(args.models), "config": config, "repeats": repeats,
+                              "photos": [(k, str(files[k]), cams[k].to_dict()) for k in ("small", "large")]})
+        _, peak, stdout, _, _, _ = _spawn([args.python, "-c", LARGE_CHILD, payload])
+        api = json.loads(stdout.strip().splitlines()[-1])
+        for key in ("small", "large"):
+            write_query_list(folder / f"{key}.txt", [(files[key].name, cams[key])])
+            cmd = [args.python, "-m", "imloc.tools.cli", "localize", str(folder), "--queries",
+                   str(folder / f"{key}.txt"), "--map", str(args.map), "--models", str(args.models),
+                   "--config", json.dumps(config), "--quiet", "--out", str(folder / f"{key}-results.txt")]
+            _, cli_peak, _, _, wall, cpu = _spawn(cmd)
+            out[key] = api[key] | {"cli_wall_s": wall, "cli_cpu_s": cpu, "cli_peak_rss_bytes": cli_peak}
+    out["api_peak_rss_bytes"] = peak
+    out["query_ratio"] = out["large"]["query_s"] / out["small"]["query_s"]
+    out["decode_plus_query_ratio"] = ((out["large"]["decode_s"] + out["large"]["query_s"])
+                                      / (out["small"]["decode_s"] + out["small"]["query_s"]))
+    out["cli_wall_ratio"] = out["large"]["cli_wall_s"] / out["small"]["cli_wall_s"]
+    return out
+
+
 def cli_child(args: argparse.Namespace, config: dict, limit: int | None) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [args.python, "-m", "imloc.tools.cli", "localize", str(args.data), "--format", args.format,
@@ -243,6 +311,10 @@ def run(args: argparse.Namespace) -> int:
             cfg = config(base, precision)
             entry["cli"] = {"first": cli_child(args, cfg, 1), "all": cli_child(args, cfg, args.limit)}
         report["precisions"][precision] = entry
+    if not args.no_large_query:
+        print(f"large query: {args.large_size[0]}x{args.large_size[1]} JPEG against the same query at its size",
+              file=sys.stderr)
+        report["large_query"] = large_query(args, base, frames[0])
     report["load_avg_end"] = list(os.getloadavg())
     emit_json(report, args.json)
     return 0

@@ -61,8 +61,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 def default_workdir() -> Path:
     """The user's cache folder ($XDG_CACHE_HOME or ~/.cache, /imloc/demo): the demo writes about 140 MB,
     which belongs neither in the current folder nor in a checkout."""
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "imloc" / "demo"
+    from imloc.core.userdirs import user_cache
+
+    return user_cache("demo")
 
 
 def _parse_size(text: str) -> tuple[int, int]:
@@ -296,10 +297,10 @@ def draw_query_matches(loc, frame, result, path: Path) -> Path:
     """Match the query to its best retrieved map image again and draw the matches; inliers are those the
     estimated pose reprojects within the RANSAC threshold (none when the query was not localized)."""
     from imloc.runtime import lifting
-    from imloc.runtime.images import resize_to_max_size
+    from imloc.runtime.matching import rescale_xy
     from imloc.tools import demo_plots
 
-    image, camera, _ = resize_to_max_size(frame.load_image(), frame.camera, loc.conf["image"]["max_size"])
+    image, camera = loc.prepare(frame.load_image(), frame.camera)
     if not result.retrieved:
         raise ImlocError(f"query {frame.name} retrieved no map image: nothing to draw")
     index = loc.names.index(result.retrieved[0][0])
@@ -315,5 +316,6 @@ def draw_query_matches(loc, frame, result, path: Path) -> Path:
         inliers[np.nonzero(valid)[0]] = (cam[:, 2] > 0) & (err < loc.conf["ransac"]["max_reproj_error"])
     caption = (f"query {frame.name} -> map {im.name}: {int(inliers.sum())} inliers of {len(matches)} matches "
                f"({result.status})")
-    return demo_plots.draw_matches(image, loc.maps.rgb(index), matches.query_xy, matches.map_xy, inliers, path,
-                                   caption)
+    photo = frame.load_image()  # drawn as taken: the matches go back from the working size to its pixels
+    query_xy = rescale_xy(matches.query_xy, image.shape[1::-1], photo.shape[1::-1])
+    return demo_plots.draw_matches(photo, loc.maps.rgb(index), query_xy, matches.map_xy, inliers, path, caption)

@@ -215,7 +215,7 @@ def run_rigs(args: argparse.Namespace) -> int:
     counts: Counter = Counter()
     for name, cams, calib in tqdm(jobs, desc="localize rigs", unit="rig", disable=args.quiet, file=sys.stderr):
         try:
-            loaded = [read_query(p, c, max_pixels) for p, c in cams]
+            loaded = [read_query(p, c, max_pixels, localizer.query_side) for p, c in cams]
             res = localizer.localize_rig([im for im, _ in loaded], [c for _, c in loaded], calib).to_dict()
         except InputError as e:
             res = {"status": "invalid_input", "message": str(e), "R": None, "t": None}
@@ -306,7 +306,7 @@ def run(args: argparse.Namespace) -> int:
     def one(job):
         name, path, camera = job
         try:
-            image, camera = read_query(path, camera, max_pixels)
+            image, camera = read_query(path, camera, max_pixels, localizer.query_side)  # reduced at decode
             res = (localizer.track(image, camera, motions.get(name)) if args.sequence
                    else localizer.localize(image, camera)).to_dict()
         except InputError as e:  # one bad image must not abort a whole run; bad input goes to stderr

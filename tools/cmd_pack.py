@@ -112,6 +112,9 @@ def run(args: argparse.Namespace) -> int:
 
     if args.depth in ("triangulate", "fused"):
         from imloc.maps import depth as mapping
+        from imloc.maps.depth.pipeline import mapping_conf as with_working_side
+
+        mapping_conf = with_working_side(mapping_conf, settings.rgb_size if settings else None)
 
         # Contract (see docs/ARCHITECTURE.md, "Map format"): frames whose load_depth() gives estimated depth.
         estimated = mapping.triangulated_frames(
@@ -146,6 +149,8 @@ def run(args: argparse.Namespace) -> int:
             "depth": args.depth,
         },
     }
+    if "max_image_side" in mapping_conf:  # the size map images were matched at for their depth
+        meta["created"]["mapping"] = {"max_image_side": mapping_conf["max_image_side"]}
     common = dict(workers=args.workers, progress=not args.quiet, finalize=finalize, engine=engine)
     try:
         if budget is not None:

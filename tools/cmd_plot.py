@@ -16,7 +16,7 @@ from imloc.core.errors import InputError
 from imloc.maps.readers import read_dataset
 from imloc.tools.cmd_eval import add_dataset_arguments, evaluate_file
 
-PLOT_MODULES: list[str] = []
+PLOT_MODULES: list[str] = ["imloc.tools.plot_sweep"]
 
 
 def register(sub: argparse._SubParsersAction) -> None:

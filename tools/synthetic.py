@@ -516,8 +516,8 @@ def make_distorted_scene(list_path: str | Path, out_dir: str | Path, model: str,
     class LensFrame(Frame):
         view: _LensView | None = None
 
-        def load_image(self) -> np.ndarray:
-            return self.view.image()
+        def load_image(self, min_side: int | None = None) -> np.ndarray:
+            return self.view.image()  # at the lens camera's size (allowed whatever `min_side`)
 
     dataset = read_list(Path(list_path))
     lenses: dict[Camera, Camera] = {}

@@ -9,6 +9,9 @@ from imloc.maps.depth import triangulation as tri_mod
 
 default_conf = {
     "matcher": "xfeat+mnn",  # runtime matching pipeline (see imloc.runtime.matching.PIPELINES)
+    # longest side map images are matched and triangulated at (bigger ones are decoded reduced, their cameras
+    # scaled): every pixel threshold below holds at this size; None: as given
+    "max_image_side": None,
     "matching": {},  # options of the matcher class; the confidence floor below is applied on top
     "min_confidence": 0.05,  # the method's certainty threshold
     "covisibility": dict(covis_mod.default_conf),
@@ -33,7 +36,7 @@ DENSE_DEFAULTS = {"min_certainty": 0.05, "max_matches": 10**9, "bidirectional": 
 SPARSE_TRIANGULATION = {"min_inliers": 1, "inlier_threshold_px": 4.0}
 
 # Matches depend on fewer options than the depth: they are cached apart, so triangulation options re-use them.
-MATCH_KEYS = ("matcher", "matching", "min_confidence", "covisibility")
+MATCH_KEYS = ("matcher", "max_image_side", "matching", "min_confidence", "covisibility")
 
 
 def merge(conf: dict | None) -> dict:

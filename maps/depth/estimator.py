@@ -22,9 +22,10 @@ from imloc.maps.depth.cache import save_npz
 from imloc.maps.depth.config import DENSE_DEFAULTS, SPARSE_DEFAULTS
 
 
-def depth_grid_size(camera: Camera, depth_size: int) -> tuple[int, int]:
-    """(w, h) of the stored depth for a camera at a preset's depth size (the builder's rule)."""
-    return codecs.stored_size(camera.width, camera.height, depth_size)
+def depth_grid_size(camera: Camera, depth_size: int, file_size: tuple[int, int] | None = None) -> tuple[int, int]:
+    """(w, h) of the stored depth for a camera at a preset's depth size (the builder's rule); `file_size`: the size
+    of the file a reduced frame (`Frame.at_size`) stands for, which the stored grid follows."""
+    return codecs.stored_size(*(file_size or (camera.width, camera.height)), depth_size)
 
 
 def _bearings(xy: np.ndarray, camera: Camera) -> np.ndarray:
@@ -78,7 +79,7 @@ class DepthEstimator:
         read from / written to `matches_file` (matching is most of the cost; triangulation options are not)."""
         frame = self.frames[index]
         cam = frame.camera
-        gw, gh = depth_grid_size(cam, self.depth_size)
+        gw, gh = depth_grid_size(cam, self.depth_size, frame.file_size)
         stats = {"covisible": len(covisible), "matches": 0, "keypoints": 0, "triangulated": 0, "matches_cached": False,
                  "times": dict.fromkeys(("extract", "match", "triangulate", "densify"), 0.0), "warning": ""}
         empty = {"depth": np.zeros((gh, gw), np.float32), "stats": stats}
@@ -119,5 +120,9 @@ class DepthEstimator:
         depth = densify_mod.keypoints_to_grid(grid_xy, tri["depth"], gw, gh, self.conf["densify"],
                                               scale=cam.width / gw)
         stats["times"]["densify"] = time.perf_counter() - t0
+        if frame.file_size is not None:  # results speak of the file's pixels, whatever size it was matched at
+            from imloc.runtime.matching import rescale_xy
+
+            keypoints = rescale_xy(keypoints, (cam.width, cam.height), frame.file_size)
         return {"depth": depth, "stats": stats, "keypoints": keypoints.astype(np.float32),
                 "keypoint_depth": tri["depth"].astype(np.float32), "num_inliers": tri["num_inliers"]}

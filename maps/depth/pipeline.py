@@ -122,6 +122,9 @@ def estimate_depths(frames, models_dir, depth_size: int = 560, conf: dict | None
             raise InputError(f"map frame {f.name}: camera {f.camera.model} has distortion; undistort the frames "
                              "first (imloc.maps.readers.undistort.undistort_frame; imloc pack does)")
     targets = list(range(len(frames))) if targets is None else list(targets)
+    # matched and triangulated at a bounded size: a 12 MP photo is decoded reduced and its camera scaled, so the
+    # pixel thresholds and the cost are those of the working size, whatever the camera took
+    frames = [f.at_size(conf["max_image_side"]) for f in frames]
     engine = engine or LocalEngine(workers)
     if conf["covisibility"]["depth_range"] is None:  # resolved once, so the cache keys hold the range used
         conf["covisibility"]["depth_range"] = scene_depth_range(frames, models_dir, conf, depth_size, cache_dir,
@@ -173,7 +176,8 @@ def scene_depth_range(frames, models_dir, conf: dict, depth_size: int, cache_dir
         return covis_mod.fallback_depth_range()
     # only the matching settings shape the probe (triangulation and fill options at their defaults), so changing
     # those re-uses the probe and the matches keyed by the range it gives
-    probe_conf = merge({k: conf[k] for k in ("matcher", "matching", "min_confidence", "device", "threads")}
+    probe_conf = merge({k: conf[k] for k in ("matcher", "max_image_side", "matching", "min_confidence", "device",
+                                             "threads")}
                        | {"covisibility": {**conf["covisibility"], "min_parallax_deg": 0.0,
                                            "depth_range": tuple(spacing * b for b in PROBE_RANGE_SPACINGS)}})
     probes = sorted({int(round(k)) for k in np.linspace(0, len(frames) - 1, min(PROBE_IMAGES, len(frames)))})
@@ -186,6 +190,15 @@ def scene_depth_range(frames, models_dir, conf: dict, depth_size: int, cache_dir
         return covis_mod.fallback_depth_range()
     d = float(f"{np.median(depths):.3g}")  # rounded: the range is part of the cache keys
     return d / covis_mod.DEPTH_RANGE_FACTOR, d * covis_mod.DEPTH_RANGE_FACTOR
+
+
+def mapping_conf(conf: dict | None, rgb_size: int | None) -> dict:
+    """`conf` with `max_image_side` filled in from the preset's RGB size (the working side of its queries)."""
+    from imloc.runtime.matching import working_side_cap
+
+    conf = dict(conf or {})
+    conf.setdefault("max_image_side", working_side_cap(int(rgb_size or 560)))
+    return conf
 
 
 class _CachedDepth(GridDepth):
@@ -211,16 +224,19 @@ class _NotEstimated(GridDepth):
 
 def triangulated_frames(frames, models_dir=None, progress: bool = True, depth_size: int | None = None,
                         cache_dir=None, conf: dict | None = None, workers: int | None = None,
-                        stride: int = 1, engine=None) -> list:
+                        stride: int = 1, engine=None, rgb_size: int | None = None) -> list:
     """Frames (sorted by name) whose depth loader gives depth estimated by matching and triangulation, on the
     stored grid of `depth_size` (a `builder.GridDepth`, which the builder takes without resampling).
 
     depth_size: the preset's depth size (None: 560, the largest the budget ladder stores). stride: the preset's
     frame stride: the frames the builder keeps (`builder.select_frames`) are estimated up front, all serve as
     covisible views; the others are returned too, with a loader that refuses (the builder never asks for them).
+    rgb_size: the preset's RGB size: unless `conf` sets `max_image_side`, images are matched at most at
+    `runtime.matching.working_side_cap(rgb_size)`, the size queries will be matched at (None: 560).
     """
     ordered = select_frames(frames)
     depth_size = int(depth_size or 560)
+    conf = mapping_conf(conf, rgb_size)
     position = {f.name: i for i, f in enumerate(ordered)}
     targets = [position[f.name] for f in select_frames(ordered, stride)]
     files = estimate_depths(ordered, models_dir, depth_size, conf, cache_dir, targets, workers=workers,

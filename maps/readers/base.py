@@ -3,23 +3,25 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 from imloc.core.errors import DatasetError
 from imloc.core.geometry import Camera, qvec_to_rotmat
-from imloc.maps.exif import apply_orientation, displayed_size, exif_orientation
+from imloc.maps.exif import displayed_size, exif_orientation
+from imloc.maps.imagefile import read_displayed
 
 
 @dataclass
 class Frame:
     """One posed (or, for some queries, unposed) image of a dataset.
 
-    `camera` is the colour camera at the image file's resolution; `(R, t)` is world-to-camera
-    (`x_cam = R @ X + t`), or `None` for queries without ground truth. `depth_loader` returns float32
-    metres in this camera's pixel grid (0 = invalid), or is None when the dataset has no depth.
+    `camera` is the colour camera at the image file's resolution, or at a smaller size for a frame made by
+    `at_size` (then `file_size` is the file's (w, h)); `(R, t)` is world-to-camera (`x_cam = R @ X + t`), or
+    `None` for queries without ground truth. `depth_loader` returns float32 metres in the file's pixel grid
+    (0 = invalid), or is None when the dataset has no depth.
     """
 
     name: str
@@ -28,31 +30,52 @@ class Frame:
     R: np.ndarray | None
     t: np.ndarray | None
     depth_loader: Callable[[], np.ndarray] | None = field(default=None, repr=False, compare=False)
+    file_size: tuple[int, int] | None = None  # (w, h) of the file when `camera` is of a smaller copy (`at_size`)
 
     @property
     def has_pose(self) -> bool:
         return self.R is not None and self.t is not None
 
-    def load_image(self) -> np.ndarray:
-        """uint8 H x W x 3 RGB at the file's resolution (which must match `camera`)."""
-        image = read_rgb(self.image_path)
+    def at_size(self, max_side: int | None) -> Frame:
+        """This frame with its longest side at most `max_side` (None: as it is): the camera scaled (pixel-centre
+        convention), the image decoded reduced where the codec can (`imloc.maps.imagefile`), then resized."""
+        w, h = self.camera.width, self.camera.height
+        if not max_side or max(w, h) <= max_side:
+            return self
+        scale = max_side / max(w, h)
+        size = max(1, round(w * scale)), max(1, round(h * scale))
+        return replace(self, camera=self.camera.scaled(*size, keep_distortion=True),
+                       file_size=self.file_size or (w, h))
+
+    def load_image(self, min_side: int | None = None) -> np.ndarray:
+        """uint8 H x W x 3 RGB at the camera's size (the file's, which must match it, or `at_size`'s). With
+        `min_side`, the image as decoded reduced (`imloc.maps.imagefile`) with its longest side at least that:
+        the camera's aspect, at any size from `min_side` up to the file's."""
+        cam_w, cam_h = self.camera.width, self.camera.height
+        file_w, file_h = self.file_size or (cam_w, cam_h)
+        need = min_side if min_side is not None else max(cam_w, cam_h)
+        image, r = read_rgb_reduced(self.image_path, need if self.file_size or min_side else None)
         h, w = image.shape[:2]
-        if (w, h) != (self.camera.width, self.camera.height):
-            raise DatasetError(
-                f"image {self.image_path} is {w}x{h} but its camera says {self.camera.width}x{self.camera.height}"
-            )
+        if (w * r, h * r) != (file_w, file_h):
+            raise DatasetError(f"image {self.image_path} is {w * r}x{h * r} but its camera says {file_w}x{file_h}")
+        if min_side is None and (w, h) != (cam_w, cam_h):
+            image = cv2.resize(image, (cam_w, cam_h), interpolation=cv2.INTER_AREA)
         return image
 
     def load_depth(self) -> np.ndarray | None:
-        """float32 H x W metres registered to this camera's pixels (0 = invalid), or None without depth."""
+        """float32 H x W metres registered to this camera's pixels (0 = invalid), or None without depth; a frame
+        `at_size` gets the file's depth downsized validity-aware (`codecs.resize_depth`)."""
         if self.depth_loader is None:
             return None
         depth = self.depth_loader()
-        if depth.shape != (self.camera.height, self.camera.width):
+        want = self.file_size or (self.camera.width, self.camera.height)
+        if depth.shape != (want[1], want[0]):
             raise DatasetError(
-                f"depth of {self.name} is {depth.shape[1]}x{depth.shape[0]} but its camera is "
-                f"{self.camera.width}x{self.camera.height}"
-            )
+                f"depth of {self.name} is {depth.shape[1]}x{depth.shape[0]} but its camera is {want[0]}x{want[1]}")
+        if self.file_size is not None:
+            from imloc.maps.codecs import resize_depth
+
+            depth = resize_depth(depth, self.camera.width, self.camera.height)
         return depth
 
 
@@ -76,14 +99,19 @@ class Dataset:
 
 def read_rgb(path: Path) -> np.ndarray:
     """Read an image file as uint8 RGB; DatasetError naming the file if it is missing or unreadable."""
+    return read_rgb_reduced(path)[0]
+
+
+def read_rgb_reduced(path: Path, min_side: int | None = None) -> tuple[np.ndarray, int]:
+    """(uint8 RGB as displayed, reduction r): `read_rgb`, decoded at 1/r where a JPEG allows it with the longest side
+    still at least `min_side` (`imloc.maps.imagefile`, the rule queries follow too)."""
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"image {path} is missing")
-    # orientation applied by imloc.maps.exif, the rule query images follow too (not OpenCV's own)
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+    bgr, r = read_displayed(path, min_side)
     if bgr is None:
         raise DatasetError(f"image {path} cannot be decoded")
-    return apply_orientation(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), exif_orientation(path))
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), r
 
 
 def image_size(path: Path) -> tuple[int, int]:

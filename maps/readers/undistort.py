@@ -55,7 +55,8 @@ class UndistortedFrame(Frame):
 
     source: Frame | None = field(default=None, repr=False, compare=False)
 
-    def load_image(self) -> np.ndarray:
+    def load_image(self, min_side: int | None = None) -> np.ndarray:
+        """The remapped image at the camera's size (the remap tables are the full camera's: `min_side` is not used)."""
         return cv2.remap(self.source.load_image(), *_remap_tables(self.source.camera), interpolation=cv2.INTER_LINEAR)
 
 

@@ -1,0 +1,83 @@
+"""`imloc plot sweep ABLATION.json... --key matching.max_size --out sweep.png`: one setting swept over several sets.
+
+Each input is an `imloc bench ablation` JSON whose variants set the swept option (a dotted key of the Localizer
+config) to different values. One line per input (its dataset and preset): the seed-averaged median translation
+error relative to the input's first variant (so sets of any scale share one axis), and the median seconds of query
+extraction + matching per query. Variants without the key are left out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from imloc.core.atomic import atomic_path
+from imloc.core.errors import InputError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("sweep", help="one option swept on several sets (imloc bench ablation JSONs)",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("ablations", nargs="+", type=Path, help="imloc bench ablation --json files")
+    p.add_argument("--key", required=True, help="dotted config key the variants sweep, e.g. matching.max_size")
+    p.add_argument("--xlabel", default=None, help="x axis label (default: the key)")
+    p.add_argument("--out", type=Path, required=True, help="output PNG")
+    p.set_defaults(func=run)
+
+
+def config_value(conf: dict, key: str):
+    """The value at dotted `key` in a nested dict, None when absent."""
+    for part in key.split("."):
+        if not isinstance(conf, dict) or part not in conf:
+            return None
+        conf = conf[part]
+    return conf
+
+
+def sweep_lines(report: dict, key: str) -> tuple[list[float], list[float | None], list[float]]:
+    """(x values, error relative to the first variant (None without a median), matching seconds), by x."""
+    rows = report.get("variants") or []
+    if not rows or rows[0].get("median_trans_m") is None:
+        raise InputError(f"ablation of {report.get('dataset')}: its first variant has no median to compare with")
+    ref = rows[0]["median_trans_m"]
+    points = sorted((float(v), r) for r in rows if isinstance(v := config_value(r.get("config", {}), key),
+                                                              (int, float)))
+    rel = [None if r["median_trans_m"] is None else r["median_trans_m"] / ref for _, r in points]
+    return [x for x, _ in points], rel, [r.get("match_s") for _, r in points]
+
+
+def run(args: argparse.Namespace) -> int:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if args.out.suffix.lower() != ".png":
+        raise InputError(f"--out must name a .png file, got {args.out}")
+    fig, (ax_e, ax_t) = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
+    for path in args.ablations:
+        try:
+            report = json.loads(path.read_text())
+        except (OSError, ValueError) as e:
+            raise InputError(f"cannot read ablation JSON {path}: {e}") from None
+        xs, rel, secs = sweep_lines(report, args.key)
+        if not xs:
+            raise InputError(f"{path}: no variant sets {args.key}")
+        label = f"{report.get('dataset')} {report.get('preset', '')}"
+        line = ax_e.plot(xs, [float("nan") if v is None else v for v in rel], marker="o", label=label)[0]
+        ax_t.plot(xs, [float("nan") if v is None else v for v in secs], marker="o", color=line.get_color(),
+                  label=label)
+    ax_e.axhline(1.0, color="0.6", linestyle="--", linewidth=0.8)
+    ax_e.set_ylabel("median translation error / first variant's")
+    ax_t.set_ylabel("query extraction + matching (s, median)")
+    for ax in (ax_e, ax_t):
+        ax.set_xlabel(args.xlabel or args.key)
+        ax.grid(alpha=0.3)
+    ax_e.legend(fontsize=7)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(args.out, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=120, format="png")
+    plt.close(fig)
+    print(f"wrote {args.out}")
+    return 0
