@@ -26,6 +26,7 @@ from imloc.runtime.mapfile.codecs import (
     LEGACY_DEPTH_RANGE,
     code_dtype,
     log_step,
+    stored_size,
 )
 
 MIN_RANGE_RATIO = 1.001  # hi / lo of a flat depth map, so the log step stays positive
@@ -33,21 +34,13 @@ RGB_EFFORT = 3  # libjxl effort: faster than the default 5, no larger at our siz
 DEPTH_EFFORT = 2  # lossless effort: smaller than 1 and as fast; 5 saves a little more at far more time (same)
 
 
-def stored_size(width: int, height: int, longest: int) -> tuple[int, int]:
-    """(w, h) of an image of `width` x `height` resized so its longest side is `longest`.
-    Images already smaller are kept at their size (never upscaled)."""
-    if longest < 1:
-        raise InputError(f"image size must be positive, got {longest}")
-    scale = min(1.0, longest / max(width, height))
-    return max(1, round(width * scale)), max(1, round(height * scale))
-
-
-def resize_rgb(image: np.ndarray, longest: int) -> np.ndarray:
-    """uint8 HxWx3 -> uint8 hxwx3 with max(h, w) == longest (Lanczos; no upscaling)."""
+def resize_rgb(image: np.ndarray, longest: int, full_size: tuple[int, int] | None = None) -> np.ndarray:
+    """uint8 HxWx3 -> uint8 hxwx3 with max(h, w) == longest (Lanczos; no upscaling). `full_size`: the (w, h) the
+    image stands for when it was decoded reduced; the stored size follows from it, as for the full image."""
     import cv2
 
     h, w = image.shape[:2]
-    tw, th = stored_size(w, h, longest)
+    tw, th = stored_size(*(full_size or (w, h)), longest)
     if (tw, th) == (w, h):
         return np.ascontiguousarray(image)
     return cv2.resize(image, (tw, th), interpolation=cv2.INTER_LANCZOS4)

@@ -25,8 +25,6 @@ FOLDERS = {"core": "imloc.core", "maps": "imloc.maps", "runtime": "imloc.runtime
 STDLIB = set(sys.stdlib_module_names) | {"__future__"}
 REGISTRY_STRING = re.compile(r"^(imloc(?:\.\w+)+):\w+$")
 
-# Old import paths kept for files the lead is rewriting (issue 24): module -> the file that still imports it.
-LEAD_SHIMS = {"imloc.maps.container": "runtime/localizer.py", "imloc.maps.exif": "runtime/images.py"}
 # Files the lead is rewriting: findings in them are reported by the xfail tests below, not fixed here.
 LEAD_FILES = {"runtime/localizer.py", "runtime/matching.py", "runtime/images.py", "runtime/rig.py",
               "runtime/tracking.py", "maps/depth/config.py", "maps/presets.py"}
@@ -187,7 +185,7 @@ def test_imports_follow_the_layers():
     bad = []
     for module, imports in all_imports().items():
         own = layers()[layer_of(module)]
-        for target in sorted(imports.imloc - set(LEAD_SHIMS)):
+        for target in sorted(imports.imloc):
             if "*" not in own.may_import and layer_of(target) not in own.may_import:
                 bad.append(f"{rel(module)}: {own.name} imports {target} ({layer_of(target)})")
     assert not bad, "imports across the layers of docs/ARCHITECTURE.md:\n" + "\n".join(bad)
@@ -276,13 +274,6 @@ def test_no_import_cycle_outside_the_leads_files():
                    "runtime/localizer.py <-> runtime/rig.py <-> runtime/tracking.py (lazy imports)")
 def test_no_import_cycle_at_all():
     assert import_cycles() == []
-
-
-@pytest.mark.xfail(strict=True, reason="runtime/localizer.py:155 imports imloc.maps.container and runtime/images.py:19 "
-                   "imloc.maps.exif (shims of the moved map reader and EXIF code, for the lead's files)")
-def test_no_module_imports_a_shim():
-    users = sorted(f"{rel(m)} -> {t}" for m, i in all_imports().items() for t in i.imloc if t in LEAD_SHIMS)
-    assert not users, users
 
 
 def test_the_checker_sees_lazy_dynamic_relative_and_registry_imports(tmp_path):

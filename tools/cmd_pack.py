@@ -90,6 +90,9 @@ def run(args: argparse.Namespace) -> int:
     if args.ray_gpus:  # the actors hold a GPU each: the matcher's sessions run there
         mapping_conf["device"] = "cuda"
     if args.depth in ("triangulate", "fused"):
+        from imloc.maps.depth.pipeline import mapping_conf as with_working_side
+
+        mapping_conf = with_working_side(mapping_conf, settings.rgb_size if settings else None)
         frames = _estimated_depth_frames(args, frames, settings, out, mapping_conf, engine)
 
     finalize = None
@@ -107,6 +110,8 @@ def run(args: argparse.Namespace) -> int:
             "depth": args.depth,
         },
     }
+    if "max_image_side" in mapping_conf:  # the size map images were matched at for their depth
+        meta["created"]["mapping"] = {"max_image_side": mapping_conf["max_image_side"]}
     common = dict(workers=args.workers, progress=not args.quiet, finalize=finalize, engine=engine)
     try:
         if budget is not None:

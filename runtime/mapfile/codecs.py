@@ -21,6 +21,15 @@ LEGACY_DEPTH_RANGE = (DEPTH_MIN, DEPTH_MAX)
 DEPTH_BITS_ALLOWED = (7, 8, 16)
 
 
+def stored_size(width: int, height: int, longest: int) -> tuple[int, int]:
+    """(w, h) of an image of `width` x `height` resized so its longest side is `longest`: the size the map stores
+    at a preset's side. Images already smaller are kept at their size (never upscaled)."""
+    if longest < 1:
+        raise InputError(f"image size must be positive, got {longest}")
+    scale = min(1.0, longest / max(width, height))
+    return max(1, round(width * scale)), max(1, round(height * scale))
+
+
 def decode_rgb(blob: bytes | memoryview, width: int, height: int) -> np.ndarray:
     """JPEG XL bytes -> uint8 HxWx3; the output is allocated from the expected size, never from the
     blob's own header, and any mismatch is a MapFormatError."""
