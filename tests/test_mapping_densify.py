@@ -89,7 +89,7 @@ def test_grid_depth_is_stored_as_estimated(size):
             return grid
 
     frame = Frame("f", None, cam, np.eye(3), np.zeros(3), Loader())
-    frame.load_image = lambda: np.zeros((480, 640, 3), np.uint8)
+    frame.load_image = lambda min_side=None: np.zeros((480, 640, 3), np.uint8)
     enc = encode_frame(frame, MapSettings(rgb_size=64, quality=50, depth_size=size))
     assert enc.depth_size == (w, h)
     stored = decode_depth(enc.depth, w, h, enc.depth_bits, enc.depth_range)

@@ -13,6 +13,7 @@ from imloc.runtime.matching import (
     SparseMatcher,
     build_matcher,
     rescale_xy,
+    working_side,
     working_size,
 )
 from imloc.runtime.sessions import OnnxModel
@@ -101,8 +102,10 @@ def test_sparse_matches_in_query_and_stored_map_grids(glue):
     assert m.confidence.shape == (len(keep),) and not m.on_map_grid.any()
     matcher.match(query, 0)
     assert maps.reads == 1 and ext.calls == 2  # map features cached: one map read, query + map extraction
-    # both sides at the map images' working size (280), whatever the query's: one cache entry serves any query
-    assert matcher.working_max_size == 280 and matcher.is_cached(0) and matcher.cache_bytes() > 0
+    # both sides at the map images' working size, whatever the query's: one cache entry serves any query. A map image
+    # stored at 140 px of a 280 px original is worked at most 1.83x its stored side (256), not at the original 280
+    assert matcher.working_max_size == working_side(280, 140, 1) == 256
+    assert matcher.is_cached(0) and matcher.cache_bytes() > 0
     matcher.match(matcher.extract_query(np.zeros((150, 200, 3), np.uint8)), 0)
     assert maps.reads == 1 and ext.calls == 3
 
@@ -220,8 +223,8 @@ def test_xfeat_star_uses_refined_query_keypoints():
 
     matcher = XFeatStarMatcher(FakeDense(), FakeStarMatch(), FakeMaps(), {"size_multiple": 1})
     m = matcher.match(matcher.extract_query(np.zeros((420, 560, 3), np.uint8)), 0)
-    # +1 px in the working image (the map's 280 x 210) is +2 px in the 560 x 420 query
-    np.testing.assert_allclose(m.query_xy, FRACTIONS[:3] * [560, 420] - 0.5 + 2.0, atol=1e-4)
+    # +1 px in the working image (256 x 192: the 140 px stored map image at most 1.83x) is +560/256 px in the query
+    np.testing.assert_allclose(m.query_xy, FRACTIONS[:3] * [560, 420] - 0.5 + 560 / 256, atol=1e-4)
     np.testing.assert_allclose(m.map_xy, FRACTIONS[:3] * [140, 105] - 0.5, atol=1e-4)
 
 

@@ -186,7 +186,7 @@ class MapReader:
 
     def rgb_digest(self, i: int | str) -> bytes:
         """The blake2b-128 digest of image `i`'s RGB blob, from the TOC (what the blob is checked against)."""
-        return bytes(self.records[self._index(i)]["rgb_digest"])
+        return bytes(self.records[self.position(i)]["rgb_digest"])
 
     def depth_bytes(self, i: int | str) -> bytes | None:
         i = self.position(i)
