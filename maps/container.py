@@ -445,19 +445,37 @@ class MapReader:
         return dict(self._descriptor_set(name).get("info", {}))
 
     def verify(self, decode: bool = False) -> None:
-        """Check every blob against its checksum (and with `decode`, decode them and the cameras)."""
+        """Check every blob against its checksum (and with `decode`, decode them and the cameras); the first
+        failure is a MapFormatError."""
         for i in range(self.num_images):
             self.image(i)
-            if decode:
-                self.rgb(i)
-                self.depth(i)
-            else:
-                self.rgb_bytes(i)
-                self.depth_bytes(i)
         if self.num_images:
             self.index(self.name(0))  # builds the name index, which rejects duplicate names
+        _, failed = self.check_blobs(decode)
+        if failed:
+            raise MapFormatError(failed[0][1])
+
+    def check_blobs(self, decode: bool = False) -> tuple[int, list[tuple[str, str]]]:
+        """(blobs checked, [(which blob, why)] of those failing their checksum, or with `decode` their decoding),
+        in file order: a corrupt blob is reported, not the end of the check."""
+        reads = (("RGB", self.rgb if decode else self.rgb_bytes), ("depth", self.depth if decode else self.depth_bytes))
+        checked, failed = 0, []
+        for i in range(self.num_images):
+            for kind, read in reads:
+                if kind == "depth" and not self.records[i]["has_depth"]:
+                    continue
+                checked += 1
+                try:
+                    read(i)
+                except MapFormatError as e:
+                    failed.append((f"{kind} of {self.name(i)} (image {i})", str(e)))
         for name in self.descriptor_sets:
-            self.descriptor_bytes(name)
+            checked += 1
+            try:
+                self.descriptor_bytes(name)
+            except MapFormatError as e:
+                failed.append((f"descriptor set {name}", str(e)))
+        return checked, failed
 
     def byte_counts(self) -> dict[str, int]:
         """Bytes by kind; `metadata` is everything else (header, TOC, padding), so parts sum to `total`."""

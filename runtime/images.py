@@ -28,6 +28,8 @@ default_conf = {
 def read_image(path: str | os.PathLike, max_pixels: int = default_conf["max_pixels"]) -> np.ndarray:
     """Read an image file as uint8 RGB `H x W x 3`; grayscale and 16-bit images are converted."""
     path = Path(path)
+    if path.is_dir():
+        raise InputError(f"query image is a folder, not an image file: {path}")
     if not path.is_file():
         raise InputError(f"query image not found: {path}")
     if path.stat().st_size == 0:

@@ -124,6 +124,7 @@ class Result(Verdict):
     message: str = ""
     ransac_iterations: int = 0
     correspondences: dict | None = field(default=None, repr=False)  # points2d, points3d, weights, camera
+    skipped: dict[str, str] = field(default_factory=dict)  # retrieved map images left out: name -> why (corrupt)
 
     def to_dict(self) -> dict:
         d = {
@@ -140,6 +141,7 @@ class Result(Verdict):
             "correspondences_per_image": self.correspondences_per_image,
             "inliers_per_image": self.inliers_per_image,
             "times": {k: float(v) for k, v in self.times.items()},
+            "skipped_map_images": dict(self.skipped),
         }
         return d
 
@@ -255,8 +257,7 @@ class Localizer:
     def warm_up(self, indices: list[int] | None = None) -> None:
         """Decode depth and compute map-side features now (all images by default) instead of at first use."""
         indices = list(range(len(self.names))) if indices is None else list(indices)
-        for i in indices:
-            self.maps.depth(i)
+        indices, _ = self._readable(indices)  # a corrupt image is skipped by the queries that retrieve it
         self.matcher.warm_up(indices)
 
     def cache_bytes(self) -> dict[str, int]:
@@ -275,9 +276,9 @@ class Localizer:
             times["total"] = time.perf_counter() - t_start
             return Result(Status.NO_RETRIEVAL_MATCH, times=times,
                           message="no map image within the prior" if prior else "no map image retrieved")
-        indices = [i for i, _ in retrieved]
 
         t0 = time.perf_counter()
+        indices, skipped = self._readable([i for i, _ in retrieved])
         depths = {i: self.maps.depth(i) for i in indices}
         times["decode"] = time.perf_counter() - t0
 
@@ -291,7 +292,7 @@ class Localizer:
         times["lifting"] = time.perf_counter() - t0
         per_image = {self.names[i]: int((owner == k).sum()) for k, i in enumerate(indices)}
         base = {"retrieved": [(self.names[i], s) for i, s in retrieved], "correspondences_per_image": per_image,
-                "num_correspondences": len(p2d)}
+                "num_correspondences": len(p2d), "skipped": skipped}
         if len(p2d) < max(4, self.conf["min_correspondences"]):
             times["total"] = time.perf_counter() - t_start
             return Result(Status.TOO_FEW_MATCHES, times=times, message=f"{len(p2d)} lifted correspondences", **base)
@@ -327,6 +328,20 @@ class Localizer:
         if fraction < self.conf["min_inlier_spread"]:
             return Status.LOW_INLIER_SUPPORT, f"inliers cover {fraction:.1%} of {what} (< min_inlier_spread)"
         return status, ""
+
+    def _readable(self, indices: list[int]) -> tuple[list[int], dict[str, str]]:
+        """The map images of `indices` whose depth decodes and whose RGB passes its checksum (unless its features
+        are cached), and {name: why} of the others: a corrupt blob costs only the queries that retrieve it."""
+        ok, skipped = [], {}
+        for i in indices:
+            try:
+                self.maps.depth(i)
+                if not self.matcher.is_cached(i):
+                    self.maps.check_rgb(i)
+                ok.append(i)
+            except MapFormatError as e:
+                skipped[self.names[i]] = str(e)
+        return ok, skipped
 
     def _match(self, image: np.ndarray, indices: list[int]) -> tuple[list[Matches], float]:
         """Matches of the (prepared) query image against map images `indices`, in order, and the seconds spent

@@ -90,6 +90,11 @@ class MapImageSource:
         with self._lock:  # one file handle behind the reader: serialize reads
             return self.reader.rgb(index)
 
+    def check_rgb(self, index: int) -> None:
+        """MapFormatError when the stored RGB fails its checksum (checked without decoding it)."""
+        with self._lock:
+            self.reader.rgb_bytes(index)
+
     def depth(self, index: int) -> np.ndarray:
         """Decoded depth, cached: small (micro 70x70 float32 = 20 KB) and needed by every query."""
         with self._lock:

@@ -189,6 +189,11 @@ class TileSet:
             reader, j = self._at(i)
             return reader.depth(j)
 
+    def rgb_bytes(self, i: int) -> bytes:
+        with self._lock:
+            reader, j = self._at(i)
+            return reader.rgb_bytes(j)
+
     def original_size(self, i: int) -> tuple[int, int]:
         """(w, h) image `i` was taken at; from the index when its tile has one size (the tile stays closed)."""
         k, j = self.locate(i)

@@ -67,7 +67,7 @@ def _results(cache: Path) -> dict[Path, int]:
 def test_ray_build_is_byte_identical(scene, ray_address, tmp_path, capsys):
     listing, models_dir, local = scene
     out = tmp_path / "ray.imloc"
-    assert _pack(listing, models_dir, out, "--engine", "ray", "--workers", "2") == 0
+    assert _pack(listing, models_dir, out, "--engine", "ray", "--workers", "2", "--keep-cache") == 0
     assert _digest(out) == local
     assert "ray: 2 actors" in capsys.readouterr().err
     assert len(_results(tmp_path / "ray.imloc.depth-work")) == NUM_MAP  # the cache beside the map

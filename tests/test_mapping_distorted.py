@@ -175,7 +175,7 @@ def test_triangulated_and_fused_maps_from_distorted_cameras(model, lens_lists, m
         if tag == "fused":  # the same triangulation as the distorted map: its cached per-image estimates
             reuse_depth_work(maps["distorted"], maps[tag])
         rc = main(["pack", str(source), "--format", "list", "--preset", "full", "--depth", depth, "--models",
-                   str(models_dir), "--out", str(maps[tag]), "--quiet", "--workers", "1"])
+                   str(models_dir), "--out", str(maps[tag]), "--quiet", "--workers", "1", "--keep-cache"])
         assert rc == 0
     truth = read_dataset(before, "list").mapping[5]  # undistorted exact depth (the lens's sensor depth, remapped)
     exact = truth.load_depth()

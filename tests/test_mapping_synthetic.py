@@ -148,7 +148,8 @@ def test_pack_depth_triangulate_end_to_end(room, models_dir, work):
     (folder / "list.txt").write_text("\n".join(lines) + "\n")
     out = work.parent / "room.imloc"
     rc = main(["pack", str(folder / "list.txt"), "--format", "list", "--preset", "micro", "--depth", "triangulate",
-               "--models", str(models_dir), "--retrieval", "none", "--out", str(out), "--quiet", "--workers", "1"])
+               "--models", str(models_dir), "--retrieval", "none", "--out", str(out), "--quiet", "--workers", "1",
+               "--keep-cache"])
     assert rc == 0
     assert work.is_dir()
     with open_map(out) as m:

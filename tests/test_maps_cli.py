@@ -66,7 +66,7 @@ def test_info_errors(tmp_path, capsys):
 
 def test_pack_errors(seven_scenes, tmp_path, capsys):
     out = tmp_path / "m.imloc"
-    out.write_bytes(b"previous map")
+    out.write_bytes(b"IMLOCMAP previous map")  # a map by its magic: pack may replace it (anything else needs --force)
     base = ["pack", seven_scenes, "--split", "s50", "--out", out, "--quiet"]
     cases = [
         (["--format", "nosuch", "--preset", "micro"], "unknown dataset format"),
@@ -87,4 +87,4 @@ def test_pack_errors(seven_scenes, tmp_path, capsys):
     assert_one_line_error(rc, err, "does not exist")
     rc, _, err = run_cli(capsys, "pack", seven_scenes, "--format", "7scenes", "--preset", "micro", "--out", tmp_path)
     assert_one_line_error(rc, err, "is a folder")
-    assert out.read_bytes() == b"previous map"  # nothing replaced the old file
+    assert out.read_bytes() == b"IMLOCMAP previous map"  # nothing replaced the old file

@@ -127,7 +127,7 @@ def test_pack_fused_on_7scenes(seven_scenes, models_dir, tmp_path):
             shutil.copytree(work, tmp_path / "fused.imloc.depth-work")  # same estimate, not recomputed
         rc = main(["pack", str(seven_scenes), "--format", "7scenes", "--split", "s50", "--preset", "nano",
                    "--depth", depth, "--models", str(models_dir), "--retrieval", "none", "--out", str(out),
-                   "--quiet", "--workers", "1"])
+                   "--quiet", "--workers", "1", *(["--keep-cache"] if depth != "sensor" else [])])
         assert rc == 0
         maps[depth] = out
     with open_map(maps["sensor"]) as s, open_map(maps["triangulate"]) as t, open_map(maps["fused"]) as f:

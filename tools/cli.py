@@ -9,10 +9,15 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from types import ModuleType
 
 from imloc.core.errors import ImlocError
+from imloc.core.signals import Terminated, exit_handlers
 
 # Subcommand name -> module, in the order `imloc --help` lists them.
 COMMAND_MODULES = {
@@ -41,34 +46,88 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
+def package_version() -> str:
+    """The installed distribution's version ("unknown" when running from a checkout that is not installed)."""
+    try:
+        from importlib.metadata import version
+
+        return version("imloc-edge")
+    except Exception:
+        return "unknown"
+
+
+class _VersionAction(argparse.Action):
+    """`imloc --version`, looked up only when asked for."""
+
+    def __init__(self, option_strings, dest, **kwargs):
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(f"imloc {package_version()}")
+        parser.exit(0)
+
+
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     """The parser with every subcommand, or with only the subcommand `only` (what `main` runs)."""
     parser = OneLineParser(
         prog="imloc", description="imloc-edge: visual localization against small image+depth maps."
     )
+    parser.add_argument("--version", action=_VersionAction, help="print the version and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for module in command_modules([only] if only in COMMAND_MODULES else None):
+    # `imloc --version` loads no command; `imloc --help` and a bad command load them all
+    for module in [] if only == "--version" else command_modules([only] if only in COMMAND_MODULES else None):
         module.register(sub)
     return parser
 
 
+EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE, what a shell reports for `cat` or `head` killed by a closed pipe
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    parser = build_parser(argv[0] if argv else None)  # the command comes first: `imloc COMMAND ...`
-    args = parser.parse_args(argv)
+    command = argv[0] if argv else None
     try:
-        rc = args.func(args)
-    except ImlocError as e:
-        print(f"imloc {args.command}: error: {e}", file=sys.stderr)
-        return 2
-    except FileNotFoundError as e:
-        print(f"imloc {args.command}: error: no such file: {e.filename or e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"imloc {args.command}: interrupted", file=sys.stderr)
-        return 130
-    return int(rc or 0)
+        with exit_handlers(), _one_line_warnings(f"imloc {command}"):
+            parser = build_parser(command)  # the command comes first: `imloc COMMAND ...`
+            args = parser.parse_args(argv)
+            try:
+                rc = args.func(args)
+            except ImlocError as e:
+                print(f"imloc {args.command}: error: {e}", file=sys.stderr)
+                return 2
+            except FileNotFoundError as e:
+                print(f"imloc {args.command}: error: no such file: {e.filename or e}", file=sys.stderr)
+                return 2
+            except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM (Terminated); cleanup has run on the way here
+                how = "terminated (SIGTERM)" if isinstance(e, Terminated) else "interrupted"
+                print(f"imloc {args.command}: {how}" + (f"; {e}" if str(e) else ""), file=sys.stderr)
+                return 143 if isinstance(e, Terminated) else 130
+            sys.stdout.flush()  # a closed pipe shows here, not in the interpreter's exit flush
+            return int(rc or 0)
+    except BrokenPipeError:  # `imloc info MAP | head -1`: the reader left, which is not an error
+        _discard_stdout()
+        return EXIT_BROKEN_PIPE
+
+
+@contextmanager
+def _one_line_warnings(prog: str) -> Iterator[None]:
+    """Warnings as `imloc pack: warning: ...`, one line (not Python's two, file and source line included)."""
+    saved = warnings.formatwarning
+    warnings.formatwarning = lambda message, category, filename, lineno, line=None: f"{prog}: warning: {message}\n"
+    try:
+        yield
+    finally:
+        warnings.formatwarning = saved
+
+
+def _discard_stdout() -> None:
+    """Point stdout at /dev/null so the interpreter's last flush does not fail again (Python's documented recipe)."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):  # stdout is not a file descriptor (captured by a test)
+        pass
 
 
 if __name__ == "__main__":

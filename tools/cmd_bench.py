@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from imloc.tools import (
     bench_ablation,
@@ -18,6 +19,7 @@ from imloc.tools import (
     bench_runtime,
     bench_scale,
 )
+from imloc.tools.outputs import add_force_argument, claim
 
 # In the order `imloc bench --help` lists them.
 BENCHMARKS = [bench_ransac, bench_export, bench_map, bench_runtime, bench_depth, bench_accuracy, bench_ablation,
@@ -30,3 +32,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     bench_sub.required = True
     for module in BENCHMARKS:
         module.register(bench_sub)
+    for parser in bench_sub.choices.values():
+        if any(a.dest == "json" for a in parser._actions):
+            add_force_argument(parser)
+            parser.set_defaults(func=_claiming_json(parser.get_default("func")))
+
+
+def _claiming_json(func):
+    """A benchmark's `func` that claims its --json FILE before measuring (not after an hour of it); the inputs are
+    the files its arguments name."""
+    def run(args: argparse.Namespace):
+        if not getattr(args, "json", None):
+            return func(args)
+        inputs = [(k.replace("_", "-"), v) for k, v in vars(args).items()
+                  if k != "json" and isinstance(v, (str, Path)) and Path(v).is_file()]
+        folders = [("models folder", args.models)] if getattr(args, "models", None) else []
+        with claim([(args.json, "json", "--json")], inputs, folders, args.force):
+            return func(args)
+
+    return run

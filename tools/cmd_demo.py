@@ -17,14 +17,15 @@ the table), error_cdf.png, matches.png.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 from pathlib import Path
 
 import numpy as np
+from imloc.core.atomic import atomic_open
 from imloc.core.errors import ImlocError, InputError
 from imloc.tools import common
+from imloc.tools.outputs import add_force_argument, claim
 
 default_conf = {
     "frames": 160,  # rendered frames: every 4th is a mapping image, those at offset 2 are queries
@@ -55,6 +56,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="keypoints of the extractor the demo exports (default %(default)s; ignored with --models)")
     p.add_argument("--seed", type=int, default=default_conf["seed"], help="scene seed (default %(default)s)")
     p.add_argument("--json", default=None, help="also write the summary to this JSON file")
+    add_force_argument(p)
     p.set_defaults(func=run)
 
 
@@ -93,6 +95,15 @@ def run(args: argparse.Namespace) -> int:
                          f"got {conf['frames']} and {conf['queries']}")
     select_providers(args.device)  # an unusable device fails now
     work = Path(args.workdir) if args.workdir else default_workdir()
+    # a folder of the user's that is not a demo work folder is not written into without --force
+    outputs = [(work, "demo", "--workdir"), (args.json, "json", "--json")]
+    with claim(outputs, folders=[("models folder", args.models)], force=args.force):
+        return run_demo(args, conf, work)
+
+
+def run_demo(args: argparse.Namespace, conf: dict, work: Path) -> int:
+    from imloc.core.jsonio import emit_json
+
     print(f"[demo] work folder {work}, matcher {conf['matcher']}, top-{conf['topk']} retrieval", flush=True)
     work.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
@@ -128,7 +139,7 @@ def run(args: argparse.Namespace) -> int:
     summary["total_seconds"] = time.perf_counter() - t_start
     out = work / "summary.json"
     for path in {out, Path(args.json) if args.json else out}:
-        path.write_text(json.dumps(summary, indent=2) + "\n")
+        emit_json(summary, path, echo=False)
     print(f"plots: {', '.join(str(p) for p in plots.values())}; summary: {out} "
           f"({summary['total_seconds']:.0f} s in all)")
     return 0
@@ -198,7 +209,8 @@ def select_queries(scene_list: Path, num: int, out: Path):
         if len(f) > 3 and f[0] == "query" and f[1] in names:  # image (3rd) and depth (last) paths move
             f[2], f[-1] = os.path.join(prefix, f[2]), os.path.join(prefix, f[-1])
             lines.append(" ".join(f))
-    out.write_text("# queries localized by imloc demo (list format)\n" + "\n".join(lines) + "\n")
+    with atomic_open(out) as f:
+        f.write("# queries localized by imloc demo (list format)\n" + "\n".join(lines) + "\n")
     return readers.read_dataset(out, "list")
 
 

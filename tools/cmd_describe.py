@@ -8,6 +8,7 @@ import argparse
 from pathlib import Path
 
 from imloc.core.errors import InputError
+from imloc.tools.outputs import claim
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -26,8 +27,9 @@ def run(args: argparse.Namespace) -> int:
 
     if not Path(args.map).is_file():
         raise InputError(f"map file {args.map} not found")
-    name = compute_map_descriptors(
-        args.map, args.models, name=args.retrieval, progress=not args.quiet, providers=select_providers(args.device)
-    )
+    # in place: the map is this run's output too (a non-map fails to open); one editor at a time
+    with claim([(args.map, "map", "map")], folders=[("models folder", args.models)]):
+        name = compute_map_descriptors(args.map, args.models, name=args.retrieval, progress=not args.quiet,
+                                       providers=select_providers(args.device))
     print(f"stored descriptor set {name!r} in {args.map}")
     return 0

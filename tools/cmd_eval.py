@@ -16,6 +16,7 @@ from imloc.maps.readers.protocols import PROTOCOLS
 from imloc.tools.common import DATASET_FORMATS
 from imloc.tools.evaluation.metrics import PoseErrors, compute_errors, parse_thresholds, summarize
 from imloc.tools.evaluation.results import read_results
+from imloc.tools.outputs import add_force_argument, claim, dataset_paths
 
 
 def add_dataset_arguments(p: argparse.ArgumentParser) -> None:
@@ -37,6 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--protocol", choices=sorted(PROTOCOLS), default=None, help="use a benchmark's thresholds")
     p.add_argument("--json", nargs="?", const="", default=None, metavar="FILE", help="print JSON (and write FILE)")
+    add_force_argument(p)
     p.set_defaults(func=run)
 
 
@@ -94,7 +96,10 @@ def run(args: argparse.Namespace) -> int:
         "thresholds": [list(t) for t in thresholds],
     }
     if args.json is not None:
-        emit_json(report, args.json or None)
+        inputs, folders = dataset_paths(dataset, args.dataset)
+        with claim([(args.json or None, "json", "--json")], [("results file", args.results), *inputs], folders,
+                   args.force):
+            emit_json(report, args.json or None)
         return 0
 
     def fmt(v, unit):

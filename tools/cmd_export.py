@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 from imloc.core.errors import InputError
+from imloc.tools.outputs import add_force_argument, claim
 
 
 def parse_resolution(text: str) -> tuple[int, int]:
@@ -29,6 +30,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="model names (see --list), 'all-shipped', or none: what the defaults use")
     p.add_argument("--list", action="store_true", help="list exportable models and whether weights ship")
     p.add_argument("--out", default="models", help="output folder (manifest.json is updated in place)")
+    add_force_argument(p)
     p.add_argument("--weights", nargs="+", default=None, metavar="PATH",
                    help="checkpoint per model, in MODEL order (default: the shipped weights)")
     p.add_argument("--resolution", type=parse_resolution, default=None, metavar="HxW",
@@ -88,7 +90,16 @@ def run(args: argparse.Namespace) -> int:
         registry.get_spec(name)  # unknown names fail before any export starts
     if args.int8:
         check_int8_args(args)
+    inputs = [("checkpoint", w) for w in args.weights or []] + [("DINOv2 checkpoint", args.dinov2_weights),
+                                                                ("calibration data", args.calibration)]
+    with claim([(args.out, "models", "--out")], inputs, force=args.force):
+        export_all(args, names)
+    print(f"manifest: {args.out}/manifest.json")
+    return 0
 
+
+def export_all(args: argparse.Namespace, names: list[str]) -> None:
+    from imloc.export import registry
     from imloc.export.onnx_export import export_model
 
     for i, name in enumerate(names):
@@ -113,8 +124,6 @@ def run(args: argparse.Namespace) -> int:
                      pad=not args.no_pad, log=lambda m: print("  " + m, flush=True))
     if args.int8:
         quantize_all(args, names)
-    print(f"manifest: {args.out}/manifest.json")
-    return 0
 
 
 def check_int8_args(args: argparse.Namespace) -> None:

@@ -1,12 +1,17 @@
-"""`imloc info MAP`: what a map holds: image count, bytes by kind, resolutions, preset."""
+"""`imloc info MAP`: what a map holds: image count, bytes by kind, resolutions, preset, format version.
+
+Every blob is checked against its checksum (the whole file is read; `--quick` reads only the header and table of
+contents, `--verify` also decodes every blob). A blob that fails is named on stderr, in one line, and the exit
+status is 1: `imloc localize` skips that image for the queries that retrieve it."""
 
 from __future__ import annotations
 
 import argparse
+import sys
 
 import numpy as np
 from imloc.core.jsonio import emit_json
-from imloc.maps.container import FORMAT_VERSION, open_map
+from imloc.maps.container import open_map
 from imloc.maps.presets import format_size
 
 
@@ -14,22 +19,31 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("info", help="summarise a map file", description=__doc__)
     p.add_argument("map", help="a .imloc map file")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
-    p.add_argument("--verify", action="store_true", help="also check every blob's checksum and decode it")
+    checks = p.add_mutually_exclusive_group()
+    checks.add_argument("--verify", action="store_true", help="also decode every blob (and check the cameras)")
+    checks.add_argument("--quick", action="store_true",
+                        help="read the header and table of contents only: no blob checksums")
     p.set_defaults(func=run)
 
 
-def map_info(path: str, verify: bool = False) -> dict:
-    """The summary `imloc info --json` prints; bytes' parts add up to `total` (the file size)."""
+def map_info(path: str, verify: bool = False, checksums: bool = True) -> dict:
+    """The summary `imloc info --json` prints; bytes' parts add up to `total` (the file size). `blobs`: how many
+    were checked and those that fail, by name (None with checksums=False)."""
     with open_map(path) as reader:
         if verify:
-            reader.verify(decode=True)
+            for i in range(reader.num_images):
+                reader.image(i)  # cameras and poses
+        blobs = None
+        if checksums or verify:
+            checked, failed = reader.check_blobs(decode=verify)
+            blobs = {"checked": checked, "failed": [{"blob": what, "message": why} for what, why in failed]}
         r = reader.records
         counts = reader.byte_counts()
         n = reader.num_images
         depth = r[r["has_depth"] == 1]
         return {
             "path": str(path),
-            "format_version": FORMAT_VERSION,
+            "format_version": reader.version,  # the file's, not the newest this build writes
             "num_images": n,
             "bytes": counts,
             "bytes_per_image": {k: (v / n if n else 0.0) for k, v in counts.items()},
@@ -46,7 +60,8 @@ def map_info(path: str, verify: bool = False) -> dict:
                 name: {"dim": reader.meta["descriptor_sets"][name]["dim"], "info": reader.descriptor_info(name)}
                 for name in reader.descriptor_sets
             },
-            "verified": bool(verify),
+            "blobs": blobs,
+            "verified": bool(verify) and not blobs["failed"],
         }
 
 
@@ -58,12 +73,26 @@ def _size_counts(w: np.ndarray, h: np.ndarray) -> list[dict]:
 
 
 def run(args: argparse.Namespace) -> int:
-    info = map_info(args.map, verify=args.verify)
+    info = map_info(args.map, verify=args.verify, checksums=not args.quick)
+    failed = info["blobs"]["failed"] if info["blobs"] else []
     if args.json:
         emit_json(info)
-        return 0
+    else:
+        print_info(info)
+    if failed:
+        what = ", ".join(f["blob"] for f in failed[:3]) + (f" and {len(failed) - 3} more" if len(failed) > 3 else "")
+        print(f"imloc info: error: {args.map}: {len(failed)} of {info['blobs']['checked']} blobs "
+              f"{'fails' if len(failed) == 1 else 'fail'} {'to decode or pass' if args.verify else ''} "
+              f"{'its' if len(failed) == 1 else 'their'} checksum: {what}; `imloc localize` skips "
+              f"{'that image' if len(failed) == 1 else 'those images'}".replace("  ", " "), file=sys.stderr)
+        return 1
+    return 0
+
+
+def print_info(info: dict) -> None:
     b, n = info["bytes"], info["num_images"]
-    print(f"{info['path']}: {n} images, {format_size(b['total'])}, preset {info['preset']}")
+    print(f"{info['path']}: {n} images, {format_size(b['total'])}, preset {info['preset']}, "
+          f"format version {info['format_version']}")
     for kind in ("rgb", "depth", "descriptors", "metadata"):
         per = f" ({format_size(int(b[kind] / n))} per image)" if n else ""
         print(f"  {kind:12s}{format_size(b[kind]):>12s}{per}")
@@ -74,4 +103,5 @@ def run(args: argparse.Namespace) -> int:
         print("  descriptor sets: " + ", ".join(f"{k} ({v['dim']}-D)" for k, v in info["descriptor_sets"].items()))
     if info["verified"]:
         print("  all checksums verified, all blobs decode")
-    return 0
+    elif info["blobs"] and not info["blobs"]["failed"]:
+        print(f"  all {info['blobs']['checked']} blob checksums verified")

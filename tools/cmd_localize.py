@@ -15,12 +15,19 @@ stream for `Localizer.track` (map images chosen by overlap with the previous pos
 `--motion FILE` gives the device's relative motion per frame, lines `NAME QW QX QY QZ TX TY TZ` (this frame's camera
 from the previous frame's: x_cur = R(q) x_prev + t; a frame without a line is predicted at the previous pose).
 
+A folder that is no dataset (no format detected) and holds image files is a folder of photos: every image file
+in it (not in subfolders), in name order, with EXIF intrinsics.
+
 Writes hloc results (`name qw qx qy qz tx ty tz`, world-to-camera) for the localized queries only, to --out
 (default: stdout); per-query status, inliers, retrieved images and stage times go to a JSON sidecar
-(`OUT.json` or `--status-json`). Exit status: 0 when every query image was read, localized or not (the
-summary line counts them); 1 when some query image is missing, empty, too large, undecodable or has no
-intrinsics (each reported on stderr; the other queries are still localized and written); 2 for an error
-that stops the run (bad map, models, options).
+(`OUT.json` or `--status-json`). An output that is an input (the map, a query image, a list), or lies inside the
+models folder or the folder of the query images, is refused; an existing file that is not a results file (a
+sidecar: not JSON) needs --force; a second run writing the same --out while one runs stops with one line.
+Exit status: 0 when every query image was read, localized or not (the summary line counts them); 1 when some
+query image is missing, empty, too large, undecodable or has no intrinsics, or a map image that some query
+retrieved fails its checksum (each reported on stderr; that image is skipped for the query, the other queries
+and images are still used and written; the sidecar names them); 2 for an error that stops the run (bad map,
+models, options).
 """
 
 from __future__ import annotations
@@ -34,8 +41,10 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
-from imloc.core.errors import DatasetError, ImlocError, InputError
+from imloc.core.errors import DatasetError, ImlocError, InputError, MapFormatError
+from imloc.core.textio import read_text
 from imloc.tools.common import DATASET_FORMATS
+from imloc.tools.outputs import add_force_argument, claim
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -45,6 +54,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--map", required=True, type=Path, help="map file (.imloc)")
     p.add_argument("--models", required=True, type=Path, help="models folder (manifest.json + ONNX graphs)")
     p.add_argument("--out", type=Path, default=None, help="results file to write (default: print the results)")
+    add_force_argument(p)
     p.add_argument("--format", default="auto", metavar="|".join(DATASET_FORMATS), help="dataset format (default auto)")
     p.add_argument("--split", default=None, help="dataset split (e.g. s25 for 7-Scenes)")
     p.add_argument("--queries", type=Path, default=None, help="hloc query list 'name MODEL w h params...'")
@@ -73,10 +83,10 @@ def load_config(text: str | None) -> dict:
     if not text:
         return {}
     path = Path(text)
+    raw = read_text(path, "--config file") if path.suffix == ".json" and path.is_file() else text
     try:
-        raw = path.read_text() if path.suffix == ".json" and path.is_file() else text
         conf = json.loads(raw)
-    except (OSError, ValueError) as e:
+    except ValueError as e:
         raise InputError(f"--config is neither a JSON object nor a readable .json file: {e}") from None
     if not isinstance(conf, dict):
         raise InputError("--config must be a JSON object")
@@ -99,13 +109,38 @@ def config_from_args(args: argparse.Namespace) -> dict:
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp", ".jxl")
 
 
+def check_limit(limit: int | None) -> None:
+    if limit is not None and limit < 1:  # a slice [:-1] would silently drop the last query
+        raise InputError(f"--limit must be at least 1, got {limit}")
+
+
+def photo_folder(path: Path) -> list[Path] | None:
+    """The image files of a folder that is no dataset (no format detected), in name order; None otherwise."""
+    from imloc.maps.readers import detect_format
+
+    if not path.is_dir():
+        return None
+    try:
+        detect_format(path)
+        return None
+    except DatasetError:
+        pass
+    photos = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()
+                    and not p.name.startswith("."))
+    return photos or None
+
+
 def query_jobs(args: argparse.Namespace) -> list[tuple[str, Path, object]]:
-    """[(name, image path, Camera or None for EXIF intrinsics)] from image files, a query list or a dataset."""
+    """[(name, image path, Camera or None for EXIF intrinsics)] from image files, a folder of photos, a query list
+    or a dataset."""
     paths = list(args.path)
     dataset_options = args.queries is not None or args.format != "auto" or args.split is not None
     if not dataset_options and all(p.suffix.lower() in IMAGE_SUFFIXES for p in paths):
         # a missing file is a bad query (reported, exit status 1), not an error that stops the others
         return [(str(p), p, None) for p in paths]
+    photos = photo_folder(paths[0]) if len(paths) == 1 and not dataset_options else None
+    if photos:
+        return [(p.name, p, None) for p in photos]
     if len(paths) != 1:
         raise InputError(f"give one dataset (folder or list file) or only image files ({', '.join(IMAGE_SUFFIXES)}); "
                          f"got {len(paths)} paths")
@@ -133,7 +168,7 @@ def read_rig_list(path: Path) -> list[tuple[str, list[tuple[Path, object]], list
     if not path.is_file():
         raise DatasetError(f"rig list {path} not found")
     rigs: dict[str, tuple[list, list]] = {}
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    for number, line in enumerate(read_text(path, "rig list", DatasetError).splitlines(), start=1):
         fields = line.split()
         if not fields or fields[0].startswith("#"):
             continue
@@ -170,7 +205,7 @@ def read_motions(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     if not path.is_file():
         raise InputError(f"motion file {path} not found")
     out = {}
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    for number, line in enumerate(read_text(path, "motion file").splitlines(), start=1):
         fields = line.split()
         if not fields or fields[0].startswith("#"):
             continue
@@ -209,39 +244,68 @@ def run_rigs(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     jobs = rig_jobs(args)[: args.limit]
-    localizer = Localizer(args.map, args.models, config_from_args(args))
-    max_pixels = localizer.conf["image"]["max_pixels"]
-    results: dict[str, dict] = {}
-    counts: Counter = Counter()
-    for name, cams, calib in tqdm(jobs, desc="localize rigs", unit="rig", disable=args.quiet, file=sys.stderr):
-        try:
-            loaded = [read_query(p, c, max_pixels) for p, c in cams]
-            res = localizer.localize_rig([im for im, _ in loaded], [c for _, c in loaded], calib).to_dict()
-        except InputError as e:
-            res = {"status": "invalid_input", "message": str(e), "R": None, "t": None}
-            print(f"imloc localize: rig {name}: {e}", file=sys.stderr)
-        res["images"] = [str(p) for p, _ in cams]
-        results[name] = res
-        counts[res["status"]] += 1
-    poses = {n: (np.array(r["R"]), np.array(r["t"])) for n, r in results.items() if r["status"] == "ok"}
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        write_results(args.out, poses)
-    else:
-        for name, (R, t) in poses.items():
-            print(format_result_line(name, R, t))
+    sidecar, outputs = claim_outputs(args, [p for _, cams, _ in jobs for p, _ in cams])
+    with outputs:
+        localizer = Localizer(args.map, args.models, config_from_args(args))
+        max_pixels = localizer.conf["image"]["max_pixels"]
+        results: dict[str, dict] = {}
+        counts: Counter = Counter()
+        for name, cams, calib in tqdm(jobs, desc="localize rigs", unit="rig", disable=args.quiet, file=sys.stderr):
+            try:
+                loaded = [read_query(p, c, max_pixels) for p, c in cams]
+                res = localizer.localize_rig([im for im, _ in loaded], [c for _, c in loaded], calib).to_dict()
+            except (InputError, MapFormatError) as e:
+                res = failed_query(e)
+                print(f"imloc localize: rig {name}: {e}", file=sys.stderr)
+            res["images"] = [str(p) for p, _ in cams]
+            results[name] = res
+            counts[res["status"]] += 1
+        poses = {n: (np.array(r["R"]), np.array(r["t"])) for n, r in results.items() if r["status"] == "ok"}
+        if args.out is not None:
+            write_results(args.out, poses)
+        else:
+            for name, (R, t) in poses.items():
+                print(format_result_line(name, R, t))
+        summary = {"num_rigs": len(jobs), "num_localized": len(poses), "num_invalid_input": counts["invalid_input"],
+                   "num_map_errors": counts[MAP_ERROR], "statuses": dict(counts)}
+        if sidecar is not None:
+            try:
+                emit_json({"map": str(args.map), "models": str(args.models), "results": str(args.out or "-"),
+                           "config": localizer.conf, "summary": summary, "rigs": results}, sidecar, echo=False,
+                          indent=1)
+            except OSError as e:
+                raise ImlocError(f"cannot write {sidecar}: {e}") from None
+    print(f"localized {len(poses)}/{len(jobs)} rigs ({counts['invalid_input']} invalid input"
+          + (f", {counts[MAP_ERROR]} with a corrupt map image" if counts[MAP_ERROR] else "")
+          + f") -> {args.out or 'stdout'}", file=sys.stdout if args.out else sys.stderr)
+    return 1 if counts["invalid_input"] or counts[MAP_ERROR] else 0
+
+
+MAP_ERROR = "map_error"  # a map image this query needed could not be read (rigs and streams: the query is lost)
+
+
+def failed_query(e: ImlocError) -> dict:
+    """The sidecar entry of a query that could not be localized at all: a bad query image, or a map image it
+    needed is corrupt (the whole-frame paths, rigs and streams, do not skip images)."""
+    return {"status": MAP_ERROR if isinstance(e, MapFormatError) else "invalid_input", "message": str(e),
+            "R": None, "t": None}
+
+
+def claim_outputs(args: argparse.Namespace, images: list[Path]):
+    """(sidecar path or None, the `imloc.tools.outputs.claim` of --out and the sidecar for this run's inputs)."""
     sidecar = args.status_json or (args.out.with_name(args.out.name + ".json") if args.out else None)
-    summary = {"num_rigs": len(jobs), "num_localized": len(poses), "num_invalid_input": counts["invalid_input"],
-               "statuses": dict(counts)}
-    if sidecar is not None:
-        try:
-            emit_json({"map": str(args.map), "models": str(args.models), "results": str(args.out or "-"),
-                       "config": localizer.conf, "summary": summary, "rigs": results}, sidecar, echo=False, indent=1)
-        except OSError as e:
-            raise ImlocError(f"cannot write {sidecar}: {e}") from None
-    print(f"localized {len(poses)}/{len(jobs)} rigs ({counts['invalid_input']} invalid input) -> "
-          f"{args.out or 'stdout'}", file=sys.stdout if args.out else sys.stderr)
-    return 1 if counts["invalid_input"] else 0
+    given = {str(p) for p in args.path}
+    inputs = [("map", args.map), ("query list", args.queries), ("motion file", args.motion),
+              *(("dataset or list file", p) for p in args.path if p.is_file()),
+              *(("query image", p) for p in images)]
+    if args.config and Path(args.config).is_file():
+        inputs.append(("config file", Path(args.config)))
+    folders = [("models folder", args.models)]
+    if not all(str(p) in given for p in images):  # from a dataset or a folder: its image folders stay read-only
+        folders += [("folder of query images", d) for d in sorted({p.parent for p in images})]
+    outputs = [(args.out, "results", "--out"),
+               (sidecar, "json", "--status-json" if args.status_json else "status sidecar")]
+    return sidecar, claim(outputs, inputs, folders, args.force)
 # glibc's mmap threshold grows with every large block freed (up to 32 MB), after which the per-query numpy arrays
 # (MNN similarity, images) come from the heap and stay resident as fragments. Fixed at 256 KB, big blocks go back to
 # the system when freed: peak RSS on s25 micro, 10 queries 240 -> 212 MB, poses identical (RESULTS, footprint).
@@ -266,14 +330,7 @@ def limit_heap_growth() -> bool:
 
 
 def run(args: argparse.Namespace) -> int:
-    import time
-
-    from imloc.core.jsonio import emit_json
-    from imloc.runtime.images import read_query
-    from imloc.runtime.localizer import STAGES, Localizer
-    from imloc.tools.evaluation.results import format_result_line, write_results
-    from tqdm import tqdm
-
+    check_limit(args.limit)
     if args.workers < 1:
         raise InputError(f"--workers must be at least 1, got {args.workers}")
     if args.sequence and args.workers != 1:
@@ -287,6 +344,20 @@ def run(args: argparse.Namespace) -> int:
         return run_rigs(args)
     limit_heap_growth()
     jobs = query_jobs(args)[: args.limit]
+    sidecar, outputs = claim_outputs(args, [path for _, path, _ in jobs])
+    with outputs:
+        return localize_jobs(args, jobs, motions, sidecar)
+
+
+def localize_jobs(args: argparse.Namespace, jobs: list, motions: dict, sidecar: Path | None) -> int:
+    import time
+
+    from imloc.core.jsonio import emit_json
+    from imloc.runtime.images import read_query
+    from imloc.runtime.localizer import STAGES, Localizer
+    from imloc.tools.evaluation.results import format_result_line, write_results
+    from tqdm import tqdm
+
     localizer = Localizer(args.map, args.models, config_from_args(args))
     if args.sequence:
         localizer.start_tracking(load_config(args.tracking))
@@ -295,7 +366,6 @@ def run(args: argparse.Namespace) -> int:
         t0 = time.perf_counter()
         localizer.warm_up()
         warm_s = time.perf_counter() - t0
-    sidecar = args.status_json or (args.out.with_name(args.out.name + ".json") if args.out else None)
     max_pixels = localizer.conf["image"]["max_pixels"]
 
     results: dict[str, dict] = {}
@@ -309,8 +379,8 @@ def run(args: argparse.Namespace) -> int:
             image, camera = read_query(path, camera, max_pixels)
             res = (localizer.track(image, camera, motions.get(name)) if args.sequence
                    else localizer.localize(image, camera)).to_dict()
-        except InputError as e:  # one bad image must not abort a whole run; bad input goes to stderr
-            res = {"status": "invalid_input", "message": str(e), "R": None, "t": None}
+        except (InputError, MapFormatError) as e:  # one bad image must not abort a whole run; said on stderr
+            res = failed_query(e)
             with lock:
                 bar.write(f"imloc localize: {name}: {e}", file=sys.stderr)
         with lock:
@@ -324,19 +394,24 @@ def run(args: argparse.Namespace) -> int:
     bar.close()
 
     ordered = {name: results[name] for name, _, _ in jobs}
+    corrupt = corrupt_map_images(ordered)
+    for image, (message, num) in corrupt.items():  # once per image, not per query
+        print(f"imloc localize: map image {image} skipped for {num} quer{'y' if num == 1 else 'ies'}: {message}",
+              file=sys.stderr)
     poses = {n: (np.array(r["R"]), np.array(r["t"])) for n, r in ordered.items() if r["status"] == "ok"}
     if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
         write_results(args.out, poses)
     else:  # results alone on stdout (pipeable), the summary on stderr
         for name, (R, t) in poses.items():
             print(format_result_line(name, R, t))
     timed = [r["times"] for r in ordered.values() if "times" in r]
-    invalid = counts["invalid_input"]
+    invalid = counts["invalid_input"] + counts[MAP_ERROR]
     summary = {
         "num_queries": len(jobs),
         "num_localized": len(poses),
-        "num_invalid_input": invalid,
+        "num_invalid_input": counts["invalid_input"],
+        "num_map_errors": counts[MAP_ERROR],
+        "skipped_map_images": {n: {"message": m, "num_queries": k} for n, (m, k) in corrupt.items()},
         "statuses": dict(counts),
         "warm_up_s": warm_s,
         "stages_median_s": {s: float(np.median([t[s] for t in timed])) if timed else None for s in STAGES},
@@ -352,11 +427,23 @@ def run(args: argparse.Namespace) -> int:
         except OSError as e:
             raise ImlocError(f"cannot write {sidecar}: {e}") from None
     not_localized = len(jobs) - len(poses) - invalid
-    line = (f"localized {len(poses)}/{len(jobs)} queries ({not_localized} read but not localized, {invalid} invalid "
-            f"input) -> {args.out or 'stdout'}" + (f" (status: {sidecar})" if sidecar else ""))
+    skipped = (f", {len(corrupt)} corrupt map image{'s' if len(corrupt) != 1 else ''} skipped" if corrupt else "") + (
+        f", {counts[MAP_ERROR]} lost to a corrupt map image" if counts[MAP_ERROR] else "")
+    line = (f"localized {len(poses)}/{len(jobs)} queries ({not_localized} read but not localized, "
+            f"{counts['invalid_input']} invalid input{skipped}) -> {args.out or 'stdout'}"
+            + (f" (status: {sidecar})" if sidecar else ""))
     print(line, file=sys.stdout if args.out else sys.stderr)
     if not args.quiet and args.out is not None:
         emit_json(summary)
-    return 1 if invalid else 0
+    return 1 if invalid or corrupt else 0
+
+
+def corrupt_map_images(results: dict[str, dict]) -> dict[str, tuple[str, int]]:
+    """{map image: (why, number of queries that skipped it)} over the run's results."""
+    out: dict[str, tuple[str, int]] = {}
+    for res in results.values():
+        for image, message in (res.get("skipped_map_images") or {}).items():
+            out[image] = (message, out.get(image, ("", 0))[1] + 1)
+    return out
 
 

@@ -1,11 +1,15 @@
 """`imloc pack DATASET`: build a `.imloc` map from a dataset's mapping frames, at a preset
-(full, micro, nano) or within a byte budget. The file at --out is replaced only on success.
+(full, micro, nano) or within a byte budget. The file at --out is replaced only on success (an existing file that
+is not a map needs --force; an input, or a path inside the models folder or the dataset's image folders, is refused).
 Distorted cameras (SIMPLE_RADIAL, RADIAL, OPENCV) are undistorted once to the pinhole the map stores, for every
---depth source; the map's metadata records it (created.undistorted)."""
+--depth source; the map's metadata records it (created.undistorted). The same image file under two frame names is
+an error. Triangulated depth is cached per image in OUT.depth-work while packing (a rerun after a failure or
+Ctrl-C resumes from it) and removed once the map is written, unless --keep-cache or --cache DIR."""
 
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -15,7 +19,9 @@ from imloc.maps.codecs import DEPTH_BITS_ALLOWED
 from imloc.maps.depth.engines import ENGINES, make_engine
 from imloc.maps.presets import PRESETS, format_size, parse_size, preset
 from imloc.maps.readers import read_dataset
+from imloc.tools.cli import package_version
 from imloc.tools.common import DATASET_FORMATS
+from imloc.tools.outputs import add_force_argument, check_output, claim, dataset_paths, file_id
 
 DEPTH_SOURCES = ("sensor", "triangulate", "fused")  # fused: triangulated where estimated, sensor elsewhere
 
@@ -24,7 +30,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("pack", help="build a map file from a dataset", description=__doc__)
     p.add_argument("path", help="dataset folder")
     p.add_argument("--format", required=True, metavar="|".join(DATASET_FORMATS), help="dataset format")
-    p.add_argument("--split", default=None, help="dataset split (e.g. s25 for 7-Scenes)")
+    p.add_argument("--split", default=None, metavar="SPLIT",
+                   help="which images are queries, held out of the map. 7scenes: a folder of splits/ (s10, s25, "
+                        "s50) with mapping.txt and queries.txt; colmap and kapture: a text file of query image names, "
+                        "one per line (relative to DATA or absolute), every other image is mapped (without it a "
+                        "COLMAP model goes into the map whole; a kapture's unposed records are the queries); "
+                        "cambridge, list and kapture's mapping/ + query/ layout: none (train/test, roles or folders "
+                        "say it)")
     size = p.add_mutually_exclusive_group(required=True)
     size.add_argument("--preset", metavar="|".join(PRESETS), help="storage preset")
     size.add_argument("--budget", metavar="SIZE", help="fit the map in SIZE bytes (e.g. 2MB, 500KB, 1.5MiB)")
@@ -43,6 +55,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--covisible-depths", type=float, nargs=2, default=None, metavar=("NEAR", "FAR"),
                    help="--depth triangulate/fused: scene depths to pick covisible views at (default: from the poses)")
     p.add_argument("--out", required=True, help="output map file (.imloc)")
+    add_force_argument(p)
     p.add_argument("--workers", type=int, default=None,
                    help="worker processes (local) or Ray actors (ray) for depth estimation and encoding "
                         "(default: local by frame count, ray one per cluster CPU)")
@@ -55,7 +68,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="--engine ray: one actor per GPU (num_gpus=1), matching on CUDA (needs onnxruntime-gpu)")
     p.add_argument("--cache", default=None, metavar="DIR",
                    help="--depth triangulate/fused: folder for the per-image results, reachable by every worker; a "
-                        "rerun resumes from it (default: OUT.depth-work beside the map)")
+                        "rerun resumes from it, and it is kept (default: OUT.depth-work beside the map, removed once "
+                        "the map is written)")
+    p.add_argument("--keep-cache", action="store_true",
+                   help="--depth triangulate/fused: keep OUT.depth-work after a successful pack (a later pack of "
+                        "the same frames, another --depth included, re-uses its per-image results)")
     p.add_argument("--models", default=None, help="models folder (retrieval descriptors, depth by triangulation)")
     p.add_argument(
         "--retrieval",
@@ -66,7 +83,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def load_map_frames(path: str, fmt: str, split: str | None) -> list:
+def read_map_dataset(path: str, fmt: str, split: str | None):
+    """The dataset to pack; DatasetError when it has no mapping frames or one image file under two names."""
     if fmt not in DATASET_FORMATS:
         raise InputError(f"unknown dataset format {fmt!r}; known: {', '.join(DATASET_FORMATS)}")
     if not Path(path).exists():
@@ -74,16 +92,38 @@ def load_map_frames(path: str, fmt: str, split: str | None) -> list:
     dataset = read_dataset(path, fmt, split)
     if not dataset.mapping:
         raise DatasetError(f"{path}: split {split!r} has no mapping frames")
+    check_distinct_images(dataset.mapping)
+    if dataset.format == "colmap" and split is None:
+        print(f"imloc pack: note: no --split: all {len(dataset.mapping)} registered images go into the map "
+              "(--split FILE of query image names holds them out)", file=sys.stderr)
+    return dataset
+
+
+def load_map_frames(path: str, fmt: str, split: str | None) -> list:
+    return undistorted(read_map_dataset(path, fmt, split).mapping)
+
+
+def undistorted(frames: list) -> list:
     from imloc.maps.readers.undistort import undistort_frame
 
     # The one undistortion step: every depth source (sensor, triangulated, fused) and the encoder see these
     # pinhole frames; the builder records it in the map (meta["created"]["undistorted"]).
-    return [undistort_frame(f) for f in dataset.mapping]
+    return [undistort_frame(f) for f in frames]
+
+
+def check_distinct_images(frames: list) -> None:
+    """The same image file (by device and inode: links and other spellings count) under two frame names would be
+    stored twice, with two poses: an error naming both."""
+    seen: dict = {}
+    for f in frames:
+        key = file_id(f.image_path) or str(Path(f.image_path).resolve())
+        if key in seen:
+            raise DatasetError(f"map frames {seen[key].name} and {f.name} are the same image file "
+                               f"({seen[key].image_path}, {f.image_path}); a map stores each image once: drop one")
+        seen[key] = f
 
 
 def run(args: argparse.Namespace) -> int:
-    from imloc.maps import builder
-
     if args.depth not in DEPTH_SOURCES:
         raise InputError(f"unknown depth source {args.depth!r}; known: {', '.join(DEPTH_SOURCES)}")
     if args.retrieval not in (None, "none") and not args.models:
@@ -91,6 +131,8 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.is_dir():
         raise InputError(f"--out {out} is a folder; give a file name such as {out / 'scene.imloc'}")
+    if args.keep_cache and args.depth == "sensor":
+        raise InputError("--keep-cache applies to --depth triangulate or fused")
     budget = parse_size(args.budget) if args.budget else None
     if args.depth_bits not in DEPTH_BITS_ALLOWED:
         raise InputError(f"--depth-bits must be one of {DEPTH_BITS_ALLOWED}, got {args.depth_bits}")
@@ -105,8 +147,39 @@ def run(args: argparse.Namespace) -> int:
         mapping_conf["covisibility"] = {"depth_range": tuple(args.covisible_depths)}
     if args.cache is not None and args.depth == "sensor":
         raise InputError("--cache applies to --depth triangulate or fused")
-    frames = load_map_frames(args.path, args.format, args.split)
-    engine = make_engine(args.engine, args.workers, args.ray_address, args.ray_gpus)
+    dataset = read_map_dataset(args.path, args.format, args.split)
+    inputs, folders = dataset_paths(dataset, args.path)
+    folders.append(("models folder", args.models))
+    cache = None
+    if args.depth != "sensor":
+        cache = Path(args.cache) if args.cache else out.parent / f"{out.name}.depth-work"
+        check_output(cache, "cache", inputs, folders, option="--cache")
+    with claim([(out, "map", "--out")], inputs, folders, args.force):
+        engine = make_engine(args.engine, args.workers, args.ray_address, args.ray_gpus)
+        try:
+            result = _pack(args, out, undistorted(dataset.mapping), cache, settings, budget, mapping_conf, engine)
+        except KeyboardInterrupt as e:  # Ctrl-C or SIGTERM: the workers are stopped; say what is left
+            kept = f"; the depth results so far stay in {cache} for a rerun" if cache and cache.is_dir() else ""
+            raise type(e)(f"{out} {'is unchanged' if out.exists() else 'was not written'}{kept}") from None
+        finally:
+            if engine.name == "ray":
+                engine.close()
+    if engine.name == "ray":  # the cluster's side of the build: actors, tasks, retries after a worker died
+        print(f"imloc pack: {engine.summary()}", file=sys.stderr)
+    if not args.models or args.retrieval == "none":  # localize needs global descriptors: say so now
+        print(f"imloc pack: warning: {result.path} has no retrieval descriptors (no --models, or --retrieval none); "
+              f"`imloc localize` refuses it until `imloc describe {result.path} --models DIR` adds them",
+              file=sys.stderr)
+    per = result.num_bytes / max(result.num_images, 1)
+    print(f"wrote {result.path}: {result.num_images} images, {format_size(result.num_bytes)} "
+          f"({format_size(int(per))} per image); {result.settings.describe()}{_cache_note(args, cache)}")
+    return 0
+
+
+def _pack(args: argparse.Namespace, out: Path, frames: list, cache: Path | None, settings, budget: int | None,
+          mapping_conf: dict, engine):
+    from imloc.maps import builder
+
     if args.ray_gpus:  # the actors hold a GPU each: the matcher's sessions run there
         mapping_conf["device"] = "cuda"
 
@@ -120,7 +193,7 @@ def run(args: argparse.Namespace) -> int:
             progress=not args.quiet,
             depth_size=settings.depth_size if settings else None,
             stride=settings.stride if settings else 1,
-            cache_dir=Path(args.cache) if args.cache else out.parent / f"{out.name}.depth-work",
+            cache_dir=cache,
             workers=args.workers,
             conf=mapping_conf,
             engine=engine,
@@ -141,38 +214,23 @@ def run(args: argparse.Namespace) -> int:
     meta = {
         "preset": args.preset,
         "created": {
-            "by": f"imloc-edge {_version()}",
+            "by": f"imloc-edge {package_version()}",
             "source": {"path": str(args.path), "format": args.format, "split": args.split},
             "depth": args.depth,
         },
     }
     common = dict(workers=args.workers, progress=not args.quiet, finalize=finalize, engine=engine)
-    try:
-        if budget is not None:
-            result = builder.pack_to_budget(frames, out, budget, meta=meta, depth_bits=args.depth_bits, **common)
-        else:
-            result = builder.pack(frames, out, settings, meta=meta, **common)
-    finally:
-        if engine.name == "ray":
-            engine.close()
-    if engine.name == "ray":  # the cluster's side of the build: actors, tasks, retries after a worker died
-        print(f"imloc pack: {engine.summary()}", file=sys.stderr)
-    per = result.num_bytes / max(result.num_images, 1)
-    print(
-        f"wrote {result.path}: {result.num_images} images, {format_size(result.num_bytes)} "
-        f"({format_size(int(per))} per image); {result.settings.describe()}"
-    )
-    if finalize is None:  # localize needs global descriptors: say so now, not at the first query
-        print(f"imloc pack: warning: {result.path} has no retrieval descriptors (no --models, or --retrieval none); "
-              f"`imloc localize` refuses it until `imloc describe {result.path} --models DIR` adds them",
-              file=sys.stderr)
-    return 0
+    if budget is not None:
+        return builder.pack_to_budget(frames, out, budget, meta=meta, depth_bits=args.depth_bits, **common)
+    return builder.pack(frames, out, settings, meta=meta, **common)
 
 
-def _version() -> str:
-    try:
-        from importlib.metadata import version
-
-        return version("imloc-edge")
-    except Exception:  # not installed as a distribution (running from a checkout)
-        return "unknown"
+def _cache_note(args: argparse.Namespace, cache: Path | None) -> str:
+    """The end of pack's last line: where the per-image depth cache went (removed unless kept or given)."""
+    if cache is None or not cache.is_dir():
+        return ""
+    if args.cache or args.keep_cache:
+        size = sum(p.stat().st_size for p in cache.rglob("*") if p.is_file())
+        return f"; depth cache kept in {cache} ({format_size(size)})"
+    shutil.rmtree(cache, ignore_errors=True)
+    return f"; depth cache {cache} removed (--keep-cache keeps it)"

@@ -12,9 +12,11 @@ import importlib
 from pathlib import Path
 
 import numpy as np
+from imloc.core.atomic import atomic_path
 from imloc.core.errors import InputError
 from imloc.maps.readers import read_dataset
 from imloc.tools.cmd_eval import add_dataset_arguments, evaluate_file
+from imloc.tools.outputs import add_force_argument, claim, dataset_paths
 
 PLOT_MODULES: list[str] = []
 
@@ -31,6 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--max-trans", type=float, default=None, help="x range of the translation plot, metres")
     c.add_argument("--max-rot", type=float, default=None, help="x range of the rotation plot, degrees")
     c.add_argument("--out", type=Path, required=True, help="output PNG")
+    add_force_argument(c)
     c.set_defaults(func=run_cdf)
     for name in PLOT_MODULES:
         importlib.import_module(name).register(plot_sub)
@@ -65,6 +68,13 @@ def run_cdf(args: argparse.Namespace) -> int:
     if len(labels) != len(args.results):
         raise InputError(f"--labels gives {len(labels)} labels for {len(args.results)} results files")
     dataset = read_dataset(args.dataset, args.format, args.split)
+    inputs, folders = dataset_paths(dataset, args.dataset)
+    with claim([(args.out, "png", "--out")], [*(("results file", p) for p in args.results), *inputs], folders,
+               args.force):
+        return plot_cdf(args, dataset, labels, plt)
+
+
+def plot_cdf(args: argparse.Namespace, dataset, labels: list[str], plt) -> int:
     errors = [evaluate_file(path, dataset) for path in args.results]
     thresholds = dataset.recall_thresholds or [(0.05, 5.0)]
     max_t = _x_limit([e.trans_m for e in errors], args.max_trans, max(t for t, _ in thresholds[:1]))
@@ -91,8 +101,8 @@ def run_cdf(args: argparse.Namespace) -> int:
     ax_t.legend(loc="upper left", fontsize=8)
     split = f" {args.split}" if args.split else ""
     fig.suptitle(f"{dataset.name}{split}: {len(dataset.queries)} queries")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.out, dpi=120)
+    with atomic_path(args.out, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=120, format="png")
     plt.close(fig)
     print(f"wrote {args.out}")
     return 0

@@ -7,10 +7,12 @@ from __future__ import annotations
 
 import argparse
 import re
+from pathlib import Path
 
 from imloc.core.errors import InputError
 from imloc.core.jsonio import emit_json
 from imloc.maps.presets import format_size
+from imloc.tools.outputs import add_force_argument, claim
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -18,6 +20,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("map", help="a .imloc map file")
     p.add_argument("--size", required=True, help="tile side in the map's unit: 100, 100m, 0.5km")
     p.add_argument("--out", required=True, help="folder for the tiles and tiles.json")
+    add_force_argument(p)
     p.add_argument("--axes", default="auto", choices=["auto", "xy", "xz", "yz"],
                    help="ground plane: auto = the two axes of largest camera spread (default)")
     p.add_argument("--json", action="store_true", help="print the index as JSON")
@@ -36,7 +39,11 @@ def parse_length(text: str) -> float:
 def run(args: argparse.Namespace) -> int:
     from imloc.maps.tiles import read_index, tile_map
 
-    path = tile_map(args.map, args.out, parse_length(args.size), args.axes)
+    size = parse_length(args.size)
+    if Path(args.map).resolve().parent.is_relative_to(Path(args.out).resolve()):  # a tile could take its name
+        raise InputError(f"--out {args.out} holds the map {args.map}: write the tiles to another folder")
+    with claim([(args.out, "tiles", "--out")], [("map", args.map)], force=args.force):
+        path = tile_map(args.map, args.out, size, args.axes)
     index = read_index(path)
     if args.json:
         emit_json(index)

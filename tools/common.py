@@ -80,6 +80,8 @@ def ensure_map(path: Path, dataset: Path, fmt: str, split: str | None, preset: s
     path.parent.mkdir(parents=True, exist_ok=True)
     argv = ["pack", str(dataset), "--format", fmt, "--preset", preset, "--depth", depth,
             "--out", str(path), "--models", str(models)] + (["--split", split] if split else [])
+    if depth != "sensor":  # bench accuracy re-uses a triangulated map's per-image depth for the fused one
+        argv.append("--keep-cache")
     # A child process: the packer forks worker pools, which must not inherit this process's ORT threads
     # (nor torch's, after an export).
     done = subprocess.run([sys.executable, "-m", "imloc.tools.cli", *argv, *(["--quiet"] if quiet else [])],

@@ -19,11 +19,12 @@ import os
 import time
 from collections import deque
 from collections.abc import Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Any, Protocol
 
 from imloc.core.errors import ImlocError, InputError
 from imloc.core.parallel import fork_pool_is_safe
+from imloc.core.signals import die_with_parent
 
 ENGINES = ("local", "ray")
 MAX_ATTEMPTS = 3  # per image: a task whose worker died this often is an error, not bad luck
@@ -66,13 +67,18 @@ _JOB: Task | None = None
 _STATE: dict = {}
 
 
-def _worker_init() -> None:
+def _worker_init(parent_pid: int) -> None:
+    die_with_parent(parent_pid)  # no orphan computing on after a kill -9 of `imloc pack`
     _STATE.clear()
     _JOB.worker_init()
 
 
 def _call(index: int) -> tuple[int, Any]:
     return index, _JOB(index, _STATE)
+
+
+def _call_many(indices: list[int]) -> list[tuple[int, Any]]:
+    return [_call(i) for i in indices]
 
 
 class LocalEngine:
@@ -87,8 +93,9 @@ class LocalEngine:
 
     def run(self, task: Task, indices: Sequence[int], ordered: bool = True, default_workers: int | None = None,
             chunked: bool = False) -> Iterator[tuple[int, Any]]:
-        """(index, task(index)) in `indices` order. workers: the engine's, else `default_workers`, else the CPUs.
-        chunked: contiguous chunks per worker (neighbouring images share covisible views a worker caches)."""
+        """(index, task(index)) in `indices` order (ordered), else as they finish. workers: the engine's, else
+        `default_workers`, else the CPUs. chunked: contiguous chunks per worker (neighbouring images share covisible
+        views a worker caches)."""
         global _JOB
         indices = list(indices)
         workers = self.workers or default_workers or os.cpu_count() or 1
@@ -100,16 +107,45 @@ class LocalEngine:
             return
         _JOB = task
         pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("fork"),
-                                   initializer=_worker_init)
+                                   initializer=_worker_init, initargs=(os.getpid(),))
+        finished = False
         try:
             chunk = max(1, len(indices) // (4 * workers)) if chunked else 1
-            yield from pool.map(_call, indices, chunksize=chunk)
+            if ordered:
+                yield from pool.map(_call, indices, chunksize=chunk)
+            else:  # one slow first image must not hold back the results (and the progress) of the others
+                futures = [pool.submit(_call_many, indices[k:k + chunk]) for k in range(0, len(indices), chunk)]
+                for future in as_completed(futures):
+                    yield from future.result()
+            finished = True
         finally:
-            pool.shutdown(wait=True, cancel_futures=True)
+            if finished:
+                pool.shutdown(wait=True)
+            else:  # interrupted, failed or abandoned: the results in flight are not needed
+                _stop_now(pool)
             _JOB = None
 
     def summary(self) -> str:
         return f"local: {self.workers or 'default'} workers"
+
+
+def _stop_now(pool: ProcessPoolExecutor, timeout_s: float = 1.0) -> None:
+    """End the pool's workers without waiting for their tasks (waiting for the images in flight made Ctrl-C take
+    17 s). Python < 3.14 has no public way to reach the worker processes."""
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    for p in processes:
+        try:
+            p.terminate()  # the workers' SIGTERM is the default action (die_with_parent): immediate
+        except (OSError, ValueError):  # already gone or closed
+            pass
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in processes:
+        try:
+            p.join(timeout_s)
+            if p.is_alive():
+                p.kill()
+        except (OSError, ValueError, AssertionError):
+            pass
 
 
 # ---------------------------------------------------------------- Ray

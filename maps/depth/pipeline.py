@@ -97,7 +97,8 @@ def covisible_views(frames, conf: dict, descriptors, targets: list[int], engine)
 
 def estimate_depths(frames, models_dir, depth_size: int = 560, conf: dict | None = None, cache_dir=None,
                     targets: list[int] | None = None, descriptors: np.ndarray | None = None,
-                    workers: int | None = None, progress: bool = True, engine=None) -> dict[int, Path]:
+                    workers: int | None = None, progress: bool = True, engine=None,
+                    desc: str = "depth by triangulation") -> dict[int, Path]:
     """Estimate the depth of `frames[i]` for i in `targets` (default all); returns {index: result file}.
 
     frames: posed frames (readers' `Frame` interface, pinhole cameras); covisible images are chosen among
@@ -132,19 +133,32 @@ def estimate_depths(frames, models_dir, depth_size: int = 560, conf: dict | None
     todo = cache.todo()
     from tqdm import tqdm
 
-    bar = tqdm(total=len(targets), initial=len(targets) - len(todo), desc=f"depth by triangulation ({engine.name})",
-               unit="image", disable=not progress)
+    bar = tqdm(total=len(targets), initial=len(targets) - len(todo), desc=f"{desc} ({engine.name})",
+               unit="image", disable=not progress, postfix="first images also load the models" if todo else None)
     task = DepthTask(frames, models_dir, conf, depth_size, covisible, cache.files, cache.match_files)
     try:
-        for _, stats in engine.run(task, todo, ordered=False, default_workers=os.cpu_count(), chunked=True):
+        for k, (_, stats) in enumerate(engine.run(task, todo, ordered=False, default_workers=os.cpu_count(),
+                                                  chunked=True)):
             if stats["warning"]:
                 warnings.warn(stats["warning"], stacklevel=2)
-            bar.update(1)
+            if k == 0:
+                _count_from_here(bar, bar.n + 1)
+            else:
+                bar.update(1)
             if engine.retried:
                 bar.set_postfix(retried=len(engine.retried), refresh=False)
     finally:
         bar.close()
     return cache.files
+
+
+def _count_from_here(bar, done: int) -> None:
+    """`done` images finished; the rate and ETA count from now on: the first result also paid for the workers
+    opening their models, which made the first ETA 15-20x the real one (a 2-minute pack first said 30 minutes)."""
+    bar.set_postfix_str("", refresh=False)
+    bar.reset()
+    bar.initial = bar.n = bar.last_print_n = done
+    bar.refresh()
 
 
 PROBE_IMAGES = 4  # images triangulated to find the scene depth when the poses do not tell it
@@ -179,7 +193,7 @@ def scene_depth_range(frames, models_dir, conf: dict, depth_size: int, cache_dir
     probes = sorted({int(round(k)) for k in np.linspace(0, len(frames) - 1, min(PROBE_IMAGES, len(frames)))})
     probe_dir = Path(cache_dir) / "probe"  # apart from the map's own results
     files = estimate_depths(frames, models_dir, depth_size, probe_conf, probe_dir, probes, workers=workers,
-                            progress=progress, engine=engine)
+                            progress=progress, engine=engine, desc="scene depth probe")
     depths = np.concatenate([load_result(f)["keypoint_depth"] for f in files.values()])
     depths = depths[depths > 0]
     if len(depths) < 100:

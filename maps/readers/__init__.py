@@ -15,7 +15,7 @@ from imloc.maps.readers.base import Dataset, Frame
 from imloc.maps.readers.cambridge import read_cambridge
 from imloc.maps.readers.colmap import read_colmap
 from imloc.maps.readers.kapture import read_kapture
-from imloc.maps.readers.listfile import read_list
+from imloc.maps.readers.listfile import LIST_NAME, read_list
 from imloc.maps.readers.seven_scenes import read_7scenes
 
 FORMATS: dict[str, Callable[..., Dataset]] = {
@@ -30,7 +30,7 @@ FORMATS: dict[str, Callable[..., Dataset]] = {
 def detect_format(path: str | os.PathLike) -> str:
     """Guess the format from the files present; DatasetError when nothing fits."""
     p = Path(path)
-    if p.is_file():
+    if p.is_file() or (p / LIST_NAME).is_file():
         return "list"
     if (p / "frames").is_dir() and (p / "color-intrinsics.txt").is_file():
         return "7scenes"

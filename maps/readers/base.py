@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 from imloc.core.errors import DatasetError
 from imloc.core.geometry import Camera, qvec_to_rotmat
+from imloc.core.textio import read_text
 from imloc.maps.exif import apply_orientation, displayed_size, exif_orientation
 
 
@@ -78,7 +79,7 @@ def read_rgb(path: Path) -> np.ndarray:
     """Read an image file as uint8 RGB; DatasetError naming the file if it is missing or unreadable."""
     path = Path(path)
     if not path.is_file():
-        raise DatasetError(f"image {path} is missing")
+        raise DatasetError(f"image {path} is {'a folder, not an image file' if path.is_dir() else 'missing'}")
     # orientation applied by imloc.maps.exif, the rule query images follow too (not OpenCV's own)
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
     if bgr is None:
@@ -92,7 +93,7 @@ def image_size(path: Path) -> tuple[int, int]:
 
     path = Path(path)
     if not path.is_file():
-        raise DatasetError(f"image {path} is missing")
+        raise DatasetError(f"image {path} is {'a folder, not an image file' if path.is_dir() else 'missing'}")
     try:
         with Image.open(path) as im:
             size = im.size
@@ -135,7 +136,7 @@ def read_name_list(path: Path, what: str) -> list[str]:
     if not path.is_file():
         raise DatasetError(f"{what} {path} not found")
     names = []
-    for line in path.read_text().splitlines():
+    for line in read_text(path, what, DatasetError).splitlines():
         line = line.strip()
         if line and not line.startswith("#"):
             names.append(line.split()[0])

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 from imloc.core.errors import DatasetError
 from imloc.core.geometry import Camera, qvec_to_rotmat
+from imloc.core.textio import read_text
 from imloc.maps.readers.base import Dataset, Frame, camera_from_colmap, image_size, sort_frames
 from imloc.maps.readers.protocols import PROTOCOLS
 
@@ -38,7 +39,7 @@ def _read_pose_list(path: Path) -> list[tuple[str, np.ndarray, np.ndarray]]:
     if not path.is_file():
         raise DatasetError(f"{path.name} is missing")
     out = []
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    for number, line in enumerate(read_text(path, path.name, DatasetError).splitlines(), start=1):
         if number <= HEADER_LINES or not line.strip():
             continue
         fields = line.split()
@@ -63,7 +64,7 @@ def _stem(name: str) -> str:
 
 def _read_nvm_focals(path: Path) -> dict[str, float]:
     """{image path without extension: focal length} from an NVM_V3 file's camera block."""
-    tokens_lines = [line.split() for line in path.read_text().splitlines()]
+    tokens_lines = [line.split() for line in read_text(path, path.name, DatasetError).splitlines()]
     if not tokens_lines or not tokens_lines[0] or not tokens_lines[0][0].startswith("NVM_V3"):
         raise DatasetError(f"{path.name} is not an NVM_V3 file")
     i = 1

@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 from imloc.core.errors import DatasetError, ImlocError
 from imloc.core.geometry import CAMERA_MODELS, Camera
+from imloc.core.textio import read_text
 from imloc.maps.readers.base import Dataset, Frame, camera_from_colmap, read_name_list, rigid_from_qt, sort_frames
 from imloc.maps.readers.protocols import GENERIC_THRESHOLDS
 from imloc.maps.readers.registration import register_depth
@@ -46,7 +47,7 @@ MAX_RIG_DEPTH = 10
 def _csv(path: Path, min_fields: int, root: Path) -> list[tuple[int, list[str]]]:
     rows = []
     rel = path.relative_to(root)
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    for number, line in enumerate(read_text(path, str(rel), DatasetError).splitlines(), start=1):
         if not line.strip() or line.lstrip().startswith("#"):
             continue
         fields = [f.strip() for f in line.split(",")]

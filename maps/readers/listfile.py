@@ -29,6 +29,7 @@ from pathlib import Path
 
 from imloc.core.errors import DatasetError, ImlocError
 from imloc.core.geometry import CAMERA_MODELS, Camera
+from imloc.core.textio import read_text
 from imloc.maps.readers.base import Dataset, Frame, read_depth_file, rigid_from_qt, sort_frames
 from imloc.maps.readers.protocols import scene_thresholds
 
@@ -74,15 +75,20 @@ def _parse_line(fields: list[str], where: str, base: Path) -> tuple[str, Frame]:
     return role, Frame(name, resolve(image_rel), camera, R, t, loader)
 
 
+LIST_NAME = "imloc.list"  # the conventional file name: a folder holding one is a `list` dataset
+
+
 def read_list(path: Path, split: str | None = None) -> Dataset:
     path = Path(path)
     if path.is_dir():
-        raise DatasetError(f"list format takes a list file, got the folder {path}")
+        if not (path / LIST_NAME).is_file():
+            raise DatasetError(f"list format takes a list file, or a folder holding {LIST_NAME}; {path} has none")
+        path = path / LIST_NAME
     if split is not None:
         raise DatasetError("the list format has no named splits: roles (mapping/query) are in the file")
     frames: dict[str, list[Frame]] = {r: [] for r in ROLES}
     seen: set[str] = set()
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    for number, line in enumerate(read_text(path, "list file", DatasetError).splitlines(), start=1):
         fields = line.split()
         if not fields or fields[0].startswith("#"):
             continue
@@ -95,11 +101,11 @@ def read_list(path: Path, split: str | None = None) -> Dataset:
         raise DatasetError(f"{path} lists no images")
     mapping = sort_frames(frames["mapping"])
     # `imloc.list` is the conventional file name: the folder names the dataset (results and caches are keyed by it)
-    name = path.parent.name if path.stem == "imloc" else path.stem
+    name = path.parent.name if path.name == LIST_NAME else path.stem
     return Dataset(name, "list", path.parent, mapping, sort_frames(frames["query"]), scene_thresholds(mapping))
 
 
-def write_list(dataset: Dataset, out_dir: Path, name: str = "imloc.list") -> Path:
+def write_list(dataset: Dataset, out_dir: Path, name: str = LIST_NAME) -> Path:
     """Write `dataset`'s frames as a `list` dataset in `out_dir` (images/NAME.png, depth/NAME.npy as loaded, so
     remapping frames such as `undistort.UndistortedFrame` are stored as they load) and return the list file."""
     import cv2

@@ -14,12 +14,14 @@ Without a split, mapping = every frame and queries = none. Frame names are the s
 
 from __future__ import annotations
 
+import io
 from functools import partial
 from pathlib import Path
 
 import numpy as np
 from imloc.core.errors import DatasetError
 from imloc.core.geometry import Camera
+from imloc.core.textio import read_text
 from imloc.maps.readers.base import Dataset, Frame, image_size, read_depth_file, read_name_list, rigid_from_matrix
 from imloc.maps.readers.registration import register_depth
 
@@ -30,8 +32,9 @@ def _read_matrix(path: Path, shape: tuple[int, int], root: Path) -> np.ndarray:
     rel = path.relative_to(root)
     if not path.is_file():
         raise DatasetError(f"{rel} is missing")
+    text = read_text(path, str(rel), DatasetError)
     try:
-        M = np.loadtxt(path, dtype=np.float64, ndmin=2)
+        M = np.loadtxt(io.StringIO(text), dtype=np.float64, ndmin=2)
     except ValueError:
         raise DatasetError(f"{rel} does not hold a {shape[0]}x{shape[1]} matrix of numbers") from None
     if M.shape != shape:

@@ -17,16 +17,17 @@ import numpy as np
 from imloc.core.atomic import atomic_open
 from imloc.core.errors import ImlocError, InputError
 from imloc.core.geometry import CAMERA_MODELS, Camera, qvec_to_rotmat, rotmat_to_qvec
+from imloc.core.textio import read_text
 from imloc.maps.readers.base import camera_from_colmap, shift_principal_point
 
 QUATERNION_TOLERANCE = 1e-3  # |norm - 1| allowed; hloc writes 15+ digits, so anything worse is a bug upstream
 
 
-def _lines(path: Path) -> Iterable[tuple[int, list[str]]]:
+def _lines(path: Path, what: str) -> Iterable[tuple[int, list[str]]]:
     path = Path(path)
-    if not path.is_file():
+    if not path.is_file() and not path.is_dir():
         raise InputError(f"{path} not found")
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    for number, line in enumerate(read_text(path, what).splitlines(), start=1):
         line = line.strip()
         if line and not line.startswith("#"):
             yield number, line.split()
@@ -45,7 +46,7 @@ def read_results(path: str | os.PathLike) -> Results:
     """Results file -> {name: (R 3x3, t (3,))}, in file order. Duplicate names are an error."""
     path = Path(path)
     poses = Results(path)
-    for number, fields in _lines(path):
+    for number, fields in _lines(path, "results file"):
         where = f"{path.name} line {number}"
         if len(fields) != 8:
             raise InputError(f"{where}: expected 'name qw qx qy qz tx ty tz' (8 fields), got {len(fields)}")
@@ -84,7 +85,7 @@ def read_query_list(path: str | os.PathLike) -> list[tuple[str, Camera]]:
     path = Path(path)
     out = []
     seen = set()
-    for number, fields in _lines(path):
+    for number, fields in _lines(path, "query list"):
         where = f"{path.name} line {number}"
         if len(fields) < 4:
             raise InputError(f"{where}: expected 'name MODEL width height params...'")
