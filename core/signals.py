@@ -2,11 +2,13 @@
 worker pools), and pool workers never outlive the process that started them.
 
 - `exit_handlers()`: while a CLI command runs, SIGTERM raises `Terminated` (a KeyboardInterrupt) in the main thread.
-- `restore_exit_handlers()`: after importing a native library that installs its own handlers: pycolmap's glog
-  handler prints a C++ stack dump on SIGTERM and skips every cleanup.
+- `restore_exit_handlers()`: after a library replaced that handler: pycolmap's glog (at import) and Ray (at
+  `ray.init`) install their own, which print a C++ stack dump on SIGTERM and skip every cleanup.
 - `die_with_parent(parent_pid)`: in a forked worker: killed when the parent dies, however it died (kill -9
   included: Linux `prctl(PR_SET_PDEATHSIG)`), ended at once by SIGTERM, deaf to the Ctrl-C its process group gets
   (the parent stops the pool instead of every worker printing a traceback).
+- `reap_descendants()`: for process trees this process does not start itself (a local Ray instance: its agents
+  outlive a killed driver by a minute): a watcher that SIGKILLs every descendant once this process is gone.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import ctypes
 import ctypes.util
 import os
 import signal
+import subprocess
 import sys
 import threading
 from collections.abc import Iterator
@@ -25,6 +28,9 @@ PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 class Terminated(KeyboardInterrupt):
     """SIGTERM, handled like Ctrl-C (a KeyboardInterrupt, so no `except Exception` swallows it)."""
+
+
+_active = 0  # exit_handlers blocks open (in the main thread)
 
 
 def _raise_terminated(signum, frame) -> None:
@@ -39,22 +45,24 @@ def _in_main_thread() -> bool:
 def exit_handlers() -> Iterator[None]:
     """SIGTERM raises `Terminated` inside the block (main thread only; elsewhere a no-op); the previous
     handler comes back after it."""
+    global _active
     if not _in_main_thread():
         yield
         return
     previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    _active += 1
     try:
         yield
     finally:
+        _active -= 1
         signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
 
 
 def restore_exit_handlers() -> None:
-    """Re-install Python's SIGTERM handler over one a native import replaced (Python still reports its own)."""
-    if _in_main_thread():
-        handler = signal.getsignal(signal.SIGTERM)
-        if callable(handler):
-            signal.signal(signal.SIGTERM, handler)
+    """Inside `exit_handlers`: install its SIGTERM handler again over one a library put in its place (a native
+    library's is invisible to `signal.getsignal`, so it is installed whatever that says)."""
+    if _active and _in_main_thread():
+        signal.signal(signal.SIGTERM, _raise_terminated)
 
 
 def die_with_parent(parent_pid: int) -> None:
@@ -69,3 +77,51 @@ def die_with_parent(parent_pid: int) -> None:
             pass
     if os.getppid() != parent_pid:  # the parent died before prctl took effect
         os._exit(1)
+
+
+# The watcher: records this process's descendants every POLL_S and SIGKILLs those still alive (same start time: not
+# a reused PID) once this process is gone. It ignores SIGINT/SIGTERM sent to the group: it must outlive its parent.
+_REAPER = r"""
+import os, signal, sys, time
+signal.signal(signal.SIGINT, signal.SIG_IGN)
+signal.signal(signal.SIGTERM, signal.SIG_IGN)
+root, me, poll = int(sys.argv[1]), os.getpid(), float(sys.argv[2])
+
+def children(pid):
+    try:
+        return [int(c) for t in os.listdir(f"/proc/{pid}/task")
+                for c in open(f"/proc/{pid}/task/{t}/children").read().split()]
+    except OSError:
+        return []
+
+def started(pid):
+    try:
+        return open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[19]
+    except (OSError, IndexError):
+        return None
+
+seen = {}
+while os.getppid() == root:
+    todo = [root]
+    while todo:
+        for c in children(todo.pop()):
+            if c != me:
+                seen.setdefault(c, started(c))
+                todo.append(c)
+    time.sleep(poll)
+for pid, start in seen.items():
+    if start is not None and started(pid) == start:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except OSError:
+            pass
+"""
+REAPER_POLL_S = 0.2
+
+
+def reap_descendants() -> subprocess.Popen | None:
+    """Start the watcher (Linux: it reads /proc); None elsewhere."""
+    if not sys.platform.startswith("linux"):
+        return None
+    return subprocess.Popen([sys.executable, "-c", _REAPER, str(os.getpid()), str(REAPER_POLL_S)],
+                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

@@ -27,8 +27,8 @@ def run(args: argparse.Namespace) -> int:
 
     if not Path(args.map).is_file():
         raise InputError(f"map file {args.map} not found")
-    # in place: the map is this run's output too (a non-map fails to open); one editor at a time
-    with claim([(args.map, "map", "map")], folders=[("models folder", args.models)]):
+    # in place: one editor at a time; a file that is not a map fails to open (and is left alone)
+    with claim([(args.map, "map", "map")], folders=[("models folder", args.models)], force=True):
         name = compute_map_descriptors(args.map, args.models, name=args.retrieval, progress=not args.quiet,
                                        providers=select_providers(args.device))
     print(f"stored descriptor set {name!r} in {args.map}")

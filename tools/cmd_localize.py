@@ -296,8 +296,8 @@ def claim_outputs(args: argparse.Namespace, images: list[Path]):
     sidecar = args.status_json or (args.out.with_name(args.out.name + ".json") if args.out else None)
     given = {str(p) for p in args.path}
     inputs = [("map", args.map), ("query list", args.queries), ("motion file", args.motion),
-              *(("dataset or list file", p) for p in args.path if p.is_file()),
-              *(("query image", p) for p in images)]
+              *(("query image", p) for p in images),
+              *(("dataset or list file", p) for p in args.path if p.is_file() and str(p) not in map(str, images))]
     if args.config and Path(args.config).is_file():
         inputs.append(("config file", Path(args.config)))
     folders = [("models folder", args.models)]

@@ -24,7 +24,7 @@ from typing import Any, Protocol
 
 from imloc.core.errors import ImlocError, InputError
 from imloc.core.parallel import fork_pool_is_safe
-from imloc.core.signals import die_with_parent
+from imloc.core.signals import die_with_parent, reap_descendants, restore_exit_handlers
 
 ENGINES = ("local", "ray")
 MAX_ATTEMPTS = 3  # per image: a task whose worker died this often is an error, not bad luck
@@ -213,13 +213,18 @@ class RayEngine:
     def __init__(self, workers: int | None = None, address: str | None = None, gpus: bool = False):
         _check_workers(workers)
         ray = self.ray = import_ray()
+        self._owns_instance = False  # a local instance this engine started: close() shuts it down
         if not ray.is_initialized():
+            if address is None:  # a local instance of ours: its processes must not outlive a killed driver
+                reap_descendants()
             try:
                 ray.init(address=address, include_dashboard=False, log_to_driver=False, logging_level="ERROR",
                          num_cpus=workers if address is None else None)
             except (ConnectionError, RuntimeError, ValueError) as e:
                 raise BuildError(f"cannot start or reach Ray at {address or 'a new local instance'}: "
                                  f"{str(e).splitlines()[0]}") from None
+            restore_exit_handlers()  # ray.init installs a SIGTERM handler that skips the cleanup
+            self._owns_instance = address is None
         resources = ray.cluster_resources()
         self.gpus = gpus
         if gpus and not (_cuda_provider() and resources.get("GPU", 0) >= 1):
@@ -337,10 +342,14 @@ class RayEngine:
         return f"ray: {self.workers} actors{' (GPU)' if self.gpus else ''}, {self.tasks_run} tasks{retried}"
 
     def close(self) -> None:
-        """End the actors (the Ray instance stays up for whoever started it)."""
+        """End the actors, and the local Ray instance if this engine started it (else it stays up for whoever
+        started it): now, not in Ray's exit hook, which sleeps 0.5 s first (a Ctrl-C took 2.6 s, now 2)."""
         for a in self._actors or []:
             self.ray.kill(a)
         self._actors = None
+        if self._owns_instance:
+            self.ray.shutdown()
+            self._owns_instance = False
 
 
 def _cuda_provider() -> bool:

@@ -141,10 +141,7 @@ def estimate_depths(frames, models_dir, depth_size: int = 560, conf: dict | None
                                                   chunked=True)):
             if stats["warning"]:
                 warnings.warn(stats["warning"], stacklevel=2)
-            if k == 0:
-                _count_from_here(bar, bar.n + 1)
-            else:
-                bar.update(1)
+            _advance(bar, k)
             if engine.retried:
                 bar.set_postfix(retried=len(engine.retried), refresh=False)
     finally:
@@ -152,9 +149,13 @@ def estimate_depths(frames, models_dir, depth_size: int = 560, conf: dict | None
     return cache.files
 
 
-def _count_from_here(bar, done: int) -> None:
-    """`done` images finished; the rate and ETA count from now on: the first result also paid for the workers
-    opening their models, which made the first ETA 15-20x the real one (a 2-minute pack first said 30 minutes)."""
+def _advance(bar, k: int) -> None:
+    """Result `k` (0-based) of this run is in. The rate and ETA count from the first one on: it also paid for the
+    workers opening their models, which made the first ETA 15-20x the real one (a 2-minute pack first said 30)."""
+    if k:
+        bar.update(1)
+        return
+    done = bar.n + 1
     bar.set_postfix_str("", refresh=False)
     bar.reset()
     bar.initial = bar.n = bar.last_print_n = done

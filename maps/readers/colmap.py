@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 from imloc.core.errors import DatasetError, ImlocError
 from imloc.core.geometry import CAMERA_MODELS, Camera
+from imloc.core.signals import restore_exit_handlers
 from imloc.maps.readers.base import Dataset, Frame, camera_from_colmap, read_name_list, sort_frames
 from imloc.maps.readers.protocols import GENERIC_THRESHOLDS
 
@@ -42,6 +43,8 @@ def find_model_dir(root: Path) -> Path:
 
 def load_reconstruction(model_dir: Path):
     import pycolmap
+
+    restore_exit_handlers()  # its import installs glog's SIGTERM handler (a C++ stack dump, no cleanup)
 
     for ext in ("bin", "txt"):
         missing = [f"{n}.{ext}" for n in ("cameras", "images", "points3D") if not (model_dir / f"{n}.{ext}").is_file()]

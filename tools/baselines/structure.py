@@ -22,7 +22,10 @@ import numpy as np
 import pycolmap
 from imloc.core.config import merge_conf
 from imloc.core.geometry import Camera, camera_center
+from imloc.core.signals import restore_exit_handlers
 from imloc.tools.baselines.features import KeypointIndex, match_indices
+
+restore_exit_handlers()  # pycolmap's import installs glog's SIGTERM handler (a C++ stack dump, no cleanup)
 
 default_conf = {
     "num_neighbors": 5,  # map pairs per map image, nearest by view distance (the known poses)
