@@ -119,9 +119,15 @@ for pid, start in seen.items():
 REAPER_POLL_S = 0.2
 
 
+_reaper: subprocess.Popen | None = None
+
+
 def reap_descendants() -> subprocess.Popen | None:
-    """Start the watcher (Linux: it reads /proc); None elsewhere."""
+    """Start the watcher, once per process (Linux: it reads /proc); None elsewhere."""
+    global _reaper
     if not sys.platform.startswith("linux"):
         return None
-    return subprocess.Popen([sys.executable, "-c", _REAPER, str(os.getpid()), str(REAPER_POLL_S)],
-                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    if _reaper is None or _reaper.poll() is not None:
+        _reaper = subprocess.Popen([sys.executable, "-c", _REAPER, str(os.getpid()), str(REAPER_POLL_S)],
+                                   stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return _reaper

@@ -11,7 +11,9 @@ each case in this process; the kill, lock and pipe cases run real `imloc` proces
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import io
 import json
 import os
 import shutil
@@ -105,8 +107,9 @@ def make_env(work: Path, models: Path) -> Env:
 
     listing = make_synthetic_scene(work / "scene", seed=0, num_frames=32, size=(320, 240), progress=False)
     map_path = work / "scene-micro.imloc"
-    assert main(["pack", str(listing), "--format", "list", "--preset", "micro", "--models", str(models),
-                 "--out", str(map_path), "--quiet"]) == 0
+    with contextlib.redirect_stdout(io.StringIO()):  # stdout is the table
+        assert main(["pack", str(listing), "--format", "list", "--preset", "micro", "--models", str(models),
+                     "--out", str(map_path), "--quiet"]) == 0
     return Env(work / "env", listing, map_path, models)
 
 
@@ -284,7 +287,8 @@ def _corrupt_costs_one_image(e, d, out, err):
 def _(e, d):
     from imloc.tools.cli import main
 
-    assert main([str(a) for a in e.localize(e.listing, out=d / "clean.txt")]) == 0
+    with contextlib.redirect_stdout(io.StringIO()):  # the clean map's answers, to compare with
+        assert main([str(a) for a in e.localize(e.listing, out=d / "clean.txt")]) == 0
     return e.localize(e.listing, out=d / "q.txt") + ["--map", e.flip], [e.flip]
 
 
@@ -590,7 +594,7 @@ def run_in_process(argv: list, capsys) -> tuple[int, str, str]:
 
 def run_process(argv: list, timeout: float = 300) -> tuple[int, str, str]:
     done = subprocess.run([sys.executable, "-m", "imloc.tools.cli", *map(str, argv)], capture_output=True,
-                          text=True, timeout=timeout, env={**os.environ, "PYTHONWARNINGS": "ignore"})
+                          text=True, timeout=timeout)
     return done.returncode, done.stdout, done.stderr
 
 
@@ -648,30 +652,43 @@ def test_every_issue_row_has_a_case():
     assert set(rows) <= {c.name for c in CASES}
 
 
-def test_broken_pipe_is_quiet(env):
-    """`imloc info MAP --json | head -c0`: the reader left before the first write; status 141, nothing on stderr."""
+def broken_pipe(env: Env) -> tuple[int, str]:
+    """`imloc info MAP --json` whose reader left before the first write: (status, stderr)."""
     p = subprocess.Popen([sys.executable, "-m", "imloc.tools.cli", "info", str(env.map), "--json"],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     p.stdout.close()
     err = p.stderr.read().decode()
-    assert p.wait(timeout=60) == 141 and err == "", err
+    return p.wait(timeout=60), err
 
 
-def test_two_runs_writing_one_output(env, tmp_path):
-    """The second `imloc pack` to the same --out while the first writes: one line, status 2; the first finishes."""
-    out = tmp_path / "m.imloc"
-    slow = {**os.environ, "IMLOC_MAP_WRITE_HOOK": "sleep:0.5"}  # the first run writes slowly (imloc.maps.container)
+def test_broken_pipe_is_quiet(env):
+    """`imloc info MAP | head -1` when head is gone first: status 141 (128 + SIGPIPE, as `cat` gets), no stderr."""
+    rc, err = broken_pipe(env)
+    assert rc == 141 and err == "", err
+
+
+def two_runs(env: Env, work: Path) -> tuple[int, str, int, bool]:
+    """A second `imloc pack` to the --out a first one is writing (slowly: the container's write hook): (its status,
+    its stderr, the first one's status, whether the lock is gone afterwards)."""
+    work.mkdir(parents=True, exist_ok=True)
+    out, lock = work / "m.imloc", work / ".m.imloc.lock"
+    slow = {**os.environ, "IMLOC_MAP_WRITE_HOOK": "sleep:0.5"}
     argv = [sys.executable, "-m", "imloc.tools.cli", *map(str, env.pack(None, "--out", out, "--workers", "1"))]
     first = subprocess.Popen(argv, env=slow, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    lock = tmp_path / ".m.imloc.lock"
     deadline = time.monotonic() + 60
     while not (lock.is_file() and lock.read_text().strip()) and time.monotonic() < deadline:
         time.sleep(0.05)
     rc, _, err = run_process(env.pack(None, "--out", out, "--workers", "1"))
+    first.communicate(timeout=120)
+    return rc, err.replace(f"PID {first.pid}", "PID <first>"), first.returncode, not lock.exists()
+
+
+def test_two_runs_writing_one_output(env, tmp_path):
+    """The second run stops with one line, status 2, naming the first one's PID; the first finishes and unlocks."""
+    rc, err, first, released = two_runs(env, tmp_path)
     assert rc == 2 and len(err.strip().splitlines()) == 1, err
-    assert f"is being written by another imloc run (PID {first.pid})" in err
-    assert first.wait(timeout=120) == 0
-    assert not lock.exists()  # released
+    assert "is being written by another imloc run (PID <first>)" in err
+    assert first == 0 and released
 
 
 # -- killed packs: no process survives, the old map stays, SIGTERM/SIGINT end in one line within 2 s
@@ -729,6 +746,7 @@ def kill_pack(env: Env, work: Path, sig: int, engine: str = "local") -> dict:
     to the process group, as Ctrl-C does) once two images' depth is done, and
     report: exit status, seconds to exit, stderr, the descendants seen before the kill that are still alive 3 s
     after it (by PID), and whether the old map is intact."""
+    work.mkdir(parents=True, exist_ok=True)
     out = work / "m.imloc"
     shutil.copy(env.map, out)
     before = digests([out])
@@ -785,8 +803,8 @@ def test_a_killed_pack_leaves_no_process(env, tmp_path, sig):
     check_killed(kill_pack(env, tmp_path, sig), sig)
 
 
-@pytest.mark.parametrize("sig", [signal.SIGKILL, pytest.param(signal.SIGTERM, marks=pytest.mark.slow)],
-                         ids=["kill-9", "term"])
+@pytest.mark.parametrize("sig", [signal.SIGKILL, pytest.param(signal.SIGTERM, marks=pytest.mark.slow),
+                                 pytest.param(signal.SIGINT, marks=pytest.mark.slow)], ids=["kill-9", "term", "int"])
 def test_a_killed_ray_pack_leaves_no_process(env, tmp_path, sig):
     pytest.importorskip("ray", reason='ray is not installed (pip install -e ".[cluster]")')
     # Ray's own graceful stop of the local instance it started takes most of the time: measured 1.9-2.1 s
@@ -807,8 +825,6 @@ def test_pack_help_documents_split_per_format(capsys):
 def test_first_eta_counts_from_the_first_result():
     """The first image of each worker also opens its models: 5 s, then 1 s per image. Counted from the first result
     the ETA is the real one, not 2.5x it (what the plain bar says after two results)."""
-    import io
-
     from imloc.maps.depth.pipeline import _advance
     from tqdm import tqdm
 
@@ -824,6 +840,65 @@ def test_first_eta_counts_from_the_first_result():
     assert abs((bar.total - bar.n) / rate - 7.0) < 1.5  # 7 images left at 1 s each
     plain = bar.n / t  # what the bar said before: the 5 s of start-up in the rate
     assert (bar.total - bar.n) / plain > 15
+
+
+@pytest.mark.parametrize("data, message", [
+    (b"name\n", None),
+    (b"\xef\xbb\xbfname\n", None),  # the byte-order mark is dropped, not glued to the first name
+    ("name\n".encode("utf-16"), "is UTF-16 text; save it as UTF-8"),
+    ("name\n".encode("utf-16-le"), "holds NUL bytes"),  # no byte-order mark
+    ("name\n".encode("utf-32"), "is UTF-32 text"),
+    ("n\u00e4me\n".encode("latin-1"), "is not UTF-8 text (byte 1 is 0xe4)"),
+])
+def test_text_files_are_utf8(tmp_path, data, message):
+    from imloc.core.errors import DatasetError
+    from imloc.core.textio import read_text
+
+    path = _write(tmp_path / "list.txt", data)
+    if message is None:
+        assert read_text(path).splitlines() == ["name"]
+    else:
+        with pytest.raises(DatasetError, match=message.replace("(", r"\(").replace(")", r"\)")):
+            read_text(path, "split file", DatasetError)
+
+
+def test_output_rules(tmp_path):
+    """The rules of `imloc.tools.outputs.check_output` on their own: a hard link is the same file, a folder inside a
+    protected one counts, a device is refused, --force replaces a foreign file but never an input."""
+    from imloc.core.errors import InputError
+    from imloc.tools.outputs import check_output
+
+    data = _write(tmp_path / "data" / "list.txt", "x\n")
+    os.link(data, tmp_path / "hard.txt")
+    with pytest.raises(InputError, match="is the dataset file"):
+        check_output(tmp_path / "hard.txt", "results", [("dataset file", data)], force=True)
+    with pytest.raises(InputError, match="lies inside the image folder"):
+        check_output(tmp_path / "data" / "sub" / "r.txt", "results", folders=[("image folder", tmp_path / "data")])
+    with pytest.raises(InputError, match="is not a regular file"):
+        check_output("/dev/null", "results")
+    foreign = _write(tmp_path / "notes.txt", "my notes\n")
+    with pytest.raises(InputError, match="pass --force"):
+        check_output(foreign, "results")
+    assert check_output(foreign, "results", force=True) == foreign
+    assert check_output(_write(tmp_path / "r.txt", "q 1 0 0 0 0 0 0\n# c\n"), "results")  # its own kind
+
+
+def test_a_lock_left_by_a_killed_run_is_taken_over(env, tmp_path):
+    """kill -9 leaves `.NAME.lock` behind, unlocked: the next run takes it (and removes it when done)."""
+    out, lock = tmp_path / "q.txt", tmp_path / ".q.txt.lock"
+    holder = ("import fcntl, os, sys, time; fd = os.open(sys.argv[1], os.O_RDWR | os.O_CREAT); "
+              "fcntl.flock(fd, fcntl.LOCK_EX); os.write(fd, str(os.getpid()).encode()); time.sleep(60)")
+    p = subprocess.Popen([sys.executable, "-c", holder, str(lock)])
+    deadline = time.monotonic() + 30
+    while not (lock.is_file() and lock.read_text()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    rc, _, err = run_process(env.localize(env.photo(), out=out))
+    assert rc == 2 and f"is being written by another imloc run (PID {p.pid})" in err, err
+    p.kill()
+    p.wait()
+    assert lock.exists()  # stale, unlocked
+    rc, _, err = run_process(env.localize(env.photo(), out=out))
+    assert rc == 0 and out.is_file() and not lock.exists(), err
 
 
 # ------------------------------------------------------------------------------------------------ the RESULTS table
@@ -844,7 +919,7 @@ def results_table(work: Path, models: Path) -> str:
         lost += not intact
         rows.append((c.group, c.name, rc, shown, "yes" if intact else "NO", ok))
     for sig, engine in ((signal.SIGKILL, "local"), (signal.SIGTERM, "local"), (signal.SIGINT, "local"),
-                        (signal.SIGKILL, "ray"), (signal.SIGTERM, "ray")):
+                        (signal.SIGKILL, "ray"), (signal.SIGTERM, "ray"), (signal.SIGINT, "ray")):
         r = kill_pack(env, work / f"kill-{engine}-{int(sig)}", sig, engine)
         try:
             check_killed(r, sig, 2.0 if engine == "local" else 4.0)
@@ -857,11 +932,20 @@ def results_table(work: Path, models: Path) -> str:
         rows.append(("orphan processes", f"pack ({engine}) {signal.Signals(sig).name}: {len(r['seen'])} "
                      f"descendants, {len(r['survivors'])} alive 3 s later", r["rc"], f"{line} ({r['exit_s']:.2f} s)",
                      "yes" if r["intact"] else "NO", ok))
+    rc, err = broken_pipe(env)
+    tracebacks += "Traceback" in err
+    rows.append(("tracebacks and misleading answers", "imloc info MAP --json into a closed pipe", rc,
+                 err.strip() or "(nothing)", "yes", "yes" if rc == 141 and not err else "no"))
+    rc, err, first, released = two_runs(env, work / "two-runs")
+    tracebacks += "Traceback" in err
+    ok = rc == 2 and len(err.strip().splitlines()) == 1 and first == 0 and released
+    rows.append(("data loss", "a second pack to the --out a first one is writing", rc, err.strip(),
+                 "yes" if first == 0 else "NO", "yes" if ok else "no"))
     header = "| group | case | exit | message (first stderr line, or the outcome) | data safe | as specified |"
     lines = [header, "|---|---|---|---|---|---|"]
     for group, name, rc, shown, safe, ok in rows:
         shown = shown.replace(str(work), "W").replace("|", "\\|")
-        lines.append(f"| {group} | {name} | {rc} | {shown[:160]} | {safe} | {ok} |")
+        lines.append(f"| {group} | {name} | {rc} | {shown[:200]} | {safe} | {ok} |")
     lines.append("")
     lines.append(f"{len(rows)} cases; {lost} lost data; {tracebacks} printed a traceback; "
                  f"{sum(r[-1] != 'yes' for r in rows)} not as specified")

@@ -67,3 +67,89 @@ def test_shell_blocks_parse(code):
 def test_readme_commands_are_found():
     commands = [c for code in blocks("bash") for c in imloc_commands(code)]
     assert {c[0] for c in commands} >= {"demo", "export", "pack", "localize"}
+
+
+# ------------------------------------------------------------------------------------------- every command line runs
+
+TABLE_CELL = re.compile(r"^\| `(imloc [^`]*)` \|", re.M)
+
+
+def readme_command_lines() -> list[str]:
+    """Every `imloc` command line the README shows: those of its shell blocks and the first column of its command
+    table (a synopsis, as written: `\\|` is an alternative)."""
+    text = README.read_text()
+    shell = ["imloc " + " ".join(argv) for code in blocks("bash") for argv in imloc_commands(code)]
+    table = [cell.replace("\\|", "|") for cell in TABLE_CELL.findall(text)]
+    return list(dict.fromkeys(shell + table))
+
+
+# README line -> what the test runs, in this order, in one work folder: the README's own paths (models/, kitchen.imloc,
+# IMG_0001.jpg, photos/, ...) as they are, its datasets replaced by the synthetic room (ROOM, a `list` file), and for
+# a synopsis one choice per alternative. `imloc demo` and the benchmark row are sized down (their options only).
+ROOM = "{room}"
+RUNS = {
+    "imloc export --out models/": ["export", "--out", "models/"],
+    "imloc export [MODEL...] --out models/": ["export", "xfeat", "--out", "models/"],
+    "imloc pack 7scenes-redkitchen --format 7scenes --split s25 --preset micro --models models/ --out kitchen.imloc":
+        ["pack", ROOM, "--format", "list", "--preset", "micro", "--models", "models/", "--out", "kitchen.imloc"],
+    "imloc localize --map kitchen.imloc --models models/ IMG_0001.jpg IMG_0002.jpg --out poses.txt":
+        ["localize", "--map", "kitchen.imloc", "--models", "models/", "IMG_0001.jpg", "IMG_0002.jpg", "--out",
+         "poses.txt"],
+    "imloc localize --map kitchen.imloc --models models/ photos/ --queries queries.txt --out poses.txt":
+        ["localize", "--map", "kitchen.imloc", "--models", "models/", "photos/", "--queries", "queries.txt", "--out",
+         "poses.txt"],
+    "imloc localize --map kitchen.imloc --models models/ photos/ --out poses.txt":
+        ["localize", "--map", "kitchen.imloc", "--models", "models/", "photos/", "--out", "poses.txt"],
+    "imloc pack DATA --format 7scenes|colmap|kapture|cambridge|list|auto [--split S] (--preset full|micro|nano | "
+    "--budget 2MB) --depth sensor|triangulate|fused [--models models/] --out scene.imloc":
+        ["pack", ROOM, "--format", "list", "--preset", "micro", "--depth", "sensor", "--models", "models/", "--out",
+         "scene.imloc"],
+    "imloc info scene.imloc [--json]": ["info", "scene.imloc", "--json"],
+    "imloc describe scene.imloc --models models/ [--retrieval NAME]":
+        ["describe", "scene.imloc", "--models", "models/"],
+    "imloc tile scene.imloc --size 100m --out tiles/": ["tile", "scene.imloc", "--size", "100m", "--out", "tiles/"],
+    "imloc localize --map scene.imloc --models models/ PATH... [--out results.txt]":
+        ["localize", "--map", "scene.imloc", "--models", "models/", ROOM, "--out", "results.txt"],
+    "imloc eval results.txt DATA --format ... [--json]": ["eval", "results.txt", ROOM, "--format", "list", "--json"],
+    "imloc plot cdf results.txt... --dataset DATA --format ... --out cdf.png":
+        ["plot", "cdf", "results.txt", "--dataset", ROOM, "--format", "list", "--out", "cdf.png"],
+    "imloc bench ransac|export|map|retrieval|runtime|depth|accuracy|ablation|build|scale|footprint [--json FILE]":
+        ["bench", "ransac", "--quick", "--methods", "numpy", "--n", "100", "--outliers", "0.5", "--seeds", "1",
+         "--no-weighted", "--json", "bench.json"],
+    "imloc demo": ["demo", "--workdir", "demo", "--models", "models/", "--frames", "32", "--queries", "2", "--size",
+                   "320x240"],
+}
+MADE = {"models/manifest.json", "kitchen.imloc", "poses.txt", "scene.imloc", "tiles/tiles.json", "results.txt",
+        "cdf.png", "bench.json", "demo/summary.json"}  # what the runs above leave behind
+
+
+def test_every_readme_command_line_has_a_run():
+    assert set(readme_command_lines()) == set(RUNS)
+
+
+def test_every_readme_command_line_runs(room, tmp_path, monkeypatch, capsys):
+    """Each README command line, run in order on the synthetic room (RUNS): status 0, and what they write exists."""
+    pytest.importorskip("torch")  # `imloc export` is the first line
+    from imloc.maps.readers import read_dataset
+    from imloc.tools.cli import main
+    from photo_testdata import write_photo
+
+    listing = room[0]
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "photos").mkdir()
+    lines = []
+    for k, q in enumerate(read_dataset(listing, "list").queries[:2], start=1):
+        for path in (tmp_path / f"IMG_000{k}.jpg", tmp_path / "photos" / f"IMG_000{k}.jpg"):
+            write_photo(path, q.load_image(), q.camera.params[0], orientation=1)
+        fx, fy, cx, cy = q.camera.params  # the README's query list: COLMAP pixel convention
+        lines.append(f"IMG_000{k}.jpg PINHOLE {q.camera.width} {q.camera.height} {fx} {fy} {cx + 0.5} {cy + 0.5}")
+    (tmp_path / "queries.txt").write_text("\n".join(lines) + "\n")
+    for line, argv in RUNS.items():
+        argv = [str(listing) if a == ROOM else a for a in argv]
+        rc = main([*argv, *(["--quiet"] if argv[0] in ("pack", "localize", "describe") else [])])
+        err = capsys.readouterr().err
+        assert rc == 0, f"README `{line}` (run as imloc {' '.join(argv)}) exited {rc}: {err[-500:]}"
+        assert "Traceback" not in err
+    missing = [p for p in sorted(MADE) if not (tmp_path / p).is_file()]
+    assert not missing, missing
+    assert len((tmp_path / "poses.txt").read_text().splitlines()) == 2  # the folder of 2 photos, the last run

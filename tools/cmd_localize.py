@@ -237,49 +237,51 @@ def rig_jobs(args: argparse.Namespace) -> list[tuple[str, list[tuple[Path, objec
 
 
 def run_rigs(args: argparse.Namespace) -> int:
+    jobs = rig_jobs(args)[: args.limit]
+    sidecar, outputs = claim_outputs(args, [p for _, cams, _ in jobs for p, _ in cams])
+    with outputs:
+        return localize_rigs(args, jobs, sidecar)
+
+
+def localize_rigs(args: argparse.Namespace, jobs: list, sidecar: Path | None) -> int:
     from imloc.core.jsonio import emit_json
     from imloc.runtime.images import read_query
     from imloc.runtime.localizer import Localizer
     from imloc.tools.evaluation.results import format_result_line, write_results
     from tqdm import tqdm
 
-    jobs = rig_jobs(args)[: args.limit]
-    sidecar, outputs = claim_outputs(args, [p for _, cams, _ in jobs for p, _ in cams])
-    with outputs:
-        localizer = Localizer(args.map, args.models, config_from_args(args))
-        max_pixels = localizer.conf["image"]["max_pixels"]
-        results: dict[str, dict] = {}
-        counts: Counter = Counter()
-        for name, cams, calib in tqdm(jobs, desc="localize rigs", unit="rig", disable=args.quiet, file=sys.stderr):
-            try:
-                loaded = [read_query(p, c, max_pixels) for p, c in cams]
-                res = localizer.localize_rig([im for im, _ in loaded], [c for _, c in loaded], calib).to_dict()
-            except (InputError, MapFormatError) as e:
-                res = failed_query(e)
-                print(f"imloc localize: rig {name}: {e}", file=sys.stderr)
-            res["images"] = [str(p) for p, _ in cams]
-            results[name] = res
-            counts[res["status"]] += 1
-        poses = {n: (np.array(r["R"]), np.array(r["t"])) for n, r in results.items() if r["status"] == "ok"}
-        if args.out is not None:
-            write_results(args.out, poses)
-        else:
-            for name, (R, t) in poses.items():
-                print(format_result_line(name, R, t))
-        summary = {"num_rigs": len(jobs), "num_localized": len(poses), "num_invalid_input": counts["invalid_input"],
-                   "num_map_errors": counts[MAP_ERROR], "statuses": dict(counts)}
-        if sidecar is not None:
-            try:
-                emit_json({"map": str(args.map), "models": str(args.models), "results": str(args.out or "-"),
-                           "config": localizer.conf, "summary": summary, "rigs": results}, sidecar, echo=False,
-                          indent=1)
-            except OSError as e:
-                raise ImlocError(f"cannot write {sidecar}: {e}") from None
+    localizer = Localizer(args.map, args.models, config_from_args(args))
+    max_pixels = localizer.conf["image"]["max_pixels"]
+    results: dict[str, dict] = {}
+    counts: Counter = Counter()
+    for name, cams, calib in tqdm(jobs, desc="localize rigs", unit="rig", disable=args.quiet, file=sys.stderr):
+        try:
+            loaded = [read_query(p, c, max_pixels) for p, c in cams]
+            res = localizer.localize_rig([im for im, _ in loaded], [c for _, c in loaded], calib).to_dict()
+        except (InputError, MapFormatError) as e:
+            res = failed_query(e)
+            print(f"imloc localize: rig {name}: {e}", file=sys.stderr)
+        res["images"] = [str(p) for p, _ in cams]
+        results[name] = res
+        counts[res["status"]] += 1
+    poses = {n: (np.array(r["R"]), np.array(r["t"])) for n, r in results.items() if r["status"] == "ok"}
+    if args.out is not None:
+        write_results(args.out, poses)
+    else:
+        for name, (R, t) in poses.items():
+            print(format_result_line(name, R, t))
+    summary = {"num_rigs": len(jobs), "num_localized": len(poses), "num_invalid_input": counts["invalid_input"],
+               "num_map_errors": counts[MAP_ERROR], "statuses": dict(counts)}
+    if sidecar is not None:
+        try:
+            emit_json({"map": str(args.map), "models": str(args.models), "results": str(args.out or "-"),
+                       "config": localizer.conf, "summary": summary, "rigs": results}, sidecar, echo=False, indent=1)
+        except OSError as e:
+            raise ImlocError(f"cannot write {sidecar}: {e}") from None
     print(f"localized {len(poses)}/{len(jobs)} rigs ({counts['invalid_input']} invalid input"
           + (f", {counts[MAP_ERROR]} with a corrupt map image" if counts[MAP_ERROR] else "")
           + f") -> {args.out or 'stdout'}", file=sys.stdout if args.out else sys.stderr)
     return 1 if counts["invalid_input"] or counts[MAP_ERROR] else 0
-
 
 MAP_ERROR = "map_error"  # a map image this query needed could not be read (rigs and streams: the query is lost)
 
@@ -306,6 +308,8 @@ def claim_outputs(args: argparse.Namespace, images: list[Path]):
     outputs = [(args.out, "results", "--out"),
                (sidecar, "json", "--status-json" if args.status_json else "status sidecar")]
     return sidecar, claim(outputs, inputs, folders, args.force)
+
+
 # glibc's mmap threshold grows with every large block freed (up to 32 MB), after which the per-query numpy arrays
 # (MNN similarity, images) come from the heap and stay resident as fragments. Fixed at 256 KB, big blocks go back to
 # the system when freed: peak RSS on s25 micro, 10 queries 240 -> 212 MB, poses identical (RESULTS, footprint).

@@ -138,6 +138,8 @@ def check_output(path: str | os.PathLike, kind: str, inputs: Iterable[Labelled] 
         if folder is not None and Path(folder).is_dir() and real.is_relative_to(_real(folder)):
             raise InputError(f"{option} {path} lies inside the {label} {folder}: write it elsewhere")
     if path.exists():
+        if not path.is_dir() and not path.is_file():  # a device or a pipe: not something to replace
+            raise InputError(f"{option} {path} is not a regular file; give a file name")
         if path.is_dir() != is_folder:
             raise InputError(f"{option} {path} is {'a file' if is_folder else 'a folder'}; "
                              f"give {'a folder' if is_folder else 'a file name'}")
