@@ -369,6 +369,11 @@ def _(e, d):
     return [*e.localize(e.photo(0), e.photo(1)), "--limit", "0"], []
 
 
+@case("bench retrieval --limit -1", 2, "--limit must be at least 1")
+def _(e, d):
+    return ["bench", "retrieval", "--limit", "-1"], []
+
+
 @case("the same image under two names in a pack list", 2, "are the same image file")
 def _(e, d):
     lines = e.listing.read_text().splitlines()

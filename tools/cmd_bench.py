@@ -19,6 +19,7 @@ from imloc.tools import (
     bench_runtime,
     bench_scale,
 )
+from imloc.tools.common import check_limit
 from imloc.tools.outputs import add_force_argument, claim
 
 # In the order `imloc bench --help` lists them.
@@ -35,13 +36,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     for parser in bench_sub.choices.values():
         if any(a.dest == "json" for a in parser._actions):
             add_force_argument(parser)
-            parser.set_defaults(func=_claiming_json(parser.get_default("func")))
+        parser.set_defaults(func=_checked(parser.get_default("func")))
 
 
-def _claiming_json(func):
-    """A benchmark's `func` that claims its --json FILE before measuring (not after an hour of it); the inputs are
-    the files its arguments name."""
+def _checked(func):
+    """A benchmark's `func` that checks --limit and claims its --json FILE before measuring (not after an hour of
+    it); the inputs are the files its arguments name."""
     def run(args: argparse.Namespace):
+        check_limit(getattr(args, "limit", None))
         if not getattr(args, "json", None):
             return func(args)
         inputs = [(k.replace("_", "-"), v) for k, v in vars(args).items()

@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 from imloc.core.errors import DatasetError, ImlocError, InputError, MapFormatError
 from imloc.core.textio import read_text
-from imloc.tools.common import DATASET_FORMATS
+from imloc.tools.common import DATASET_FORMATS, check_limit
 from imloc.tools.outputs import add_force_argument, claim
 
 
@@ -107,11 +107,6 @@ def config_from_args(args: argparse.Namespace) -> dict:
 
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp", ".jxl")
-
-
-def check_limit(limit: int | None) -> None:
-    if limit is not None and limit < 1:  # a slice [:-1] would silently drop the last query
-        raise InputError(f"--limit must be at least 1, got {limit}")
 
 
 def photo_folder(path: Path) -> list[Path] | None:

@@ -18,6 +18,12 @@ DATASET_FORMATS = (*FORMATS, "auto")  # what --format accepts: a reader, or dete
 RETRIEVAL = "retrieval"  # in a list of needed models: any retrieval model will do (the default one is exported)
 
 
+def check_limit(limit: int | None) -> None:
+    """`--limit N` (localize, benchmarks) must be at least 1: a slice [:-1] silently dropped the last query."""
+    if limit is not None and limit < 1:
+        raise InputError(f"--limit must be at least 1, got {limit}")
+
+
 def matcher_models(matcher: str) -> list[str]:
     """The graphs a matcher pipeline runs; InputError for an unknown pipeline."""
     from imloc.runtime.matching import DENSE_PIPELINES, PIPELINES
