@@ -175,6 +175,21 @@ def _(e, d):
     return e.localize(e.listing, out=e.data / "images" / "poses.txt"), [e.image(0)]
 
 
+@case("localize --out inside the folder of photos it localizes", 2, "lies inside the folder of query images")
+def _(e, d):
+    return e.localize(e.photos, out=e.photos / "poses.txt"), list(e.photos.iterdir())
+
+
+@case("localize a rig list: --out beside the list and its images is fine", 0, "/1 rigs (0 invalid input)")
+def _(e, d):
+    lines = []
+    for k in range(2):
+        shutil.copy(e.photo(k), d / f"cam{k}.jpg")
+        lines.append(f"rig-1 cam{k}.jpg PINHOLE 320 240 250 250 160 120 1 0 0 0 {0.1 * k} 0 0")
+    rigs = _write(d / "rigs.txt", "\n".join(lines) + "\n")
+    return [*e.localize(rigs, out=d / "results.txt"), "--rigs"], [rigs, d / "cam0.jpg"]
+
+
 @case("localize --out an existing file that is not results", 2, "is not a results file")
 def _(e, d):
     return e.localize(e.photo(), out=_write(d / "notes.txt", "my notes\n")), [d / "notes.txt"]
@@ -260,10 +275,10 @@ def _(e, d):
     return ["bench", "ransac", "--json", notes], [notes]
 
 
-@case("export --out a folder of other files", 2, "is not a models folder")
+@case("export --out a folder whose manifest.json is not JSON", 2, "manifest.json exists and is not a JSON file")
 def _(e, d):
-    _write(d / "mine" / "notes.txt", "keep\n")
-    return ["export", "--out", d / "mine"], [d / "mine" / "notes.txt"]
+    _write(d / "mine" / "manifest.json", "my notes\n")
+    return ["export", "--out", d / "mine"], [d / "mine" / "manifest.json"]
 
 
 # -- results lost

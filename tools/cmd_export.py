@@ -92,38 +92,54 @@ def run(args: argparse.Namespace) -> int:
         check_int8_args(args)
     inputs = [("checkpoint", w) for w in args.weights or []] + [("DINOv2 checkpoint", args.dinov2_weights),
                                                                 ("calibration data", args.calibration)]
-    with claim([(args.out, "models", "--out")], inputs, force=args.force):
+    check_model_options(args, names)
+    # what it writes: NAME.onnx and the manifest, which must be one (the folder may hold checkpoints and more)
+    with claim([(Path(args.out) / "manifest.json", "json", "--out's manifest.json")], inputs, force=args.force):
         export_all(args, names)
     print(f"manifest: {args.out}/manifest.json")
     return 0
 
 
 def export_all(args: argparse.Namespace, names: list[str]) -> None:
-    from imloc.export import registry
     from imloc.export.onnx_export import export_model
 
     for i, name in enumerate(names):
         if args.int8 and has_fp32(args.out, name) and args.weights is None:
             print(f"({i + 1}/{len(names)}) {name}: fp32 graph already in {args.out}, quantizing it", flush=True)
             continue
-        spec = registry.get_spec(name)
-        conf = {}
-        if args.num_keypoints is not None:
-            if "num_keypoints" not in spec.default_conf:
-                raise InputError(f"--num-keypoints does not apply to {name} ({spec.kind})")
-            conf["num_keypoints"] = args.num_keypoints
-        if args.dinov2_weights is not None:
-            if "dinov2_weights" not in spec.default_conf:
-                raise InputError(f"--dinov2-weights does not apply to {name} (RoMa only)")
-            if not Path(args.dinov2_weights).is_file():
-                raise InputError(f"--dinov2-weights: file not found: {args.dinov2_weights}")
-            conf["dinov2_weights"] = str(args.dinov2_weights)
+        conf = model_conf(args, name)
         weights = args.weights[i] if args.weights else None
         print(f"({i + 1}/{len(names)}) exporting {name}", flush=True)
         export_model(name, args.out, conf=conf, weights=weights, resolution=args.resolution, fp16=args.fp16,
                      pad=not args.no_pad, log=lambda m: print("  " + m, flush=True))
     if args.int8:
         quantize_all(args, names)
+
+
+def model_conf(args: argparse.Namespace, name: str) -> dict:
+    """The export config the options give model `name`; InputError for an option that does not apply to it."""
+    from imloc.export import registry
+
+    spec = registry.get_spec(name)
+    conf = {}
+    if args.num_keypoints is not None:
+        if "num_keypoints" not in spec.default_conf:
+            raise InputError(f"--num-keypoints does not apply to {name} ({spec.kind})")
+        conf["num_keypoints"] = args.num_keypoints
+    if args.dinov2_weights is not None:
+        if "dinov2_weights" not in spec.default_conf:
+            raise InputError(f"--dinov2-weights does not apply to {name} (RoMa only)")
+        if not Path(args.dinov2_weights).is_file():
+            raise InputError(f"--dinov2-weights: file not found: {args.dinov2_weights}")
+        conf["dinov2_weights"] = str(args.dinov2_weights)
+    return conf
+
+
+def check_model_options(args: argparse.Namespace, names: list[str]) -> None:
+    """Options that do not apply fail before anything is written."""
+    for name in names:
+        if not (args.int8 and has_fp32(args.out, name) and args.weights is None):  # exported, not just quantized
+            model_conf(args, name)
 
 
 def check_int8_args(args: argparse.Namespace) -> None:

@@ -44,7 +44,7 @@ import numpy as np
 from imloc.core.errors import DatasetError, ImlocError, InputError, MapFormatError
 from imloc.core.textio import read_text
 from imloc.tools.common import DATASET_FORMATS, check_limit
-from imloc.tools.outputs import add_force_argument, claim
+from imloc.tools.outputs import add_force_argument, claim, image_folders
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -299,7 +299,9 @@ def claim_outputs(args: argparse.Namespace, images: list[Path]):
         inputs.append(("config file", Path(args.config)))
     folders = [("models folder", args.models)]
     if not all(str(p) in given for p in images):  # from a dataset or a folder: its image folders stay read-only
-        folders += [("folder of query images", d) for d in sorted({p.parent for p in images})]
+        roots = [p.parent for p in (*args.path, args.queries) if p is not None and p.is_file()]
+        roots += [p for p in args.path if p.is_dir() and photo_folder(p) is None]  # a dataset's own folder
+        folders += image_folders(images, roots, "folder of query images")
     outputs = [(args.out, "results", "--out"),
                (sidecar, "json", "--status-json" if args.status_json else "status sidecar")]
     return sidecar, claim(outputs, inputs, folders, args.force)

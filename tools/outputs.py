@@ -4,8 +4,8 @@
   path counts), --force or not.
 - An output never lies inside a folder the run reads as a whole: the models folder, a dataset's image folders.
 - An existing file that is not this command's own kind of output (`KINDS`: a map for `pack`, a results file for
-  `localize`, JSON for `--json`, a PNG for `plot`; for folders, one the command wrote before or an empty one) is
-  replaced only with --force.
+  `localize`, JSON for `--json` and the models' manifest.json, a PNG for `plot`; for folders, one the command wrote
+  before or an empty one) is replaced only with --force.
 - One run writes an output at a time: the claim holds an exclusive lock (flock) on `.NAME.lock` beside the output,
   which the kernel releases when the run ends however it ends; a second run writing the same path stops with one
   line instead of silently replacing the first one's output (or being replaced by it).
@@ -103,7 +103,6 @@ KINDS: dict[str, tuple[str, bool, Callable[[Path], bool]]] = {
     "json": ("a JSON file", False, _is_json),
     "png": ("a PNG image", False, _is_png),
     "tiles": ("a tile set folder (tiles.json)", True, _folder_holding("tiles.json")),
-    "models": ("a models folder (manifest.json)", True, _folder_holding("manifest.json")),
     "demo": ("an imloc demo work folder", True, _folder_holding("summary.json", "scene/synthetic.json")),
     "cache": ("a depth cache folder", True, lambda path: True),  # keyed files of its own: any folder will do
 }
@@ -203,11 +202,25 @@ def _locked(path: Path, option: str) -> Iterator[None]:
         os.close(fd)
 
 
+def image_folders(images: Iterable[str | os.PathLike], roots: Iterable[str | os.PathLike],
+                  label: str) -> list[Labelled]:
+    """The folders `images` lie in, as `claim` folders, but for those that are (or hold) a dataset root: the folder
+    of a list file or a dataset's own folder, where its outputs go by custom (a rig list beside its images)."""
+    roots = [_real(r) for r in roots]
+    out = []
+    for d in sorted({Path(p).parent for p in images}):
+        real = _real(d)
+        if not any(r.is_relative_to(real) for r in roots):
+            out.append((label, d))
+    return out
+
+
 def dataset_paths(dataset, path: str | os.PathLike) -> tuple[list[Labelled], list[Labelled]]:
     """(inputs, folders) of a dataset for `claim`: its list file (when `path` is one) and every image, and the
-    folders its images lie in."""
-    inputs: list[Labelled] = [("dataset file", path)] if Path(path).is_file() else []
-    frames = [*dataset.mapping, *dataset.queries]
-    inputs += [("dataset image", f.image_path) for f in frames]
-    folders = {Path(f.image_path).parent for f in frames}
-    return inputs, [(f"image folder of dataset {dataset.name}", d) for d in sorted(folders)]
+    folders its images lie in (`image_folders`: not its root)."""
+    path = Path(path)
+    inputs: list[Labelled] = [("dataset file", path)] if path.is_file() else []
+    images = [f.image_path for f in (*dataset.mapping, *dataset.queries)]
+    inputs += [("dataset image", p) for p in images]
+    roots = [dataset.root, path.parent if path.is_file() else path]
+    return inputs, image_folders(images, roots, f"image folder of dataset {dataset.name}")
