@@ -251,7 +251,7 @@ def localize_rigs(args: argparse.Namespace, jobs: list, sidecar: Path | None) ->
     counts: Counter = Counter()
     for name, cams, calib in tqdm(jobs, desc="localize rigs", unit="rig", disable=args.quiet, file=sys.stderr):
         try:
-            loaded = [read_query(p, c, max_pixels) for p, c in cams]
+            loaded = [read_query(p, c, max_pixels, localizer.query_side) for p, c in cams]
             res = localizer.localize_rig([im for im, _ in loaded], [c for _, c in loaded], calib).to_dict()
         except (InputError, MapFormatError) as e:
             res = failed_query(e)
@@ -377,7 +377,7 @@ def localize_jobs(args: argparse.Namespace, jobs: list, motions: dict, sidecar: 
     def one(job):
         name, path, camera = job
         try:
-            image, camera = read_query(path, camera, max_pixels)
+            image, camera = read_query(path, camera, max_pixels, localizer.query_side)  # reduced at decode
             res = (localizer.track(image, camera, motions.get(name)) if args.sequence
                    else localizer.localize(image, camera)).to_dict()
         except (InputError, MapFormatError) as e:  # one bad image must not abort a whole run; said on stderr

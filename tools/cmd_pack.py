@@ -185,6 +185,9 @@ def _pack(args: argparse.Namespace, out: Path, frames: list, cache: Path | None,
 
     if args.depth in ("triangulate", "fused"):
         from imloc.maps import depth as mapping
+        from imloc.maps.depth.pipeline import mapping_conf as with_working_side
+
+        mapping_conf = with_working_side(mapping_conf, settings.rgb_size if settings else None)
 
         # Contract (see docs/ARCHITECTURE.md, "Map format"): frames whose load_depth() gives estimated depth.
         estimated = mapping.triangulated_frames(
@@ -219,6 +222,8 @@ def _pack(args: argparse.Namespace, out: Path, frames: list, cache: Path | None,
             "depth": args.depth,
         },
     }
+    if "max_image_side" in mapping_conf:  # the size map images were matched at for their depth
+        meta["created"]["mapping"] = {"max_image_side": mapping_conf["max_image_side"]}
     common = dict(workers=args.workers, progress=not args.quiet, finalize=finalize, engine=engine)
     if budget is not None:
         return builder.pack_to_budget(frames, out, budget, meta=meta, depth_bits=args.depth_bits, **common)

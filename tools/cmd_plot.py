@@ -18,7 +18,7 @@ from imloc.maps.readers import read_dataset
 from imloc.tools.cmd_eval import add_dataset_arguments, evaluate_file
 from imloc.tools.outputs import add_force_argument, claim, dataset_paths
 
-PLOT_MODULES: list[str] = []
+PLOT_MODULES: list[str] = ["imloc.tools.plot_sweep"]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
