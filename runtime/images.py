@@ -52,7 +52,7 @@ def read_query(path: str | os.PathLike, camera: Camera | None = None,
 
 def _decode(path: Path, max_pixels: int, min_side: int | None) -> tuple[np.ndarray, int]:
     if not path.is_file():
-        what = "a folder, not an image file" if path.is_dir() else "not found"
+        what = "is a folder, not an image file" if path.is_dir() else "not found"
         raise InputError(f"query image {what}: {path}")
     if path.stat().st_size == 0:
         raise InputError(f"query image is an empty file: {path}")
