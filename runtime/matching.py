@@ -109,6 +109,11 @@ class MapImageSource:
         with self._lock:  # one file handle behind the reader: serialize reads
             return self.reader.rgb(index)
 
+    def check_rgb(self, index: int) -> None:
+        """MapFormatError when the stored RGB fails its checksum (checked without decoding it)."""
+        with self._lock:
+            self.reader.rgb_bytes(index)
+
     def rgb_digest(self, index: int) -> bytes | None:
         """The stored RGB's blob digest (what map-side features depend on; `feature_store`)."""
         with self._lock:

@@ -190,6 +190,11 @@ class TileSet:
             reader, j = self._at(i)
             return reader.depth(j)
 
+    def rgb_bytes(self, i: int) -> bytes:
+        with self._lock:
+            reader, j = self._at(i)
+            return reader.rgb_bytes(j)
+
     def rgb_digest(self, i: int) -> bytes:
         with self._lock:
             reader, j = self._at(i)

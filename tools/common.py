@@ -18,6 +18,12 @@ DATASET_FORMATS = (*FORMATS, "auto")  # what --format accepts: a reader, or dete
 RETRIEVAL = "retrieval"  # in a list of needed models: any retrieval model will do (the default one is exported)
 
 
+def check_limit(limit: int | None) -> None:
+    """`--limit N` (localize, benchmarks) must be at least 1: a slice [:-1] silently dropped the last query."""
+    if limit is not None and limit < 1:
+        raise InputError(f"--limit must be at least 1, got {limit}")
+
+
 def matcher_models(matcher: str) -> list[str]:
     """The graphs a matcher pipeline runs; InputError for an unknown pipeline."""
     from imloc.runtime.matching import DENSE_PIPELINES, PIPELINES
@@ -80,6 +86,8 @@ def ensure_map(path: Path, dataset: Path, fmt: str, split: str | None, preset: s
     path.parent.mkdir(parents=True, exist_ok=True)
     argv = ["pack", str(dataset), "--format", fmt, "--preset", preset, "--depth", depth,
             "--out", str(path), "--models", str(models)] + (["--split", split] if split else [])
+    if depth != "sensor":  # bench accuracy re-uses a triangulated map's per-image depth for the fused one
+        argv.append("--keep-cache")
     # A child process: the packer forks worker pools, which must not inherit this process's ORT threads
     # (nor torch's, after an export).
     done = subprocess.run([sys.executable, "-m", "imloc.tools.cli", *argv, *(["--quiet"] if quiet else [])],

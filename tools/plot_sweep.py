@@ -14,6 +14,8 @@ from pathlib import Path
 
 from imloc.core.atomic import atomic_path
 from imloc.core.errors import InputError
+from imloc.core.textio import read_text
+from imloc.tools.outputs import add_force_argument, claim
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -23,6 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--key", required=True, help="dotted config key the variants sweep, e.g. matching.max_size")
     p.add_argument("--xlabel", default=None, help="x axis label (default: the key)")
     p.add_argument("--out", type=Path, required=True, help="output PNG")
+    add_force_argument(p)
     p.set_defaults(func=run)
 
 
@@ -55,11 +58,16 @@ def run(args: argparse.Namespace) -> int:
 
     if args.out.suffix.lower() != ".png":
         raise InputError(f"--out must name a .png file, got {args.out}")
+    with claim([(args.out, "png", "--out")], [("ablation JSON", p) for p in args.ablations], force=args.force):
+        return plot_sweep(args, plt)
+
+
+def plot_sweep(args: argparse.Namespace, plt) -> int:
     fig, (ax_e, ax_t) = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
     for path in args.ablations:
         try:
-            report = json.loads(path.read_text())
-        except (OSError, ValueError) as e:
+            report = json.loads(read_text(path, "ablation JSON"))
+        except ValueError as e:
             raise InputError(f"cannot read ablation JSON {path}: {e}") from None
         xs, rel, secs = sweep_lines(report, args.key)
         if not xs:
@@ -75,7 +83,6 @@ def run(args: argparse.Namespace) -> int:
         ax.set_xlabel(args.xlabel or args.key)
         ax.grid(alpha=0.3)
     ax_e.legend(fontsize=7)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(args.out, suffix=".png") as tmp:
         fig.savefig(tmp, dpi=120, format="png")
     plt.close(fig)

@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 from imloc.core.errors import DatasetError, ImlocError
 from imloc.core.geometry import Camera, qvec_to_rotmat
+from imloc.core.textio import read_text
 from imloc.runtime.exif import displayed_size, exif_orientation
 from imloc.runtime.imagefile import read_displayed
 
@@ -107,7 +108,7 @@ def read_rgb_reduced(path: Path, min_side: int | None = None) -> tuple[np.ndarra
     still at least `min_side` (`imloc.runtime.imagefile`, the rule queries follow too)."""
     path = Path(path)
     if not path.is_file():
-        raise DatasetError(f"image {path} is missing")
+        raise DatasetError(f"image {path} is {'a folder, not an image file' if path.is_dir() else 'missing'}")
     bgr, r = read_displayed(path, min_side)
     if bgr is None:
         raise DatasetError(f"image {path} cannot be decoded")
@@ -120,7 +121,7 @@ def image_size(path: Path) -> tuple[int, int]:
 
     path = Path(path)
     if not path.is_file():
-        raise DatasetError(f"image {path} is missing")
+        raise DatasetError(f"image {path} is {'a folder, not an image file' if path.is_dir() else 'missing'}")
     try:
         with Image.open(path) as im:
             size = im.size
@@ -163,7 +164,7 @@ def read_name_list(path: Path, what: str) -> list[str]:
     if not path.is_file():
         raise DatasetError(f"{what} {path} not found")
     names = []
-    for line in path.read_text().splitlines():
+    for line in read_text(path, what, DatasetError).splitlines():
         line = line.strip()
         if line and not line.startswith("#"):
             names.append(line.split()[0])
@@ -236,9 +237,11 @@ def camera_from_fields(model: str, width: str, height: str, params: Sequence[str
         raise error(f"{where}: {e}") from None
 
 
-def numbered_fields(path: Path) -> Iterator[tuple[int, list[str]]]:
-    """(line number from 1, whitespace-split fields) of a text file's lines, blank and `#` comment lines skipped."""
-    for number, line in enumerate(Path(path).read_text().splitlines(), start=1):
+def numbered_fields(path: Path, what: str = "file", error: type[ImlocError] = DatasetError
+                    ) -> Iterator[tuple[int, list[str]]]:
+    """(line number from 1, whitespace-split fields) of a text file's lines, blank and `#` comment lines skipped;
+    read by `core.textio.read_text` (UTF-8, a BOM dropped; `error` naming `what` otherwise)."""
+    for number, line in enumerate(read_text(path, what, error).splitlines(), start=1):
         fields = line.split()
         if fields and not fields[0].startswith("#"):
             yield number, fields

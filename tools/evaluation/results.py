@@ -22,11 +22,11 @@ from imloc.maps.readers.base import camera_from_fields, numbered_fields, shift_p
 QUATERNION_TOLERANCE = 1e-3  # |norm - 1| allowed; hloc writes 15+ digits, so anything worse is a bug upstream
 
 
-def _lines(path: Path) -> Iterable[tuple[int, list[str]]]:
+def _lines(path: Path, what: str) -> Iterable[tuple[int, list[str]]]:
     path = Path(path)
-    if not path.is_file():
+    if not path.is_file() and not path.is_dir():
         raise InputError(f"{path} not found")
-    yield from numbered_fields(path)
+    yield from numbered_fields(path, what, InputError)
 
 
 class Results(dict):
@@ -42,7 +42,7 @@ def read_results(path: str | os.PathLike) -> Results:
     """Results file -> {name: (R 3x3, t (3,))}, in file order. Duplicate names are an error."""
     path = Path(path)
     poses = Results(path)
-    for number, fields in _lines(path):
+    for number, fields in _lines(path, "results file"):
         where = f"{path.name} line {number}"
         if len(fields) != 8:
             raise InputError(f"{where}: expected 'name qw qx qy qz tx ty tz' (8 fields), got {len(fields)}")
@@ -81,7 +81,7 @@ def read_query_list(path: str | os.PathLike) -> list[tuple[str, Camera]]:
     path = Path(path)
     out = []
     seen = set()
-    for number, fields in _lines(path):
+    for number, fields in _lines(path, "query list"):
         where = f"{path.name} line {number}"
         if len(fields) < 4:
             raise InputError(f"{where}: expected 'name MODEL width height params...'")
