@@ -11,18 +11,10 @@ import onnx
 import torch
 from imloc.core.digest import sha256_file
 from imloc.core.errors import ModelError
+from imloc.core.version import package_version
 from imloc.export.spec import ExportSpec
 
 OPSET = 17
-
-
-def package_version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("imloc-edge")
-    except PackageNotFoundError:
-        return "0+unknown"
 
 
 def provenance(weights_path: str | Path) -> dict:

@@ -116,8 +116,8 @@ def resize_depth(
     d = np.where(valid, d, np.nan)
     if (width, height) == (w0, h0):
         return np.nan_to_num(d, nan=0.0).astype(np.float32)
-    rows = _cell_index(h0, height)  # [height, ky]
-    cols = _cell_index(w0, width)  # [width, kx]
+    rows = cell_index(h0, height)  # [height, ky]
+    cols = cell_index(w0, width)  # [width, kx]
     cells = d[rows[:, :, None, None], cols[None, None, :, :]]  # [height, ky, width, kx]
     cells = cells.transpose(0, 2, 1, 3).reshape(height, width, -1)
     # Padding entries of short cells were set to index -1: mask them out of the cell.
@@ -138,7 +138,7 @@ def resize_depth(
     return np.where(ok, med, 0.0).astype(np.float32)
 
 
-def _cell_index(n_src: int, n_dst: int) -> np.ndarray:
+def cell_index(n_src: int, n_dst: int) -> np.ndarray:
     """Source indices per target cell [n_dst, k] (k = the largest cell), -1 where a cell is shorter."""
     edges = np.floor(np.arange(n_dst + 1) * n_src / n_dst).astype(np.int64)
     start, stop = edges[:-1], np.maximum(edges[1:], edges[:-1] + 1)

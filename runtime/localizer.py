@@ -12,8 +12,7 @@ from __future__ import annotations
 
 import os
 import threading
-import time
-from dataclasses import dataclass, field
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -26,14 +25,17 @@ from imloc.runtime import lifting as lifting_mod
 from imloc.runtime import search as search_mod
 from imloc.runtime import tiles as tiles_mod
 from imloc.runtime.manifest import read_manifest
-from imloc.runtime.matching import MapImageSource, Matches, build_matcher
-from imloc.runtime.models import OnnxModel, load_model
-from imloc.runtime.status import Status, Verdict
+from imloc.runtime.matching import MapImageSource, build_matcher
+from imloc.runtime.models import load_model
+from imloc.runtime.result import Prior, Result, StageTimer, inlier_spread, judge
+from imloc.runtime.rig import RigResult, localize_rig
+from imloc.runtime.sessions import OnnxModel
+from imloc.runtime.stages import Lifted, MapMatches
+from imloc.runtime.status import Status
+from imloc.runtime.tracking import Tracker, TrackResult
 
 if TYPE_CHECKING:
     from imloc.runtime.lightglue_adaptive import AdaptiveLightGlue
-    from imloc.runtime.rig import RigResult
-    from imloc.runtime.tracking import TrackResult
 
 default_conf = {
     "device": "auto",  # auto | cpu | cuda | tensorrt | openvino | coreml | directml
@@ -91,61 +93,6 @@ def final_loss_scale(source: str | None, settings: dict | None) -> float | None:
     full_size = settings.get("depth_size") is not None and settings.get("depth_size") == settings.get("rgb_size")
     return FINAL_LOSS_SCALE_BY_DEPTH.get((source, full_size))
 
-STAGES = ("retrieval", "decode", "matching", "lifting", "ransac", "total")
-
-
-@dataclass(frozen=True)
-class Prior:
-    """A position prior: only map images whose camera centre lies within `radius` metres are candidates."""
-
-    position: tuple[float, float, float]
-    radius: float
-
-    def __post_init__(self):
-        p = np.asarray(self.position, dtype=np.float64)
-        if p.shape != (3,) or not np.all(np.isfinite(p)):
-            raise InputError(f"prior position must be 3 finite numbers, got {self.position!r}")
-        if not (np.isfinite(self.radius) and self.radius > 0):
-            raise InputError(f"prior radius must be positive, got {self.radius!r}")
-
-
-@dataclass
-class Result(Verdict):
-    status: Status  # one of status.LOCALIZER_STATUSES (a str Enum: compare with the bare strings)
-    R: np.ndarray | None = None  # world-to-camera
-    t: np.ndarray | None = None
-    num_inliers: int = 0
-    inlier_ratio: float = 0.0
-    num_correspondences: int = 0
-    retrieved: list[tuple[str, float]] = field(default_factory=list)  # (map image name, score), best first
-    correspondences_per_image: dict[str, int] = field(default_factory=dict)
-    inliers_per_image: dict[str, int] = field(default_factory=dict)
-    times: dict[str, float] = field(default_factory=dict)  # seconds per stage, keys STAGES
-    message: str = ""
-    ransac_iterations: int = 0
-    correspondences: dict | None = field(default=None, repr=False)  # points2d, points3d, weights, camera
-    skipped: dict[str, str] = field(default_factory=dict)  # retrieved map images left out: name -> why (corrupt)
-
-    def to_dict(self) -> dict:
-        d = {
-            "status": str(self.status),
-            "message": self.message,
-            "R": None if self.R is None else np.asarray(self.R).tolist(),
-            "t": None if self.t is None else np.asarray(self.t).tolist(),
-            "center": None if self.R is None else self.center.tolist(),
-            "num_inliers": int(self.num_inliers),
-            "inlier_ratio": float(self.inlier_ratio),
-            "num_correspondences": int(self.num_correspondences),
-            "ransac_iterations": int(self.ransac_iterations),
-            "retrieved": [[n, float(s)] for n, s in self.retrieved],
-            "correspondences_per_image": self.correspondences_per_image,
-            "inliers_per_image": self.inliers_per_image,
-            "times": {k: float(v) for k, v in self.times.items()},
-            "skipped_map_images": dict(self.skipped),
-        }
-        return d
-
-
 class Localizer:
     """Localize query images against one map with one models folder. Safe to share between threads.
 
@@ -182,7 +129,7 @@ class Localizer:
             {"max_reproj_error": rconf["max_reproj_error"], "seed": self.conf["seed"], **rconf["options"]})
         self._init_retrieval()
         self._init_matcher()
-        self._tracker = None  # the stream `track` continues (start_tracking)
+        self.tracker: Tracker | None = None  # the stream `track` continues (start_tracking)
 
     # -- set-up ----------------------------------------------------------------------------------------
     def _load(self, name: str) -> OnnxModel | AdaptiveLightGlue:
@@ -264,94 +211,38 @@ class Localizer:
     def cache_bytes(self) -> dict[str, int]:
         return {"map_features": self.matcher.cache_bytes(), "depth": self.maps.depth_cache_bytes()}
 
-    # -- one query -------------------------------------------------------------------------------------
+    # -- one query: a driver over the stages ----------------------------------------------------------
     def localize(self, image: np.ndarray | str | os.PathLike, camera: Camera, prior: Prior | None = None) -> Result:
-        times = dict.fromkeys(STAGES, 0.0)
-        t_start = time.perf_counter()
+        """World-to-camera pose of one query image (a uint8 RGB array, or a file) seen by `camera` (the image's
+        intrinsics, at its size as given); `prior` restricts retrieval to the map images it reaches."""
+        timer = StageTimer()
         image, camera = self.prepare(image, camera)
-
-        t0 = time.perf_counter()
-        retrieved = self._retrieve(image, prior)
-        times["retrieval"] = time.perf_counter() - t0
+        with timer.stage("retrieval"):
+            retrieved = self.retrieve(image, prior)
         if not retrieved:
-            times["total"] = time.perf_counter() - t_start
-            return Result(Status.NO_RETRIEVAL_MATCH, times=times,
+            return Result(Status.NO_RETRIEVAL_MATCH, times=timer.done(),
                           message="no map image within the prior" if prior else "no map image retrieved")
-
-        t0 = time.perf_counter()
-        indices, skipped = self._readable([i for i, _ in retrieved])
-        depths = {i: self.maps.depth(i) for i in indices}
-        times["decode"] = time.perf_counter() - t0
-
-        t0 = time.perf_counter()
-        matches, decode_s = self._match(image, indices)
-        times["decode"] += decode_s
-        times["matching"] = time.perf_counter() - t0 - decode_s
-
-        t0 = time.perf_counter()
-        p2d, p3d, w, owner = self._lift(indices, matches, depths)
-        times["lifting"] = time.perf_counter() - t0
-        per_image = {self.names[i]: int((owner == k).sum()) for k, i in enumerate(indices)}
-        base = {"retrieved": [(self.names[i], s) for i, s in retrieved], "correspondences_per_image": per_image,
-                "num_correspondences": len(p2d), "skipped": skipped}
-        if len(p2d) < max(4, self.conf["min_correspondences"]):
-            times["total"] = time.perf_counter() - t_start
-            return Result(Status.TOO_FEW_MATCHES, times=times, message=f"{len(p2d)} lifted correspondences", **base)
-
+        found = self.match(image, [i for i, _ in retrieved], timer)
+        with timer.stage("lifting"):
+            lifted = self.lift(found)
+        base = {"retrieved": [(self.names[i], s) for i, s in retrieved], "skipped": found.skipped,
+                "correspondences_per_image": lifted.per_image(self.names), "num_correspondences": len(lifted)}
+        if self.too_few(len(lifted)):
+            return Result(Status.TOO_FEW_MATCHES, times=timer.done(), message=f"{len(lifted)} lifted correspondences",
+                          **base)
         if self.conf["keep_correspondences"]:
-            base["correspondences"] = {"points2d": p2d, "points3d": p3d, "weights": w, "camera": camera}
-        t0 = time.perf_counter()
-        pose = self._estimate(p2d, p3d, w, camera)
-        times["ransac"] = time.perf_counter() - t0
-        times["total"] = time.perf_counter() - t_start
-        inliers = np.asarray(pose.inliers, dtype=bool) if pose.inliers is not None else np.zeros(len(p2d), bool)
-        n_in = int(inliers.sum())
-        ratio = n_in / len(p2d)
-        status, message = self.verdict(pose.status, n_in, len(p2d),
-                                       lambda: (inlier_spread(p2d[inliers], camera.width, camera.height), "the image"))
-        return Result(status, R=pose.R, t=pose.t, num_inliers=n_in, inlier_ratio=ratio, times=times, message=message,
-                      inliers_per_image={self.names[i]: int(inliers[owner == k].sum()) for k, i in enumerate(indices)},
+            base["correspondences"] = {"points2d": lifted.points2d, "points3d": lifted.points3d,
+                                       "weights": lifted.weights, "camera": camera}
+        with timer.stage("ransac"):
+            pose = self.estimate(lifted, camera)
+        times = timer.done()
+        status, message, inliers = self.judge(pose, lifted, camera)
+        return Result(status, R=pose.R, t=pose.t, num_inliers=int(inliers.sum()),
+                      inlier_ratio=int(inliers.sum()) / len(lifted), times=times, message=message,
+                      inliers_per_image=lifted.per_image(self.names, inliers),
                       ransac_iterations=int(getattr(pose, "num_iterations", 0) or 0), **base)
 
-    def verdict(self, pose_status: str, num_inliers: int, num_correspondences: int, spread) -> tuple[Status, str]:
-        """(status, message) of a pose with this support: the pose's own status (too_few_correspondences reads
-        too_few_matches), else low_inlier_support below min_inliers / min_inlier_ratio, or when `spread()` ->
-        (fraction, what) is below min_inlier_spread. `spread` is called only for a pose that passed the rest."""
-        status = Status(pose_status) if pose_status != Status.TOO_FEW_CORRESPONDENCES else Status.TOO_FEW_MATCHES
-        ratio = num_inliers / max(num_correspondences, 1)
-        if status != Status.OK:
-            return status, ""
-        if num_inliers < self.conf["min_inliers"] or ratio < self.conf["min_inlier_ratio"]:
-            return Status.LOW_INLIER_SUPPORT, (f"{num_inliers} inliers ({ratio:.1%}) < min_inliers "
-                                               f"{self.conf['min_inliers']} or min_inlier_ratio "
-                                               f"{self.conf['min_inlier_ratio']:.1%}")
-        fraction, what = spread()
-        if fraction < self.conf["min_inlier_spread"]:
-            return Status.LOW_INLIER_SUPPORT, f"inliers cover {fraction:.1%} of {what} (< min_inlier_spread)"
-        return status, ""
-
-    def _readable(self, indices: list[int]) -> tuple[list[int], dict[str, str]]:
-        """The map images of `indices` whose depth decodes and whose RGB passes its checksum (unless its features
-        are cached), and {name: why} of the others: a corrupt blob costs only the queries that retrieve it."""
-        ok, skipped = [], {}
-        for i in indices:
-            try:
-                self.maps.depth(i)
-                if not self.matcher.is_cached(i):
-                    self.maps.check_rgb(i)
-                ok.append(i)
-            except MapFormatError as e:
-                skipped[self.names[i]] = str(e)
-        return ok, skipped
-
-    def _match(self, image: np.ndarray, indices: list[int]) -> tuple[list[Matches], float]:
-        """Matches of the (prepared) query image against map images `indices`, in order, and the seconds spent
-        decoding the map RGB images whose features are not cached."""
-        t0 = time.perf_counter()
-        rgbs = self.matcher.prefetch(indices)
-        decode_s = time.perf_counter() - t0
-        return self.matcher.match_many(self.matcher.extract_query(image), indices, rgbs), decode_s
-
+    # -- the stages ----------------------------------------------------------------------------------
     @property
     def query_side(self) -> int:
         """Longest side queries are brought to: the matcher's working size (where its pixel thresholds hold). Readers
@@ -369,13 +260,15 @@ class Localizer:
         images_mod.check_camera(camera, image)
         return images_mod.resize_with_camera(image, camera, *self.matcher.query_size(image.shape[1], image.shape[0]))
 
-    def _retrieve(self, image: np.ndarray, prior: Prior | None) -> list[tuple[int, float]]:
+    def retrieve(self, image: np.ndarray, prior: Prior | None = None) -> list[tuple[int, float]]:
+        """[(map image index, score)] of the top-K map images for a prepared query, best first; with `prior`, only
+        among those whose camera centre it reaches (a tile set opens only the tiles it touches)."""
         from imloc.runtime.retrieval import pose_prior_mask, retrieve
 
         candidates = None
         if prior is not None:
             if not isinstance(prior, Prior):
-                raise InputError(f"prior must be an imloc.runtime.localizer.Prior, got {type(prior).__name__}")
+                raise InputError(f"prior must be an imloc.runtime.result.Prior, got {type(prior).__name__}")
             if self.tiles is not None:  # only the tiles the radius touches are opened
                 rows, descs = self.tiles.prior_candidates(self.retrieval_model, prior.position, prior.radius)
                 if not len(rows):
@@ -389,11 +282,32 @@ class Localizer:
         idx, scores = self._search().search(q, int(self.conf["retrieval"]["topk"]), candidates)
         return [(int(i), float(s)) for i, s in zip(idx, scores)]
 
-    def _lift(self, indices: list[int], matches: list[Matches], depths: dict[int, np.ndarray]):
+    def match(self, image: np.ndarray, indices: list[int], timer: StageTimer | None = None,
+              guide: Callable[[int, dict], dict] | None = None) -> MapMatches:
+        """Matches of a prepared query image against map images `indices`, in order. A map image whose blobs fail
+        their checksum is left out (`skipped`): it costs only the queries that retrieve it. `timer` gets the decode
+        (depth, and the RGB of images whose features are not cached) and matching seconds. `guide(index, query)`:
+        the query's features to match against that map image (a tracker keeps the keypoints of its footprint)."""
+        timer = timer or StageTimer()
+        with timer.stage("decode"):
+            indices, skipped = self._readable(indices)
+            rgbs = self.matcher.prefetch(indices)
+        with timer.stage("matching"):
+            query = self.matcher.extract_query(image)
+            if guide is None:
+                matches = self.matcher.match_many(query, indices, rgbs)
+            else:
+                matches = [self.matcher.match(guide(i, query), i, rgbs.get(i)) for i in indices]
+        return MapMatches(indices, matches, skipped)
+
+    def lift(self, found: MapMatches) -> Lifted:
+        """The 2D-3D correspondences of `found`: each match's map pixel through that image's stored depth to a world
+        point (bilinear; on the depth grid, nearest), matches without valid depth dropped."""
         p2d, p3d, w, owner = [], [], [], []
         nearest = {**self.conf["lifting"], "interpolation": "nearest"}
-        for k, (i, m) in enumerate(zip(indices, matches)):
-            if len(m) == 0 or depths[i] is None:
+        for k, (i, m) in enumerate(zip(found.indices, found.matches)):
+            depth = self.maps.depth(i)
+            if len(m) == 0 or depth is None:
                 continue
             im = self.reader.images[i]
             rgb_cam, depth_cam = self.reader.rgb_camera(i), self.reader.depth_camera(i)
@@ -401,31 +315,61 @@ class Localizer:
             valid = np.zeros(len(m), bool)
             for grid, conf in ((~m.on_map_grid, self.conf["lifting"]), (m.on_map_grid, nearest)):
                 if grid.any():
-                    pts[grid], valid[grid] = lifting_mod.lift(m.map_xy[grid], depths[i], rgb_cam, depth_cam,
-                                                              im.R, im.t, conf)
+                    pts[grid], valid[grid] = lifting_mod.lift(m.map_xy[grid], depth, rgb_cam, depth_cam, im.R, im.t,
+                                                              conf)
             p2d.append(m.query_xy[valid])
             p3d.append(pts[valid])
             w.append(m.confidence[valid])
             owner.append(np.full(int(valid.sum()), k))
         if not p2d:
-            return np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0), np.zeros(0, int)
-        return (np.concatenate(p2d).astype(np.float64), np.concatenate(p3d), np.concatenate(w).astype(np.float64),
-                np.concatenate(owner))
+            return Lifted.empty(found.indices)
+        return Lifted(np.concatenate(p2d).astype(np.float64), np.concatenate(p3d),
+                      np.concatenate(w).astype(np.float64), np.concatenate(owner), found.indices)
 
-    def _estimate(self, p2d: np.ndarray, p3d: np.ndarray, w: np.ndarray, camera: Camera):
+    def too_few(self, num_correspondences: int) -> bool:
+        """Whether a query has too few lifted correspondences to estimate a pose from (`too_few_matches`)."""
+        return num_correspondences < max(4, self.conf["min_correspondences"])
+
+    def estimate(self, lifted: Lifted, camera: Camera, options=None, initial_pose=None):
+        """The LO-RANSAC pose of `lifted` seen by the prepared `camera` (`runtime.pose.estimate_absolute_pose`, the
+        Localizer's options unless `options`; `initial_pose` seeds the loop)."""
         from imloc.runtime.pose import estimate_absolute_pose
 
-        if camera.has_distortion:  # the solvers are pinhole: undistort the query points once
-            p2d, camera = camera.undistort_points(p2d), camera.without_distortion()
-        return estimate_absolute_pose(p2d, p3d, camera, w, self.ransac_options, backend=self.conf["ransac"]["backend"])
+        return estimate_absolute_pose(lifted.points2d, lifted.points3d, camera, lifted.weights,
+                                      options or self.ransac_options, backend=self.conf["ransac"]["backend"],
+                                      initial_pose=initial_pose)
 
-    # -- camera rigs and streams (imloc.runtime.rig, imloc.runtime.tracking) -----------------------------
+    def judge(self, pose, lifted: Lifted, camera: Camera) -> tuple[Status, str, np.ndarray]:
+        """(status, message, inlier mask [N]) of a pose estimated from `lifted` in the prepared `camera`'s image:
+        `result.judge` with this Localizer's thresholds and the inliers' spread over the image."""
+        inliers = np.asarray(pose.inliers, dtype=bool) if pose.inliers is not None else np.zeros(len(lifted), bool)
+        status, message = self.verdict(pose.status, int(inliers.sum()), len(lifted), lambda: (
+            inlier_spread(lifted.points2d[inliers], camera.width, camera.height), "the image"))
+        return status, message, inliers
+
+    def verdict(self, pose_status: str, num_inliers: int, num_correspondences: int, spread) -> tuple[Status, str]:
+        """`result.judge` with this Localizer's thresholds (drivers whose spread is not one image's: rigs)."""
+        return judge(self.conf, pose_status, num_inliers, num_correspondences, spread)
+
+    def _readable(self, indices: list[int]) -> tuple[list[int], dict[str, str]]:
+        """The map images of `indices` whose depth decodes and whose RGB passes its checksum (unless its features
+        are cached), and {name: why} of the others: a corrupt blob costs only the queries that retrieve it."""
+        ok, skipped = [], {}
+        for i in indices:
+            try:
+                self.maps.depth(i)
+                if not self.matcher.is_cached(i):
+                    self.maps.check_rgb(i)
+                ok.append(i)
+            except MapFormatError as e:
+                skipped[self.names[i]] = str(e)
+        return ok, skipped
+
+    # -- camera rigs and streams: drivers over the same stages (imloc.runtime.rig, imloc.runtime.tracking) ---
     def localize_rig(self, images: list, cameras: list[Camera], rig_from_cameras: list,
                      prior: Prior | None = None) -> RigResult:
         """World-to-rig pose of one rig exposure: images [C], cameras [C], rig_from_cameras [C] (4x4 or (R, t),
         camera -> rig); one generalized LO-RANSAC over every camera's correspondences (`imloc.runtime.rig`)."""
-        from imloc.runtime.rig import localize_rig
-
         return localize_rig(self, images, cameras, rig_from_cameras, prior)
 
     def track(self, image: np.ndarray | str | os.PathLike, camera: Camera, motion=None) -> TrackResult:
@@ -433,16 +377,14 @@ class Localizer:
         the previous one (and `motion`, this camera from the previous one: 4x4 or (R, t), e.g. from VIO), no
         retrieval; global localization when there is no previous pose or tracking is lost (`imloc.runtime.tracking`).
         One stream per Localizer (not thread-safe across streams); `start_tracking()` starts a new one."""
-        if self._tracker is None:
+        if self.tracker is None:
             self.start_tracking()
-        return self._tracker.track(image, camera, motion)
+        return self.tracker.track(image, camera, motion)
 
     def start_tracking(self, conf: dict | None = None) -> None:
         """Start a new stream (the next `track` localizes globally), with tracking options `conf`
         (`imloc.runtime.tracking.default_conf`, merged strictly)."""
-        from imloc.runtime.tracking import Tracker
-
-        self._tracker = Tracker(self, conf)
+        self.tracker = Tracker(self, conf)
 
 
 PRECISIONS = ("fp32", "int8", "fp16")
@@ -463,12 +405,3 @@ def precision_variant(manifest: dict, name: str, precision: str, models_dir: str
             return other
     raise ModelError(f"models folder {models_dir} has no {precision} graph of {name!r}; make one with "
                      f"`imloc export {name} {PRECISION_FLAGS[precision]} --out {models_dir}` (or set precision fp32)")
-
-
-def inlier_spread(xy: np.ndarray, width: int, height: int) -> float:
-    """min over x and y of the 10-90 % percentile range of `xy [N, 2]`, as a fraction of the image side."""
-    if len(xy) < 2:
-        return 0.0
-    lo, hi = np.percentile(xy, [10, 90], axis=0)
-    return float(min((hi[0] - lo[0]) / width, (hi[1] - lo[1]) / height))
-

@@ -15,18 +15,16 @@ matrix or an (R [3, 3], t [3]) pair; the pose solver wants its inverse, camera_f
 from __future__ import annotations
 
 import os
-import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, NamedTuple
+from dataclasses import dataclass, field, replace
+from typing import NamedTuple
 
 import numpy as np
 from imloc.core.errors import InputError
 from imloc.core.geometry import Camera
-from imloc.runtime.status import Status, Verdict
-
-if TYPE_CHECKING:
-    from imloc.runtime.localizer import Localizer, Prior
+from imloc.runtime.result import Outcome, Prior, StageTimer, inlier_spread
+from imloc.runtime.stages import Lifted, Stages
+from imloc.runtime.status import Status
 
 RIGID_TOLERANCE = 1e-6  # |R R^T - I| and |det R - 1|: calibration files carry ~1e-9 of rounding
 MAX_CAMERAS = 16
@@ -84,18 +82,11 @@ def check_rig(images: Sequence, cameras: Sequence, rig_from_cameras: Sequence) -
 
 
 class _CameraSet(NamedTuple):
-    """One camera's lifted correspondences: p2d [N, 2] in the prepared image, p3d [N, 3], w [N], owner [N] (index
-    into `indices`, the map images it matched), and the pinhole points/camera the solver gets."""
+    """One camera's lifted correspondences (points in its prepared image) and that image's camera."""
 
     k: int
     camera: Camera
-    p2d: np.ndarray
-    p3d: np.ndarray
-    w: np.ndarray
-    owner: np.ndarray
-    indices: list[int]
-    p2d_solver: np.ndarray
-    camera_solver: Camera
+    lifted: Lifted
 
 
 @dataclass
@@ -123,136 +114,111 @@ class CameraEvidence:
 
 
 @dataclass
-class RigResult(Verdict):
-    """Outcome of a rig query. `R`, `t`: world-to-rig (x_rig = R X + t); only `status == "ok"` is a localization."""
+class RigResult(Outcome):
+    """Outcome of a rig query. `R`, `t`: world-to-rig (x_rig = R X + t); `retrieved` merges the cameras' lists (best
+    score per map image); `times` sums the cameras' stages; only `status == "ok"` is a localization."""
 
-    status: Status
-    R: np.ndarray | None = None
-    t: np.ndarray | None = None
-    num_inliers: int = 0
-    inlier_ratio: float = 0.0
-    num_correspondences: int = 0
-    retrieved: list[tuple[str, float]] = field(default_factory=list)  # merged over cameras, best first
     cameras: list[CameraEvidence] = field(default_factory=list)
-    times: dict[str, float] = field(default_factory=dict)  # seconds per stage summed over cameras, keys STAGES
-    message: str = ""
-    ransac_iterations: int = 0
     solver: str = ""  # gp3p (several cameras with correspondences) | p3p (one)
 
     def to_dict(self) -> dict:
-        return {
-            "status": str(self.status), "message": self.message,
-            "R": None if self.R is None else np.asarray(self.R).tolist(),
-            "t": None if self.t is None else np.asarray(self.t).tolist(),
-            "center": None if self.R is None else self.center.tolist(),
-            "num_inliers": int(self.num_inliers), "inlier_ratio": float(self.inlier_ratio),
-            "num_correspondences": int(self.num_correspondences), "ransac_iterations": int(self.ransac_iterations),
-            "solver": self.solver, "retrieved": [[n, float(s)] for n, s in self.retrieved],
-            "cameras": [c.to_dict() for c in self.cameras], "times": {k: float(v) for k, v in self.times.items()},
-        }
+        return super().to_dict() | {"solver": self.solver, "cameras": [c.to_dict() for c in self.cameras]}
 
 
-def match_images(loc: Localizer, image: np.ndarray, indices: list[int]) -> tuple[list, dict, dict[str, float]]:
-    """`Localizer._match` of a prepared image against map images `indices` with their depths:
-    (matches, depths by index, {"decode": s, "matching": s})."""
-    t0 = time.perf_counter()
-    depths = {i: loc.maps.depth(i) for i in indices}
-    t1 = time.perf_counter()
-    matches, decode_s = loc._match(image, indices)
-    return matches, depths, {"decode": t1 - t0 + decode_s, "matching": time.perf_counter() - t1 - decode_s}
-
-
-def localize_rig(loc: Localizer, images: Sequence, cameras: Sequence[Camera], rig_from_cameras: Sequence,
+def localize_rig(loc: Stages, images: Sequence, cameras: Sequence[Camera], rig_from_cameras: Sequence,
                  prior: Prior | None = None) -> RigResult:
     """World-to-rig pose of images [C] (H x W x 3 arrays or paths) seen by cameras [C] with calibration
-    rig_from_cameras [C] (4x4 or (R, t)). The prior, if any, restricts every camera's retrieval."""
-    from imloc.runtime.localizer import STAGES, inlier_spread
-
+    rig_from_cameras [C] (4x4 or (R, t)), over the Localizer's stages. The prior, if any, restricts every camera's
+    retrieval."""
     cam_from_rig = check_rig(images, cameras, rig_from_cameras)
-    times = dict.fromkeys(STAGES, 0.0)
-    t_start = time.perf_counter()
+    timer = StageTimer()
     evidence = [CameraEvidence(k) for k in range(len(images))]
-    per_cam: list[_CameraSet] = []
-    merged: dict[int, float] = {}
-    for k, (image, camera) in enumerate(zip(images, cameras)):
-        try:
-            image, camera = loc.prepare(image, camera)
-        except InputError as e:
-            raise InputError(f"rig camera {k}: {e}") from None
-        t0 = time.perf_counter()
-        retrieved = loc._retrieve(image, prior)
-        times["retrieval"] += time.perf_counter() - t0
-        evidence[k].retrieved = [(loc.names[i], s) for i, s in retrieved]
-        for i, s in retrieved:
-            merged[i] = max(s, merged.get(i, -np.inf))
-        if not retrieved:
-            continue
-        indices = [i for i, _ in retrieved]
-        matches, depths, stage = match_images(loc, image, indices)
-        for key, v in stage.items():
-            times[key] += v
-        t0 = time.perf_counter()
-        p2d, p3d, w, owner = loc._lift(indices, matches, depths)
-        times["lifting"] += time.perf_counter() - t0
-        evidence[k].num_correspondences = len(p2d)
-        evidence[k].correspondences_per_image = {loc.names[i]: int((owner == j).sum()) for j, i in enumerate(indices)}
-        if camera.has_distortion:  # the solvers are pinhole: undistort the query points once
-            p2d_solver, camera_solver = camera.undistort_points(p2d), camera.without_distortion()
-        else:
-            p2d_solver, camera_solver = p2d, camera
-        per_cam.append(_CameraSet(k, camera, p2d, p3d, w, owner, indices, p2d_solver, camera_solver))
-
+    per_cam, merged = _camera_sets(loc, images, cameras, prior, timer, evidence)
     retrieved_all = sorted(((loc.names[i], s) for i, s in merged.items()), key=lambda x: -x[1])
-    n_total = sum(len(c.p2d) for c in per_cam)
+    n_total = sum(len(c.lifted) for c in per_cam)
     base = {"retrieved": retrieved_all, "cameras": evidence, "num_correspondences": n_total}
     if not merged:
-        times["total"] = time.perf_counter() - t_start
-        return RigResult(Status.NO_RETRIEVAL_MATCH, times=times, **base,
+        return RigResult(Status.NO_RETRIEVAL_MATCH, times=timer.done(), **base,
                          message="no map image within the prior" if prior else "no map image retrieved")
-    if n_total < max(4, loc.conf["min_correspondences"]):
-        times["total"] = time.perf_counter() - t_start
-        return RigResult(Status.TOO_FEW_MATCHES, times=times, message=f"{n_total} lifted correspondences", **base)
-
-    active = [c for c in per_cam if len(c.p2d)]
-    t0 = time.perf_counter()
-    if len(active) == 1:  # P3P on the one camera, composed with its calibration
-        c = active[0]
-        pose = loc._estimate(c.p2d_solver, c.p3d, c.w, c.camera_solver)
-        if pose.R is not None:
-            Rk, tk = cam_from_rig[c.k]
-            pose.R, pose.t = Rk.T @ pose.R, Rk.T @ (pose.t - tk)
-        solver = "p3p"
-    else:
-        from dataclasses import replace
-
-        from imloc.runtime.pose import estimate_generalized_absolute_pose
-
-        opt = loc.ransac_options
-        opt = replace(opt, max_iterations=max(opt.min_iterations, int(opt.max_iterations * GP3P_ITERATION_SHARE)))
-        pose = estimate_generalized_absolute_pose(
-            [c.p2d_solver for c in active], [c.p3d for c in active], [c.camera_solver for c in active],
-            [cam_from_rig[c.k] for c in active], [c.w for c in active], opt, backend=loc.conf["ransac"]["backend"])
-        solver = "gp3p"
-    times["ransac"] = time.perf_counter() - t0
+    if loc.too_few(n_total):
+        return RigResult(Status.TOO_FEW_MATCHES, times=timer.done(), message=f"{n_total} lifted correspondences",
+                         **base)
+    active = [c for c in per_cam if len(c.lifted)]
+    with timer.stage("ransac"):
+        pose, solver = _rig_pose(loc, active, cam_from_rig)
     inliers = np.asarray(pose.inliers, dtype=bool) if pose.inliers is not None else np.zeros(n_total, bool)
-    offset, spreads = 0, []
-    for c in active:  # the solver's inliers are over the active cameras' points, in order
-        inl = inliers[offset: offset + len(c.p2d)]
-        offset += len(c.p2d)
-        ev = evidence[c.k]
-        ev.num_inliers = int(inl.sum())
-        ev.inliers_per_image = {loc.names[i]: int(inl[c.owner == j].sum()) for j, i in enumerate(c.indices)}
-        ev.inlier_spread = inlier_spread(c.p2d[inl], c.camera.width, c.camera.height)
-        spreads.append(ev.inlier_spread)
+    spreads = _camera_inliers(loc, active, inliers, evidence)
     if pose.R is not None:
         for k, ev in enumerate(evidence):
             Rk, tk = cam_from_rig[k]
             ev.R, ev.t = Rk @ pose.R, Rk @ pose.t + tk
     n_in = int(inliers.sum())
-    ratio = n_in / n_total
     # one camera with well spread inliers fixes the rig; inliers huddled in every camera do not
     status, message = loc.verdict(pose.status, n_in, n_total,
                                   lambda: (max(spreads, default=0.0), "the best-spread camera's image"))
-    times["total"] = time.perf_counter() - t_start
-    return RigResult(status, R=pose.R, t=pose.t, num_inliers=n_in, inlier_ratio=ratio, times=times, message=message,
-                     ransac_iterations=int(getattr(pose, "num_iterations", 0) or 0), solver=solver, **base)
+    return RigResult(status, R=pose.R, t=pose.t, num_inliers=n_in, inlier_ratio=n_in / n_total, times=timer.done(),
+                     message=message, ransac_iterations=int(getattr(pose, "num_iterations", 0) or 0), solver=solver,
+                     **base)
+
+
+def _camera_sets(loc: Stages, images: Sequence, cameras: Sequence[Camera], prior: Prior | None,
+                 timer: StageTimer, evidence: list[CameraEvidence]) -> tuple[list[_CameraSet], dict[int, float]]:
+    """Each camera prepared, retrieved, matched and lifted: ([_CameraSet] of the cameras that retrieved something,
+    {map image: best score over the cameras})."""
+    per_cam, merged = [], {}
+    for k, (image, camera) in enumerate(zip(images, cameras)):
+        try:
+            image, camera = loc.prepare(image, camera)
+        except InputError as e:
+            raise InputError(f"rig camera {k}: {e}") from None
+        with timer.stage("retrieval"):
+            retrieved = loc.retrieve(image, prior)
+        evidence[k].retrieved = [(loc.names[i], s) for i, s in retrieved]
+        for i, s in retrieved:
+            merged[i] = max(s, merged.get(i, -np.inf))
+        if not retrieved:
+            continue
+        found = loc.match(image, [i for i, _ in retrieved], timer)
+        with timer.stage("lifting"):
+            lifted = loc.lift(found)
+        evidence[k].num_correspondences = len(lifted)
+        evidence[k].correspondences_per_image = lifted.per_image(loc.names)
+        per_cam.append(_CameraSet(k, camera, lifted))
+    return per_cam, merged
+
+
+def _rig_pose(loc: Stages, active: list[_CameraSet], cam_from_rig: list):
+    """(world-to-rig pose, solver): P3P through the calibration when one camera has correspondences, else one
+    generalized LO-RANSAC over all of them, its samples bounded by GP3P_ITERATION_SHARE."""
+    if len(active) == 1:
+        c = active[0]
+        pose = loc.estimate(c.lifted, c.camera)
+        if pose.R is not None:
+            Rk, tk = cam_from_rig[c.k]
+            pose.R, pose.t = Rk.T @ pose.R, Rk.T @ (pose.t - tk)
+        return pose, "p3p"
+    from imloc.runtime.pose import estimate_generalized_absolute_pose
+
+    opt = loc.ransac_options
+    opt = replace(opt, max_iterations=max(opt.min_iterations, int(opt.max_iterations * GP3P_ITERATION_SHARE)))
+    pose = estimate_generalized_absolute_pose(
+        [c.lifted.points2d for c in active], [c.lifted.points3d for c in active], [c.camera for c in active],
+        [cam_from_rig[c.k] for c in active], [c.lifted.weights for c in active], opt,
+        backend=loc.conf["ransac"]["backend"])
+    return pose, "gp3p"
+
+
+def _camera_inliers(loc: Stages, active: list[_CameraSet], inliers: np.ndarray,
+                    evidence: list[CameraEvidence]) -> list[float]:
+    """Each active camera's inliers into its evidence (the solver's inliers run over their points, in order);
+    returns their inlier spreads."""
+    offset, spreads = 0, []
+    for c in active:
+        inl = inliers[offset: offset + len(c.lifted)]
+        offset += len(c.lifted)
+        ev = evidence[c.k]
+        ev.num_inliers = int(inl.sum())
+        ev.inliers_per_image = c.lifted.per_image(loc.names, inl)
+        ev.inlier_spread = inlier_spread(c.lifted.points2d[inl], c.camera.width, c.camera.height)
+        spreads.append(ev.inlier_spread)
+    return spreads

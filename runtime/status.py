@@ -26,19 +26,3 @@ class Status(str, Enum):
 POSE_STATUSES = (Status.OK, Status.TOO_FEW_CORRESPONDENCES, Status.DEGENERATE, Status.NO_CONSENSUS)
 LOCALIZER_STATUSES = (Status.OK, Status.NO_RETRIEVAL_MATCH, Status.TOO_FEW_MATCHES, Status.DEGENERATE,
                       Status.NO_CONSENSUS, Status.LOW_INLIER_SUPPORT)
-
-
-class Verdict:
-    """What a localization result answers from its `status`, `R` and `t` (world-to-camera, or world-to-rig):
-    shared by the single-camera and the rig results."""
-
-    @property
-    def success(self) -> bool:
-        return self.status == Status.OK
-
-    @property
-    def center(self):
-        """Camera (or rig) centre in world coordinates, [3]; None without a pose."""
-        from imloc.core.geometry import camera_center
-
-        return None if self.R is None else camera_center(self.R, self.t)

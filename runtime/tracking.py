@@ -13,21 +13,19 @@ prediction by more than max_motion_error_m / max_motion_error_deg: the frame is 
 from __future__ import annotations
 
 import os
-import time
-from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from imloc.core.config import merge_conf
 from imloc.core.geometry import Camera, pose_errors
 from imloc.runtime import lifting as lifting_mod
-from imloc.runtime.localizer import Result, inlier_spread
 from imloc.runtime.matching import SparseMatcher
-from imloc.runtime.rig import match_images, rigid_pair
+from imloc.runtime.result import Result, StageTimer
+from imloc.runtime.rig import rigid_pair
+from imloc.runtime.stages import Lifted, Stages
 from imloc.runtime.status import Status
 
-if TYPE_CHECKING:
-    from imloc.runtime.localizer import Localizer
+TRACK_STAGES = ("selection", "retrieval", "decode", "matching", "lifting", "ransac")
 
 default_conf = {
     # map images matched per tracked frame (global localization matches retrieval.topk = 5); 7-Scenes s25 micro, every
@@ -72,7 +70,7 @@ def compose_motion(R: np.ndarray, t: np.ndarray, motion) -> tuple[np.ndarray, np
 class Tracker:
     """The state of one stream: the previous world-to-camera pose (None: localize the next frame globally)."""
 
-    def __init__(self, localizer: Localizer, conf: dict | None = None):
+    def __init__(self, localizer: Stages, conf: dict | None = None):
         self.loc = localizer
         self.conf = merge_conf(default_conf, conf, "tracking", name="tracking")
         if self.conf["pose"] not in ("lo", "ransac"):
@@ -133,101 +131,92 @@ class Tracker:
                  if ov[i] >= self.conf["min_overlap"]]
         return [(i, float(ov[i])) for i in order], boxes[order]
 
-    def _match(self, image: np.ndarray, camera: Camera, indices: list[int], boxes: np.ndarray):
-        """`rig.match_images`, each map image matched only by the query keypoints in its footprint."""
+    def _guide(self, camera: Camera, indices: list[int], boxes: np.ndarray):
+        """`Localizer.match`'s guide: each map image matched only by the query keypoints inside its predicted footprint
+        (None: every keypoint, for matchers that do not select query rows by "valid" before matching, LightGlue)."""
         margin = float(self.conf["guide_margin"])
         matcher = self.loc.matcher
-        # only the mutual-NN matcher selects query rows by "valid" before matching (LightGlue filters after it)
         if not margin or type(matcher) is not SparseMatcher or matcher.matcher is not None:
-            return match_images(self.loc, image, indices)
-        t0 = time.perf_counter()
-        depths = {i: self.loc.maps.depth(i) for i in indices}
-        images = matcher.prefetch(indices)
-        t1 = time.perf_counter()
-        query = matcher.extract_query(image)
-        xy = query["keypoints"]
+            return None
         grow = margin * max(camera.width, camera.height)
-        matches = []
-        for i, (x0, y0, x1, y1) in zip(indices, boxes):
+        footprint = {i: box for i, box in zip(indices, boxes)}
+
+        def guide(index: int, query: dict) -> dict:
+            x0, y0, x1, y1 = footprint[index]
+            xy = query["keypoints"]
             inside = ((xy[:, 0] >= x0 - grow) & (xy[:, 0] <= x1 + grow)
                       & (xy[:, 1] >= y0 - grow) & (xy[:, 1] <= y1 + grow))
-            matches.append(matcher.match(query | {"valid": query["valid"] & inside}, i, images.get(i)))
-        return matches, depths, {"decode": t1 - t0, "matching": time.perf_counter() - t1}
+            return query | {"valid": query["valid"] & inside}
+
+        return guide
 
     # -- one frame ------------------------------------------------------------------------------------
     def track(self, image: np.ndarray | str | os.PathLike, camera: Camera, motion=None) -> TrackResult:
         loc = self.loc
-        t_start = time.perf_counter()
+        timer = StageTimer(TRACK_STAGES)
         predicted = None
         if self.previous is not None:
             predicted = compose_motion(*self.previous, motion) if motion is not None else self.previous
         elif motion is not None:
             rigid_pair(motion, "motion")  # bad input is an error whatever the state
         if predicted is None:
-            return self._global(image, camera, "no_previous_pose", t_start, {})
+            return self._global(image, camera, "no_previous_pose")
         prepared, cam = loc.prepare(image, camera)
-        times = {"selection": 0.0, "retrieval": 0.0, "decode": 0.0, "matching": 0.0, "lifting": 0.0, "ransac": 0.0}
-        t0 = time.perf_counter()
-        selected, boxes = self.select(*predicted, cam)
-        times["selection"] = time.perf_counter() - t0
+        with timer.stage("selection"):
+            selected, boxes = self.select(*predicted, cam)
         if not selected:
-            return self._global(image, camera, "no_overlap", t_start, times)
+            return self._global(image, camera, "no_overlap", timer)
         indices = [i for i, _ in selected]
-        matches, depths, stage = self._match(prepared, cam, indices, boxes)
-        times.update(stage)
-        t0 = time.perf_counter()
-        p2d, p3d, w, owner = loc._lift(indices, matches, depths)
-        times["lifting"] = time.perf_counter() - t0
-        if len(p2d) < max(4, loc.conf["min_correspondences"]):
-            return self._global(image, camera, f"too_few_matches: {len(p2d)}", t_start, times)
-        t0 = time.perf_counter()
-        pose = self._estimate(p2d, p3d, w, cam, predicted)
-        times["ransac"] = time.perf_counter() - t0
-        inliers = np.asarray(pose.inliers, dtype=bool)
-        n_in, ratio = int(inliers.sum()), float(inliers.mean())
-        status, message = loc.verdict(pose.status, n_in, len(p2d),
-                                      lambda: (inlier_spread(p2d[inliers], cam.width, cam.height), "the image"))
-        reason = ""
+        found = loc.match(prepared, indices, timer, self._guide(cam, indices, boxes))
+        with timer.stage("lifting"):
+            lifted = loc.lift(found)
+        if loc.too_few(len(lifted)):
+            return self._global(image, camera, f"too_few_matches: {len(lifted)}", timer)
+        with timer.stage("ransac"):
+            pose = self._estimate(lifted, cam, predicted)
+        status, message, inliers = loc.judge(pose, lifted, cam)
+        reason = self._lost(status, message, pose, motion, predicted)
+        if reason:
+            return self._global(image, camera, reason, timer)
+        self.previous = (pose.R, pose.t)
+        return TrackResult(
+            Status.OK, R=pose.R, t=pose.t, num_inliers=int(inliers.sum()), inlier_ratio=float(inliers.mean()),
+            num_correspondences=len(lifted), correspondences_per_image=lifted.per_image(loc.names),
+            inliers_per_image=lifted.per_image(loc.names, inliers), times=timer.done(),
+            ransac_iterations=int(pose.num_iterations), mode="track", skipped=found.skipped,
+            selected=[(loc.names[i], s) for i, s in selected])
+
+    def _lost(self, status: Status, message: str, pose, motion, predicted) -> str:
+        """Why tracking is lost with this pose ("" when it is not): low support, or a pose far from the motion's."""
         if status != Status.OK:
-            reason = f"low_support: {message or status}"
-        elif motion is not None:
+            return f"low_support: {message or status}"
+        if motion is not None:
             dt, dr = pose_errors(pose.R, pose.t, *predicted)
             if dt > self.conf["max_motion_error_m"] or dr > self.conf["max_motion_error_deg"]:
-                reason = f"motion_disagreement: {dt:.3f} m, {dr:.2f} deg from the motion's prediction"
-        if reason:
-            return self._global(image, camera, reason, t_start, times)
-        self.previous = (pose.R, pose.t)
-        times["total"] = time.perf_counter() - t_start
-        names = loc.names
-        return TrackResult(
-            Status.OK, R=pose.R, t=pose.t, num_inliers=n_in, inlier_ratio=ratio, num_correspondences=len(p2d),
-            correspondences_per_image={names[i]: int((owner == k).sum()) for k, i in enumerate(indices)},
-            inliers_per_image={names[i]: int(inliers[owner == k].sum()) for k, i in enumerate(indices)},
-            times=times, ransac_iterations=int(pose.num_iterations), mode="track",
-            selected=[(names[i], s) for i, s in selected])
+                return f"motion_disagreement: {dt:.3f} m, {dr:.2f} deg from the motion's prediction"
+        return ""
 
-    def _estimate(self, p2d, p3d, w, camera: Camera, predicted):
-        from dataclasses import replace
+    def _estimate(self, lifted: Lifted, camera: Camera, predicted):
+        from imloc.runtime.pose import refine_absolute_pose
 
-        from imloc.runtime.pose import estimate_absolute_pose, refine_absolute_pose
-
-        if camera.has_distortion:  # the solvers are pinhole
-            p2d, camera = camera.undistort_points(p2d), camera.without_distortion()
-        backend = self.loc.conf["ransac"]["backend"]
+        loc = self.loc
         if self.conf["pose"] == "lo":
-            pose = refine_absolute_pose(p2d, p3d, camera, predicted, w, self.loc.ransac_options, backend)
-            n_in, conf = pose.num_inliers, self.loc.conf
-            if pose.ok and n_in >= conf["min_inliers"] and n_in >= conf["min_inlier_ratio"] * len(p2d):
+            pose = refine_absolute_pose(lifted.points2d, lifted.points3d, camera, predicted, lifted.weights,
+                                        loc.ransac_options, loc.conf["ransac"]["backend"])
+            n_in, conf = pose.num_inliers, loc.conf
+            if pose.ok and n_in >= conf["min_inliers"] and n_in >= conf["min_inlier_ratio"] * len(lifted):
                 return pose
-        opt = replace(self.loc.ransac_options, min_iterations=int(self.conf["ransac_min_iterations"]))
-        return estimate_absolute_pose(p2d, p3d, camera, w, opt, backend, initial_pose=predicted)
+        opt = replace(loc.ransac_options, min_iterations=int(self.conf["ransac_min_iterations"]))
+        return loc.estimate(lifted, camera, opt, initial_pose=predicted)
 
-    def _global(self, image, camera: Camera, reason: str, t_start: float, spent: dict) -> TrackResult:
+    def _global(self, image, camera: Camera, reason: str, timer: StageTimer | None = None) -> TrackResult:
+        """The frame localized globally (`timer`: the tracking attempt's stages, part of this frame's cost)."""
+        start = timer or StageTimer(())
         res = self.loc.localize(image, camera)
         self.previous = (res.R, res.t) if res.success else None
         times = dict(res.times)
-        for k, v in spent.items():  # the failed tracking attempt is part of this frame's cost
+        for k, v in start.times.items():
             times[k] = times.get(k, 0.0) + v
-        times["total"] = time.perf_counter() - t_start
+        times["total"] = start.done()["total"]
         fields = {k: getattr(res, k) for k in Result.__dataclass_fields__ if k != "times"}
         return TrackResult(**fields, times=times, mode="global", lost_reason=reason)

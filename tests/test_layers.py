@@ -25,9 +25,6 @@ FOLDERS = {"core": "imloc.core", "maps": "imloc.maps", "runtime": "imloc.runtime
 STDLIB = set(sys.stdlib_module_names) | {"__future__"}
 REGISTRY_STRING = re.compile(r"^(imloc(?:\.\w+)+):\w+$")
 
-# Files the lead is rewriting: findings in them are reported by the xfail tests below, not fixed here.
-LEAD_FILES = {"runtime/localizer.py", "runtime/matching.py", "runtime/images.py", "runtime/rig.py",
-              "runtime/tracking.py", "maps/depth/config.py", "maps/presets.py"}
 # Dynamic imports whose name no static reading can know, each with the reason it is safe.
 UNRESOLVED_OK = {
     "imloc.tools.cmd_plot": "PLOT_MODULES, an (empty) extension list of workstation plot modules",
@@ -261,19 +258,54 @@ def import_cycles() -> list[list[str]]:
     return sorted(out)
 
 
-def _lead_modules() -> set[str]:
-    return {m for m in source_modules() if rel(m) in LEAD_FILES}
-
-
-def test_no_import_cycle_outside_the_leads_files():
-    cycles = [c for c in import_cycles() if not set(c) & _lead_modules()]
-    assert not cycles, f"import cycles (lazy imports included): {cycles}"
-
-
-@pytest.mark.xfail(strict=True, reason="cycles through the lead's files (issue 24, the lead's part): "
-                   "runtime/localizer.py <-> runtime/rig.py <-> runtime/tracking.py (lazy imports)")
 def test_no_import_cycle_at_all():
+    """Not even through lazy (function-level) imports: the rig and stream drivers take the Localizer's stages
+    (`runtime.stages.Stages`) and import nothing of it."""
     assert import_cycles() == []
+
+
+def _private_names(tree: ast.AST) -> set[str]:
+    """Private names a module defines: functions and methods, module-level names, `self._x` attributes."""
+    out = set()
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            out.add(node.name)
+        elif isinstance(node, ast.Name) and isinstance(node.ctx, ast.Store):
+            out.add(node.id)
+        elif isinstance(node, ast.Attribute) and isinstance(node.ctx, ast.Store):
+            out.add(node.attr)
+    return {n for n in out if n.startswith("_") and not n.startswith("__")}
+
+
+def private_cross_module_uses(sources: dict[str, str]) -> list[str]:
+    """`x._name` (x not self, cls or super()) in one module where `_name` is private to another module of ours:
+    another module's internals, which a public stage or function should give instead."""
+    trees = {m: ast.parse(src) for m, src in sources.items()}
+    defined = {m: _private_names(t) for m, t in trees.items()}
+    ours = set().union(*defined.values())
+    bad = []
+    for m, tree in trees.items():
+        for node in ast.walk(tree):
+            if not (isinstance(node, ast.Attribute) and node.attr in ours and node.attr not in defined[m]):
+                continue
+            base = node.value
+            if isinstance(base, ast.Name) and base.id in ("self", "cls") or (
+                    isinstance(base, ast.Call) and isinstance(base.func, ast.Name) and base.func.id == "super"):
+                continue
+            bad.append(f"{m}:{node.lineno}: {ast.unparse(node)}")
+    return bad
+
+
+def test_no_module_reaches_into_another_modules_privates():
+    bad = private_cross_module_uses({m: p.read_text() for m, p in source_modules().items()})
+    assert not bad, "private names of another module used:\n" + "\n".join(bad)
+
+
+def test_the_private_checker_sees_a_cross_module_private():
+    sources = {"a": "class L:\n    def _lift(self):\n        return self._x\n",
+               "b": "def f(loc):\n    return loc._lift()\n",
+               "c": "class W:\n    def _keep(self): ...\n\ndef g(w):\n    return w._keep()\n"}
+    assert private_cross_module_uses(sources) == ["b:2: loc._lift"]
 
 
 def test_the_checker_sees_lazy_dynamic_relative_and_registry_imports(tmp_path):

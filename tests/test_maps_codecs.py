@@ -81,7 +81,7 @@ def test_depth_bits_validated():
 
 
 def brute_force_resize(d, w, h, min_frac=0.5, spread=0.1):
-    rows, cols = codecs._cell_index(d.shape[0], h), codecs._cell_index(d.shape[1], w)
+    rows, cols = codecs.cell_index(d.shape[0], h), codecs.cell_index(d.shape[1], w)
     out = np.zeros((h, w), np.float32)
     for i in range(h):
         for j in range(w):

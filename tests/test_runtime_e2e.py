@@ -69,7 +69,7 @@ def test_threads_share_one_localizer(localizer, first_pass):
 
 
 def test_prior_restricts_retrieval(localizer, s25):
-    from imloc.runtime.localizer import Prior
+    from imloc.runtime.result import Prior
 
     q = s25.queries[QUERY_INDICES[1]]
     center = -q.R.T @ q.t

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 from imloc.core.errors import InputError
-from imloc.runtime.localizer import Prior, Result, default_conf, merge_conf
+from imloc.runtime.localizer import default_conf, merge_conf
+from imloc.runtime.result import Prior, Result
 
 
 def test_merge_is_deep_and_strict():
@@ -44,7 +45,7 @@ def test_result_dict_and_center():
 
 
 def test_inlier_spread_flags_huddled_inliers():
-    from imloc.runtime.localizer import inlier_spread
+    from imloc.runtime.result import inlier_spread
 
     rng = np.random.default_rng(0)
     spread_out = rng.uniform([0, 0], [640, 480], size=(500, 2))

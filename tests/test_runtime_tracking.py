@@ -73,7 +73,7 @@ def test_track_serves_frames_without_retrieval_and_recovers_from_a_wrong_motion(
     assert lost in ("motion_disagreement", "low_support", "no_overlap", "too_few_matches")
     for r in (results[1], results[2], results[3], results[5]):
         assert r.served_without_retrieval and r.retrieved == [] and r.times["retrieval"] == 0.0
-        assert 1 <= len(r.selected) <= room_loc._tracker.conf["num_images"]
+        assert 1 <= len(r.selected) <= room_loc.tracker.conf["num_images"]
     # frames 10 and 14 are ones global localization does not localize in this map: tracking does
     assert not room_loc.localize(queries[2].load_image(), queries[2].camera).success
     json.dumps(results[1].to_dict())
@@ -106,7 +106,7 @@ def test_bad_motion_and_tracking_options_are_one_line_errors(room_loc, room_data
 
 def test_overlap_prefers_map_images_seen_from_the_predicted_view(room_loc, room_dataset):
     room_loc.start_tracking()
-    tracker = room_loc._tracker
+    tracker = room_loc.tracker
     q = room_dataset.queries[1]  # frame-0006, between map frames 4 and 8
     selected, boxes = tracker.select(q.R, q.t, q.camera)
     assert {n for n, _ in [(room_loc.names[i], s) for i, s in selected]} == {"frame-0004", "frame-0008"}

@@ -13,8 +13,9 @@ from imloc.core.errors import InputError, MapFormatError
 from imloc.core.geometry import camera_center
 from imloc.maps.readers import read_dataset
 from imloc.maps.tiles import add_images, ground_axes, read_index, tile_map
-from imloc.runtime.localizer import Localizer, Prior
+from imloc.runtime.localizer import Localizer
 from imloc.runtime.mapfile.reader import open_map
+from imloc.runtime.result import Prior
 from imloc.runtime.tiles import TileSet, is_tile_index
 from imloc.tools.cli import main
 

@@ -77,32 +77,31 @@ def rgb_settings(path: Path) -> list:
 
 
 def match_queries(loc, queries: list) -> tuple[dict, list[float]]:
-    """({query name: (map indices, [Matches], query camera)} with the Localizer's retrieval and matcher, and the
-    seconds of query extraction + matching per query, map features cached as on a running device)."""
+    """({query name: (`stages.MapMatches`, prepared query camera)} with the Localizer's retrieval and matcher, and
+    the seconds of query extraction + matching per query, map features cached as on a running device)."""
+    from imloc.runtime.result import StageTimer
+
     out, seconds = {}, []
     loc.warm_up()
     for q in queries:
         image, camera = loc.prepare(q.load_image(), q.camera)
-        indices = [i for i, _ in loc._retrieve(image, None)]
-        t0 = time.perf_counter()
-        query = loc.matcher.extract_query(image)
-        out[q.name] = (indices, [loc.matcher.match(query, i) for i in indices], camera)
-        seconds.append(time.perf_counter() - t0)
+        timer = StageTimer()
+        out[q.name] = (loc.match(image, [i for i, _ in loc.retrieve(image)], timer), camera)
+        seconds.append(timer.times["matching"])
     return out, seconds
 
 
 def localize_cached(loc, matches: dict, queries: list) -> dict:
-    """{query name: (R, t)} for the queries the Localizer's checks accept, from cached matches."""
+    """{query name: (R, t)} for the queries the Localizer's verdict accepts, from cached matches lifted through this
+    Localizer's map (the variant's depth)."""
     poses = {}
     for q in queries:
-        indices, ms, camera = matches[q.name]
-        depths = {i: loc.maps.depth(i) for i in indices}
-        p2d, p3d, w, _ = loc._lift(indices, ms, depths)
-        if len(p2d) < max(4, loc.conf["min_correspondences"]):
+        found, camera = matches[q.name]
+        lifted = loc.lift(found)
+        if loc.too_few(len(lifted)):
             continue
-        pose = loc._estimate(p2d, p3d, w, camera)
-        n_in = int(np.sum(pose.inliers)) if pose.inliers is not None else 0
-        if pose.status == "ok" and n_in >= loc.conf["min_inliers"] and n_in >= loc.conf["min_inlier_ratio"] * len(p2d):
+        pose = loc.estimate(lifted, camera)
+        if loc.judge(pose, lifted, camera)[0] == "ok":
             poses[q.name] = (pose.R, pose.t)
     return poses
 

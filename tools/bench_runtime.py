@@ -327,7 +327,7 @@ def _track_rows(localizer, queries, args) -> tuple[list[dict], dict]:
     forced_rows = [r for r in rows if r["forced"]]
     good = lambda r: r["status"] == "ok" and r["trans_m"] <= 0.05 and r["rot_deg"] <= 5.0  # noqa: E731
     extra = {
-        "tracking": localizer._tracker.conf,
+        "tracking": localizer.tracker.conf,
         "motion_noise": {"trans_m_per_axis": args.motion_noise_m, "rot_deg": args.motion_noise_deg,
                          "none": args.no_motion, "wrong_motion": list(WRONG_MOTION)},
         "losses": {

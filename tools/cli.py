@@ -19,6 +19,7 @@ from types import ModuleType
 from imloc.core.errors import ImlocError
 from imloc.core.extras import missing_extra
 from imloc.core.signals import Terminated, exit_handlers
+from imloc.core.version import package_version
 
 # Subcommand name -> module, in the order `imloc --help` lists them.
 COMMAND_MODULES = {
@@ -45,16 +46,6 @@ class OneLineParser(argparse.ArgumentParser):
 
     def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
-
-
-def package_version() -> str:
-    """The installed distribution's version ("unknown" when running from a checkout that is not installed)."""
-    try:
-        from importlib.metadata import version
-
-        return version("imloc-edge")
-    except Exception:
-        return "unknown"
 
 
 class _VersionAction(argparse.Action):

@@ -406,7 +406,7 @@ def localize_jobs(args: argparse.Namespace, localizer, jobs: list, motions: dict
 
 def query_summary(args: argparse.Namespace, jobs: list, ordered: dict, poses: dict, counts: Counter,
                   warm_s: float | None, corrupt: dict) -> dict:
-    from imloc.runtime.localizer import STAGES
+    from imloc.runtime.result import STAGES
 
     timed = [r["times"] for r in ordered.values() if "times" in r]
     summary = {

@@ -15,11 +15,11 @@ from dataclasses import replace
 from pathlib import Path
 
 from imloc.core.errors import DatasetError, InputError
+from imloc.core.version import package_version
 from imloc.maps.codecs import DEPTH_BITS_ALLOWED
 from imloc.maps.engines import ENGINES, make_engine
 from imloc.maps.presets import PRESETS, format_size, parse_size, preset
 from imloc.maps.readers import read_dataset
-from imloc.tools.cli import package_version
 from imloc.tools.common import DATASET_FORMATS
 from imloc.tools.outputs import add_force_argument, check_output, claim, dataset_paths, file_id
 

@@ -25,7 +25,7 @@ from imloc.maps.builder import GridDepth
 
 def _owners(n_src: int, n_dst: int) -> np.ndarray:
     """[n_src] the cell of `codecs.resize_depth`'s partition (n_src -> n_dst) that holds each source index."""
-    cells = codecs._cell_index(n_src, n_dst)  # the builder's own cells: spreading and downsizing agree
+    cells = codecs.cell_index(n_src, n_dst)  # the builder's own cells: spreading and downsizing agree
     owner = np.zeros(n_src, np.int64)
     owner[cells[cells >= 0]] = np.nonzero(cells >= 0)[0]
     return owner

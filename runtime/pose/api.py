@@ -31,7 +31,8 @@ def estimate_absolute_pose(
 ) -> PoseResult:
     """Robust world-to-camera pose from 2D-3D matches.
 
-    points2d [N, 2] pixels, points3d [N, 3] world, camera: `Camera` (pinhole part used) or a 3x3 K,
+    points2d [N, 2] pixels, points3d [N, 3] world, camera: `Camera` (a distorted one's points are undistorted, the
+    solvers being pinhole) or a 3x3 K,
     weights [N] match confidences in [0, 1] or None (all 1). backend: numpy | opencl | poselib
     (PoseLib has no per-match weights: they are ignored there). initial_pose (R [3, 3], t [3]): a predicted
     world-to-camera pose scored as the loop's first model (numpy / opencl; PoseLib ignores it).
@@ -101,10 +102,11 @@ def _estimate(points2d_list, points3d_list, cameras, rig_poses, weights, options
         )
     if weights is not None and len(weights) != n_cams:
         raise InputError(f"need one weight array per camera, got {len(weights)} for {n_cams} cameras")
-    xs, Xs, ws, thr2s, cam_R, cam_t, Ks = [], [], [], [], [], [], []
+    xs, Xs, ws, thr2s, cam_R, cam_t, Ks, p2s = [], [], [], [], [], [], [], []
     for k in range(n_cams):
-        K = _intrinsics(cameras[k])
-        p2, p3 = _points(points2d_list[k], 2, "points2d"), _points(points3d_list[k], 3, "points3d")
+        camera, p2 = _pinhole(cameras[k], _points(points2d_list[k], 2, "points2d"))
+        K, p3 = _intrinsics(camera), _points(points3d_list[k], 3, "points3d")
+        p2s.append(p2)
         if len(p2) != len(p3):
             raise InputError(f"points2d has {len(p2)} rows but points3d has {len(p3)} (camera {k})")
         w = _weights(None if weights is None else weights[k], len(p2))
@@ -143,8 +145,7 @@ def _estimate(points2d_list, points3d_list, cameras, rig_poses, weights, options
     elif backend == "poselib":
         from imloc.runtime.pose.poselib_backend import estimate_with_poselib
 
-        p2 = [_points(p, 2, "points2d") for p in points2d_list]
-        res = estimate_with_poselib(p2, Xs, Ks, [(cam_R[k], cam_t[k]) for k in range(n_cams)], opt, generalized)
+        res = estimate_with_poselib(p2s, Xs, Ks, [(cam_R[k], cam_t[k]) for k in range(n_cams)], opt, generalized)
     else:
         kernels = get_kernels(backend)
         estimator = GeneralizedAbsolutePoseEstimator(data) if generalized else AbsolutePoseEstimator(data, kernels)
@@ -155,6 +156,13 @@ def _estimate(points2d_list, points3d_list, cameras, rig_poses, weights, options
     res.time_s = time.perf_counter() - t_start
     res.timings["total"] = res.time_s
     return res
+
+
+def _pinhole(camera, points2d: np.ndarray):
+    """(pinhole camera, its points): a distorted Camera's points are undistorted once (the solvers are pinhole)."""
+    if isinstance(camera, Camera) and camera.has_distortion:
+        return camera.without_distortion(), camera.undistort_points(points2d)
+    return camera, points2d
 
 
 def _options(options) -> RansacOptions:
