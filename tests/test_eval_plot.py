@@ -38,3 +38,36 @@ def test_plot_cdf_png(seven_scenes, tmp_path, capsys):
     capsys.readouterr()
     assert main([*argv, "--split", "s25", "--labels", "only-one", "--out", str(out)]) == 2
     assert "--labels gives 1 labels for 2 results files" in capsys.readouterr().err
+
+
+def test_plot_sweep_draws_one_line_per_ablation(tmp_path, capsys):
+    """`imloc plot sweep`: each ablation JSON a line over the swept key, relative to its best; a label count that
+    does not match the inputs is a one-line error."""
+    import json
+
+    import cv2
+    from imloc.tools.cli import main
+
+    paths = []
+    for k, medians in enumerate(([0.02, 0.01, 0.03], [0.2, 0.4, None])):
+        rows = [{"name": f"w{w}", "config": {"matching": {"max_size": w}}, "median_trans_m": m, "match_s": 0.1 * w}
+                for w, m in zip((512, 768, 1024), medians)]
+        rows.append({"name": "default", "config": {}, "median_trans_m": 0.05, "match_s": 1.0})  # no key: left out
+        paths.append(tmp_path / f"a{k}.json")
+        paths[-1].write_text(json.dumps({"dataset": f"set{k}", "preset": "micro", "variants": rows}))
+    out = tmp_path / "sweep.png"
+    assert main(["plot", "sweep", *map(str, paths), "--key", "matching.max_size", "--out", str(out)]) == 0
+    image = cv2.imread(str(out))
+    assert image is not None and image.shape[1] > 600 and image.std() > 10
+    assert main(["plot", "sweep", *map(str, paths), "--key", "matching.max_size", "--labels", "one",
+                 "--out", str(tmp_path / "b.png")]) == 2
+    assert "--labels gives 1 labels for 2 inputs" in capsys.readouterr().err
+
+
+def test_sweep_lines_are_relative_to_the_best():
+    from imloc.tools.plot_sweep import sweep_lines
+
+    report = {"variants": [{"config": {"k": 2}, "median_trans_m": 0.4, "match_s": 2.0},
+                           {"config": {"k": 1}, "median_trans_m": 0.2, "match_s": 1.0},
+                           {"config": {}, "median_trans_m": 0.1}]}
+    assert sweep_lines(report, "k") == ([1.0, 2.0], [1.0, 2.0], [1.0, 2.0])

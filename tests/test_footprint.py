@@ -16,7 +16,7 @@ def test_footprint_json_keys_on_a_tiny_map(room, tmp_path):
     listing, map_path, models = room
     out = tmp_path / "footprint.json"
     rc = main(["bench", "footprint", str(listing), "--format", "list", "--map", str(map_path), "--models", str(models),
-               "--threads", "1", "2", "--limit", "2", "--no-cli", "--json", str(out)])
+               "--threads", "1", "2", "--limit", "2", "--no-cli", "--large-size", "1280", "960", "--json", str(out)])
     assert rc == 0
     report = json.loads(out.read_text())
     entry = report["precisions"]["fp32"]
@@ -29,6 +29,15 @@ def test_footprint_json_keys_on_a_tiny_map(room, tmp_path):
     assert entry["first_pose_s"] > cold["import_s"] + cold["first_query_s"]
     assert entry["per_threads"]["2"]["map_bytes_per_query"]["first"] > 0  # its map images' RGB and depth
     assert entry["accuracy"]["num_queries"] == 2 and entry["same_poses_across_threads"]
+    # a device that ships its map's features: the first query extracts no map image
+    assert entry["first_pose_prepared_s"] == entry["prepared"]["first_pose_s"] > 0
+    # (its RGB blobs are not read: only depth)
+    assert entry["prepared"]["map_bytes_per_query"]["first"] < entry["per_threads"]["2"]["map_bytes_per_query"]["first"]
+    large = report["large_query"]
+    assert large["size"] == [1280, 960] and large["large"]["status"] == large["small"]["status"]
+    # decoded reduced (a 1/4 JPEG scale) to the map's 320 px working size, never at its full 1280x960
+    assert large["large"]["decoded_size"] == [320, 240] == large["small"]["decoded_size"]
+    assert large["query_ratio"] > 0 and large["large"]["cli_peak_rss_bytes"] > 50e6
 
 
 def test_footprint_missing_precision_fails_in_one_line(room, capsys):

@@ -162,19 +162,10 @@ def run(args: argparse.Namespace) -> int:
             loc = Localizer(variant_map, models, {**base, **conf, "seed": seed})
             errors = compute_errors(localize_cached(loc, cached[key], queries), gt)
             per_seed.append((errors, summarize(errors, dataset.recall_thresholds or [(0.05, 5.0)])))
-        trans = np.mean([np.minimum(e.trans_m, 1.0) for e, _ in per_seed], axis=0)  # a miss counts as 1 m
-        rot = np.mean([np.minimum(e.rot_deg, 180.0) for e, _ in per_seed], axis=0)
-        # a seed that localizes fewer than half of the queries has no median: then the variant has none (null)
-        medians, rot_medians = [s["median_trans_m"] for _, s in per_seed], [s["median_rot_deg"] for _, s in per_seed]
-        has_median = all(m is not None for m in medians + rot_medians)
         row = {"name": name, "depth": depth, "map": str(variant_map), "map_bytes": variant_map.stat().st_size,
-               "config": conf,
-               "median_trans_m": float(np.mean(medians)) if has_median else None,
-               "median_trans_m_sd": float(np.std(medians)) if has_median else None,
-               "median_rot_deg": float(np.mean(rot_medians)) if has_median else None,
-               "recall": float(np.mean([next(iter(s["recall"].values())) for _, s in per_seed])),
-               "match_s": float(np.median(match_seconds[key])),  # query extraction + matching, median per query
-               "per_query_trans_m": trans.tolist(), "per_query_rot_deg": rot.tolist()}
+               "config": conf, **seed_averages(per_seed),
+               "match_s": float(np.median(match_seconds[key]))}  # query extraction + matching, median per query
+        trans, rot = np.array(row["per_query_trans_m"]), np.array(row["per_query_rot_deg"])
         if reference is None:
             reference = (trans, rot)
         else:
@@ -187,6 +178,21 @@ def run(args: argparse.Namespace) -> int:
                "depth_base": args.depth_base, "seeds": args.seeds, "topk": args.topk, "num_queries": len(queries),
                "query_names": [q.name for q in queries], "variants": rows}, args.json)
     return 0
+
+
+def seed_averages(per_seed: list) -> dict:
+    """A variant's figures from its seeds' (errors, summary): seed-averaged medians (null when a seed localized fewer
+    than half of the queries, so has no median), recall, and per-query errors averaged over seeds (a miss: 1 m,
+    180 deg), which the pairing compares."""
+    trans = np.mean([np.minimum(e.trans_m, 1.0) for e, _ in per_seed], axis=0)
+    rot = np.mean([np.minimum(e.rot_deg, 180.0) for e, _ in per_seed], axis=0)
+    medians, rot_medians = [s["median_trans_m"] for _, s in per_seed], [s["median_rot_deg"] for _, s in per_seed]
+    has_median = all(m is not None for m in medians + rot_medians)
+    return {"median_trans_m": float(np.mean(medians)) if has_median else None,
+            "median_trans_m_sd": float(np.std(medians)) if has_median else None,
+            "median_rot_deg": float(np.mean(rot_medians)) if has_median else None,
+            "recall": float(np.mean([next(iter(s["recall"].values())) for _, s in per_seed])),
+            "per_query_trans_m": trans.tolist(), "per_query_rot_deg": rot.tolist()}
 
 
 def format_row(row: dict, n: int) -> str:

@@ -8,6 +8,11 @@ Every measurement runs in a fresh Python process, so imports, session creation a
   query; `first_pose_s` from the spawn to the first pose), the median steady per-query latency (queries after the
   first), the child's peak resident memory (`ru_maxrss` from `wait4`), RSS growth while the sessions are created
   (`model_rss_bytes`), map bytes read per query (RGB and depth blobs), and accuracy against the ground truth.
+  These children start with an empty store of persisted map features (`runtime.feature_store`, a fresh
+  IMLOC_FEATURE_CACHE each), as a device whose map was never used.
+- `prepared` child: the same with the store filled first (`Localizer.warm_up`, what `imloc localize --warm-up` does
+  once where the map is deployed): `first_pose_prepared_s` is the first pose of a device that ships its map's
+  features (no map image is extracted).
 - `cli` child (unless `--no-cli`): `imloc localize ... --limit 1` and the whole query set, as a user runs it:
   wall time to exit and peak resident memory.
 - `large_query` (unless `--no-large-query`): the first query as a camera's photo, upsampled to `--large-size`
@@ -146,10 +151,13 @@ def _spawn(cmd: list[str], env: dict | None = None) -> tuple[float, int, str, st
 
 
 def api_child(map_path: Path, models: Path, config: dict, queries: list, limit_heap: bool = True,
-              python: str = sys.executable, repeats: int = 10) -> dict:
+              python: str = sys.executable, repeats: int = 10, feature_cache: Path | None = None) -> dict:
+    """The `api` child's figures; `feature_cache`: the persisted-features folder it uses (None: a fresh empty one)."""
     payload = json.dumps({"map": str(map_path), "models": str(models), "config": config, "queries": queries,
                           "limit_heap": limit_heap, "repeats": repeats})
-    spawn, peak, stdout, _, wall, cpu = _spawn([python, "-c", CHILD, payload])
+    with tempfile.TemporaryDirectory() as empty:
+        env = {**os.environ, "IMLOC_FEATURE_CACHE": str(feature_cache or empty)}
+        spawn, peak, stdout, _, wall, cpu = _spawn([python, "-c", CHILD, payload], env)
     child = json.loads(stdout.strip().splitlines()[-1])
     steady = [q["s"] for q in child["queries"][1:]]
     return {
@@ -239,6 +247,27 @@ def large_query(args: argparse.Namespace, config: dict, frame, repeats: int = 5)
     return out
 
 
+# A fresh interpreter that fills a store of persisted map features for every map image (as `--warm-up` does).
+PREPARE_CHILD = r"""
+import json, sys
+from imloc.runtime.localizer import Localizer
+args = json.loads(sys.argv[1])
+Localizer(args["map"], args["models"], args["config"]).warm_up()
+"""
+
+
+def prepared_child(args: argparse.Namespace, config: dict, queries: list) -> dict:
+    """The `api` child with the map's features persisted beforehand (a deployed map): its first pose."""
+    with tempfile.TemporaryDirectory() as store:
+        env = {**os.environ, "IMLOC_FEATURE_CACHE": store}
+        _spawn([args.python, "-c", PREPARE_CHILD, json.dumps({"map": str(args.map), "models": str(args.models),
+                                                                "config": config})], env)
+        row = api_child(args.map, args.models, config, queries, not args.no_heap_limit, args.python,
+                        feature_cache=Path(store))
+    return {k: row[k] for k in ("first_pose_s", "first_pose_cpu_s", "cold_start", "query_s", "peak_rss_bytes",
+                                "map_bytes_per_query")}
+
+
 def cli_child(args: argparse.Namespace, config: dict, limit: int | None) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [args.python, "-m", "imloc.tools.cli", "localize", str(args.data), "--format", args.format,
@@ -306,6 +335,9 @@ def run(args: argparse.Namespace) -> int:
         poses = [rows[t]["queries"] for t in args.threads]
         entry["same_poses_across_threads"] = all(
             [(q["R"], q["t"]) for q in p] == [(q["R"], q["t"]) for q in poses[0]] for p in poses)
+        print(f"[{precision}] the same with the map's features persisted first", file=sys.stderr)
+        entry["prepared"] = prepared_child(args, {**config(base, precision), "threads": max(args.threads)}, queries)
+        entry["first_pose_prepared_s"] = entry["prepared"]["first_pose_s"]
         if not args.no_cli:
             print(f"[{precision}] imloc localize: first query, then all queries", file=sys.stderr)
             cfg = config(base, precision)

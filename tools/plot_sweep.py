@@ -2,8 +2,8 @@
 
 Each input is an `imloc bench ablation` JSON whose variants set the swept option (a dotted key of the Localizer
 config) to different values. One line per input (its dataset and preset): the seed-averaged median translation
-error relative to the input's first variant (so sets of any scale share one axis), and the median seconds of query
-extraction + matching per query. Variants without the key are left out.
+error relative to the line's smallest (so sets of any scale share one axis and each line's best value sits at 1),
+and the median seconds of query extraction + matching per query. Variants without the key are left out.
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("ablations", nargs="+", type=Path, help="imloc bench ablation --json files")
     p.add_argument("--key", required=True, help="dotted config key the variants sweep, e.g. matching.max_size")
     p.add_argument("--xlabel", default=None, help="x axis label (default: the key)")
+    p.add_argument("--labels", nargs="+", default=None, help="one legend label per input (default: dataset preset)")
     p.add_argument("--out", type=Path, required=True, help="output PNG")
     add_force_argument(p)
     p.set_defaults(func=run)
@@ -39,14 +40,15 @@ def config_value(conf: dict, key: str):
 
 
 def sweep_lines(report: dict, key: str) -> tuple[list[float], list[float | None], list[float]]:
-    """(x values, error relative to the first variant (None without a median), matching seconds), by x."""
+    """(x values, error relative to the line's smallest (None without a median), matching seconds), by x."""
     rows = report.get("variants") or []
-    if not rows or rows[0].get("median_trans_m") is None:
-        raise InputError(f"ablation of {report.get('dataset')}: its first variant has no median to compare with")
-    ref = rows[0]["median_trans_m"]
-    points = sorted((float(v), r) for r in rows if isinstance(v := config_value(r.get("config", {}), key),
-                                                              (int, float)))
-    rel = [None if r["median_trans_m"] is None else r["median_trans_m"] / ref for _, r in points]
+    points = sorted(((float(v), r) for r in rows if isinstance(v := config_value(r.get("config", {}), key),
+                                                               (int, float))), key=lambda p: p[0])
+    medians = [r["median_trans_m"] for _, r in points if r["median_trans_m"] is not None]
+    if not medians:
+        raise InputError(f"ablation of {report.get('dataset')}: no variant that sets {key} has a median")
+    best = min(medians)
+    rel = [None if r["median_trans_m"] is None else r["median_trans_m"] / best for _, r in points]
     return [x for x, _ in points], rel, [r.get("match_s") for _, r in points]
 
 
@@ -58,13 +60,16 @@ def run(args: argparse.Namespace) -> int:
 
     if args.out.suffix.lower() != ".png":
         raise InputError(f"--out must name a .png file, got {args.out}")
+    if args.labels is not None and len(args.labels) != len(args.ablations):
+        raise InputError(f"--labels gives {len(args.labels)} labels for {len(args.ablations)} inputs")
     with claim([(args.out, "png", "--out")], [("ablation JSON", p) for p in args.ablations], force=args.force):
         return plot_sweep(args, plt)
 
 
 def plot_sweep(args: argparse.Namespace, plt) -> int:
     fig, (ax_e, ax_t) = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
-    for path in args.ablations:
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for k, path in enumerate(args.ablations):
         try:
             report = json.loads(read_text(path, "ablation JSON"))
         except ValueError as e:
@@ -72,12 +77,14 @@ def plot_sweep(args: argparse.Namespace, plt) -> int:
         xs, rel, secs = sweep_lines(report, args.key)
         if not xs:
             raise InputError(f"{path}: no variant sets {args.key}")
-        label = f"{report.get('dataset')} {report.get('preset', '')}"
-        line = ax_e.plot(xs, [float("nan") if v is None else v for v in rel], marker="o", label=label)[0]
-        ax_t.plot(xs, [float("nan") if v is None else v for v in secs], marker="o", color=line.get_color(),
-                  label=label)
+        label = args.labels[k] if args.labels else f"{report.get('dataset')} {report.get('preset', '')}"
+        # past the colour cycle (10 colours) the line style changes, so no two lines look alike
+        style = {"color": colors[k % len(colors)], "linestyle": ("-", "--", ":")[(k // len(colors)) % 3],
+                 "marker": "o"}
+        ax_e.plot(xs, [float("nan") if v is None else v for v in rel], label=label, **style)
+        ax_t.plot(xs, [float("nan") if v is None else v for v in secs], label=label, **style)
     ax_e.axhline(1.0, color="0.6", linestyle="--", linewidth=0.8)
-    ax_e.set_ylabel("median translation error / first variant's")
+    ax_e.set_ylabel("median translation error / the line's best")
     ax_t.set_ylabel("query extraction + matching (s, median)")
     for ax in (ax_e, ax_t):
         ax.set_xlabel(args.xlabel or args.key)
