@@ -31,8 +31,8 @@ def test_footprint_json_keys_on_a_tiny_map(room, tmp_path):
     assert entry["accuracy"]["num_queries"] == 2 and entry["same_poses_across_threads"]
     # a device that ships its map's features: the first query extracts no map image
     assert entry["first_pose_prepared_s"] == entry["prepared"]["first_pose_s"] > 0
-    # (its RGB blobs are not read: only depth)
-    assert entry["prepared"]["map_bytes_per_query"]["first"] < entry["per_threads"]["2"]["map_bytes_per_query"]["first"]
+    assert entry["prepared"]["first_query_extractions"] == 1  # the query alone
+    assert entry["per_threads"]["2"]["first_query_extractions"] > 1  # the query and its retrieved map images
     large = report["large_query"]
     assert large["size"] == [1280, 960] and large["large"]["status"] == large["small"]["status"]
     # decoded reduced (a 1/4 JPEG scale) to the map's 320 px working size, never at its full 1280x960

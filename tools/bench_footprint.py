@@ -101,20 +101,31 @@ def counting_blob(offset, nbytes, expected, what):
     touched[0] += nbytes
     return blob(offset, nbytes, expected, what)
 loc.reader.blob = counting_blob  # map bytes read per query (RGB and depth blobs; the TOC is read at open)
+runs = [0]
+class CountingExtractor:  # extractor runs per query: 1 (the query) when its map images' features are at hand
+    def __init__(self, model):
+        self.model = model
+    def __call__(self, **feeds):
+        runs[0] += 1
+        return self.model(**feeds)
+    def __getattr__(self, name):
+        return getattr(self.model, name)
+if hasattr(loc.matcher, "extractor"):
+    loc.matcher.extractor = CountingExtractor(loc.matcher.extractor)
 queries, first_wall, first_s = [], None, None
 for name, path, camera in args["queries"]:
-    touched[0] = 0
+    touched[0] = runs[0] = 0
     q0 = time.perf_counter()
-    res = loc.localize(*read_query(path, Camera.from_dict(camera)))
+    res = loc.localize(*read_query(path, Camera.from_dict(camera), min_side=loc.query_side))
     dt = time.perf_counter() - q0
     if first_wall is None:
         first_wall, first_s = time.time(), dt
         usage = __import__("resource").getrusage(__import__("resource").RUSAGE_SELF)
         first_cpu = usage.ru_utime + usage.ru_stime  # CPU seconds since the interpreter started
-    queries.append({"name": name, "s": dt, "map_bytes": touched[0], "status": str(res.status),
+    queries.append({"name": name, "s": dt, "map_bytes": touched[0], "extractions": runs[0], "status": str(res.status),
                     "R": None if res.R is None else res.R.tolist(), "t": None if res.t is None else res.t.tolist()})
 models = {"extractor": str(loc.matcher.extractor.path), "retrieval": str(loc.retriever.model.path)}
-image, _ = read_query(path, Camera.from_dict(camera))  # the last query: each model alone, steady
+image, _ = loc.prepare(path, Camera.from_dict(camera))  # the last query: each model alone, steady
 model_s = {"extractor": [], "retrieval": []}
 for _ in range(args["repeats"]):
     m0 = time.perf_counter()
@@ -174,6 +185,7 @@ def api_child(map_path: Path, models: Path, config: dict, queries: list, limit_h
         "model_rss_bytes": child["model_rss_bytes"],
         "map_bytes_per_query": {"first": child["queries"][0]["map_bytes"],
                                 "median": float(np.median([q["map_bytes"] for q in child["queries"]]))},
+        "first_query_extractions": child["queries"][0]["extractions"],  # 1: the query's own, no map image's
         "map_images": child["map_images"],
         "heap_limited": child["heap_limited"],
         # each model alone on the last query, median of `repeats` (extractor: resize + graph + keypoint filtering)
@@ -265,7 +277,7 @@ def prepared_child(args: argparse.Namespace, config: dict, queries: list) -> dic
         row = api_child(args.map, args.models, config, queries, not args.no_heap_limit, args.python,
                         feature_cache=Path(store))
     return {k: row[k] for k in ("first_pose_s", "first_pose_cpu_s", "cold_start", "query_s", "peak_rss_bytes",
-                                "map_bytes_per_query")}
+                                "first_query_extractions")}
 
 
 def cli_child(args: argparse.Namespace, config: dict, limit: int | None) -> dict:
