@@ -156,3 +156,14 @@ def test_small_queries_against_a_map_of_large_images(denser_rooms, default_model
     assert np.isfinite(e_small).sum() >= 3 and np.isfinite(e_large).sum() >= np.isfinite(e_small).sum() - 1
     both = np.isfinite(e_small) & np.isfinite(e_large)
     assert np.median(e_large[both]) <= 1.5 * np.median(e_small[both]) + 0.005
+
+
+def test_pack_max_image_side_is_checked(room, capsys):
+    from imloc.tools.cli import main
+
+    listing, _, models = room
+    for extra, message in ((["--depth", "sensor"], "--max-image-side applies to --depth triangulate or fused"),
+                           (["--depth", "triangulate"], "--max-image-side must be at least 32 px, got 16")):
+        rc = main(["pack", str(listing), "--format", "list", "--preset", "micro", "--models", str(models),
+                   "--max-image-side", "16", *extra, "--out", "/nonexistent/x.imloc", "--quiet"])
+        assert rc == 2 and message in capsys.readouterr().err

@@ -54,6 +54,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "of format version 1 (presets only)")
     p.add_argument("--covisible-depths", type=float, nargs=2, default=None, metavar=("NEAR", "FAR"),
                    help="--depth triangulate/fused: scene depths to pick covisible views at (default: from the poses)")
+    p.add_argument("--max-image-side", type=int, default=None, metavar="PX",
+                   help="--depth triangulate/fused: longest side map images are matched and triangulated at (default: "
+                        "the preset's working side, 1.83x its RGB side: full 1024, micro 768; larger photos are "
+                        "decoded reduced)")
     p.add_argument("--out", required=True, help="output map file (.imloc)")
     add_force_argument(p)
     p.add_argument("--workers", type=int, default=None,
@@ -145,6 +149,12 @@ def run(args: argparse.Namespace) -> int:
         if args.depth == "sensor":
             raise InputError("--covisible-depths applies to --depth triangulate or fused")
         mapping_conf["covisibility"] = {"depth_range": tuple(args.covisible_depths)}
+    if args.max_image_side is not None:
+        if args.depth == "sensor":
+            raise InputError("--max-image-side applies to --depth triangulate or fused")
+        if args.max_image_side < 32:
+            raise InputError(f"--max-image-side must be at least 32 px, got {args.max_image_side}")
+        mapping_conf["max_image_side"] = args.max_image_side
     if args.cache is not None and args.depth == "sensor":
         raise InputError("--cache applies to --depth triangulate or fused")
     dataset = read_map_dataset(args.path, args.format, args.split)
