@@ -115,18 +115,22 @@ def run_product(method: str, matcher: str, args, dataset, queries: list, models:
     if matching_options(args):
         conf["matching"] = matching_options(args)
     loc = Localizer(map_path, models, conf)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     loc.warm_up()  # map-side features once: per-query time is that of a running device
-    warm_s = time.perf_counter() - t0
-    poses, times, statuses = {}, [], []
+    warm_s, warm_cpu = time.perf_counter() - t0, time.process_time() - c0
+    poses, times, cpu, statuses = {}, [], [], []
     for q in tqdm(queries, desc=f"{method}/{matcher}", unit="query", disable=args.quiet):
-        res = loc.localize(q.load_image(), q.camera)
+        image = q.load_image()
+        c0 = time.process_time()
+        res = loc.localize(image, q.camera)
+        cpu.append(time.process_time() - c0)  # every thread's CPU seconds: what other jobs' load inflates least
         times.append(res.times["total"])
         statuses.append(res.status)
         if res.success:
             poses[q.name] = (res.R, res.t)
     return {"poses": poses, "times": times, "statuses": statuses, "map_bytes": map_path.stat().st_size,
-            "map_images": len(loc.names), "extra": {"map": str(map_path), "warm_up_s": warm_s}}
+            "map_images": len(loc.names), "extra": {"map": str(map_path), "warm_up_s": warm_s,
+                                                    "warm_up_cpu_s": warm_cpu, "query_cpu_s": float(np.median(cpu))}}
 
 
 def run_baselines(methods: list[str], matcher: str | None, args, dataset, queries: list, models: Path) -> dict:
