@@ -132,6 +132,30 @@ def test_large_queries_against_a_map_of_small_images(room, large_room):
     assert np.median(n_large[both]) >= 0.7 * np.median(n_small[both])  # not held to a 4x stricter threshold
 
 
+def test_a_12_mp_jpeg_query_against_a_map_of_small_images(room, tmp_path):
+    """A 4000x3000 JPEG (a room query upsampled, saved as a camera would) localizes as its 320x240 original does:
+    decoded reduced in the decoder, the pose the same within the resampling's noise."""
+    from imloc.runtime.localizer import Localizer
+
+    _, map_path, models = room
+    loc = Localizer(map_path, models)
+    done = 0
+    for q in read_dataset(room[0], "list").queries:
+        native = loc.localize(q.load_image(), q.camera)
+        if not native.success:
+            continue
+        big = cv2.resize(q.load_image(), (4000, 3000), interpolation=cv2.INTER_CUBIC)
+        path = tmp_path / f"{q.name}.jpg"
+        cv2.imwrite(str(path), cv2.cvtColor(big, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])
+        res = loc.localize(path, q.camera.scaled(4000, 3000))
+        assert res.success, res.message
+        assert pose_errors(res.R, res.t, q.R, q.t)[0] <= 1.5 * pose_errors(native.R, native.t, q.R, q.t)[0] + 0.005
+        done += 1
+        if done == 2:
+            break
+    assert done == 2
+
+
 def test_small_queries_against_a_map_of_large_images(denser_rooms, default_models, tmp_path):
     """A map packed (triangulated depth) from the 1280x960 frames localizes the 320x240 queries as well as a map
     from 320x240 frames does: map building works at a bounded size and records it."""
