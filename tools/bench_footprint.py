@@ -144,7 +144,11 @@ print(json.dumps({"wall_start": wall_start, "import_s": t1 - t0, "map_open_s": t
 
 def _spawn(cmd: list[str], env: dict | None = None) -> tuple[float, int, str, str, float, float]:
     """Run `cmd`; (spawn wall stamp, child's peak RSS in bytes (ru_maxrss of wait4), stdout, stderr, wall s,
-    CPU s of the child)."""
+    CPU s of the child). Without `env`, the child gets an empty store of persisted map features (a device that never
+    used the map), so no figure depends on what an earlier run left in the user's cache."""
+    if env is None:
+        with tempfile.TemporaryDirectory() as store:
+            return _spawn(cmd, {**os.environ, "IMLOC_FEATURE_CACHE": store})
     with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
         spawn = time.time()
         proc = subprocess.Popen(cmd, stdout=out, stderr=err, env=env)
@@ -166,9 +170,8 @@ def api_child(map_path: Path, models: Path, config: dict, queries: list, limit_h
     """The `api` child's figures; `feature_cache`: the persisted-features folder it uses (None: a fresh empty one)."""
     payload = json.dumps({"map": str(map_path), "models": str(models), "config": config, "queries": queries,
                           "limit_heap": limit_heap, "repeats": repeats})
-    with tempfile.TemporaryDirectory() as empty:
-        env = {**os.environ, "IMLOC_FEATURE_CACHE": str(feature_cache or empty)}
-        spawn, peak, stdout, _, wall, cpu = _spawn([python, "-c", CHILD, payload], env)
+    env = {**os.environ, "IMLOC_FEATURE_CACHE": str(feature_cache)} if feature_cache else None
+    spawn, peak, stdout, _, wall, cpu = _spawn([python, "-c", CHILD, payload], env)
     child = json.loads(stdout.strip().splitlines()[-1])
     steady = [q["s"] for q in child["queries"][1:]]
     return {
