@@ -61,7 +61,9 @@ def session_options(threads: int | None = None, inter_threads: int = 1, spinning
     Memory (RESULTS "Footprint and int8 models"): all CPU sessions of the process share ONE arena
     (`session.use_env_allocators`, registered once) instead of one arena each, which kept every model's peak
     activations resident; memory patterns are off (they pre-plan one block per run on top of the arena). Together
-    on s25 micro, 10 queries: peak RSS 314 -> 240 MB, poses bit-identical."""
+    on s25 micro, 10 queries: peak RSS 314 -> 240 MB, poses bit-identical. The matcher graphs lose nothing to either
+    (RESULTS "Matcher speed regression (issue 21)": LightGlue/LighterGlue within 1-3 %, paired), while memory patterns
+    would cost one LightGlue session ~280 MiB more peak RSS, so they get these options too."""
     options = ort.SessionOptions()
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL

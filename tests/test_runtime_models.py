@@ -4,6 +4,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import onnx
+import onnxruntime as ort
 import pytest
 from imloc.core.errors import ModelError
 from imloc.runtime.models import OnnxModel, select_providers
@@ -55,3 +56,27 @@ def test_bad_files_and_inputs(tmp_path):
         model()
     with pytest.raises(ModelError, match="unexpected input"):
         model(x=np.zeros((1, 2)), z=np.zeros(1))
+
+
+FOOTPRINT_OPTIONS = {"session.use_env_allocators": "1", "session.intra_op.allow_spinning": "0",
+                     "session.set_denormal_as_zero": "1"}
+
+
+@pytest.mark.parametrize("name", ["lighterglue", "lightglue"])
+def test_matcher_graphs_get_the_footprint_session_options(models_dir, name, tmp_path, monkeypatch):
+    """RESULTS "Matcher speed regression (issue 21)": matcher graphs open with the options every session has, the
+    shared arena and no memory patterns, both when optimised and when loaded from the optimised-graph cache.
+    A matcher-only exception (own arena, memory patterns on, no cache) was measured no faster (within 1-3 %,
+    paired) and it costs one LightGlue process 715 instead of 433 MiB peak RSS."""
+    from imloc.runtime.models import load_model
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    levels = []
+    for _ in range(2):  # first open: optimised and cached; second: the cached graph, optimisations off
+        options = load_model(models_dir, name, device="cpu", threads=2).session.get_session_options()
+        assert {k: options.get_session_config_entry(k) for k in FOOTPRINT_OPTIONS} == FOOTPRINT_OPTIONS
+        assert options.enable_mem_pattern is False
+        assert options.intra_op_num_threads == 2
+        assert options.execution_mode == ort.ExecutionMode.ORT_SEQUENTIAL
+        levels.append(options.graph_optimization_level)
+    assert levels == [ort.GraphOptimizationLevel.ORT_ENABLE_ALL, ort.GraphOptimizationLevel.ORT_DISABLE_ALL]
