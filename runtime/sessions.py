@@ -61,7 +61,9 @@ def session_options(threads: int | None = None, inter_threads: int = 1, spinning
     Memory (RESULTS "Footprint and int8 models"): all CPU sessions of the process share ONE arena
     (`session.use_env_allocators`, registered once) instead of one arena each, which kept every model's peak
     activations resident; memory patterns are off (they pre-plan one block per run on top of the arena). Together they
-    lower the peak RSS, poses bit-identical."""
+    lower the peak RSS, poses bit-identical. The matcher graphs lose no speed to either and memory patterns would raise
+    a LightGlue session's peak by ~280 MiB, so they get these options too (RESULTS "Matcher speed regression").
+    """
     options = ort.SessionOptions()
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL

@@ -6,9 +6,11 @@ Extractors run on 640x480 frames; matchers on the keypoints their paired extract
 adaptive depth and point pruning); `torch_fixed_s` is the same network with all layers on all points, the
 computation the graph does. `max_abs_diff` compares against that fixed-depth reference (extractors:
 keypoints and descriptors; matchers: match scores, indices must agree, `num_different_matches`).
-`ort_unpadded_s` (extractors) times the same graph without the channel-padding pass. The ORT sessions flush
-denormals to zero (`imloc.runtime.denormals`, as the runtime runs them); `torch_ftz_s` is the upstream torch code
-with `torch.set_flush_denormal(True)`, the same trick, and `speedup_vs_torch_ftz` the ratio against it.
+`speedup_same_work` = `torch_fixed_s / ort_s` for the fixed matcher graphs (the same computation on both sides; for
+the others it equals `speedup`). `ort_unpadded_s` (extractors) times the same graph without the channel-padding pass.
+The ORT sessions flush denormals to zero (`imloc.runtime.denormals`, as the runtime runs them); `torch_ftz_s` is the
+upstream torch code with `torch.set_flush_denormal(True)`, the same trick, and `speedup_vs_torch_ftz` the ratio against
+it.
 `lightglue_adaptive` / `lighterglue_adaptive`: the multi-graph adaptive matcher (`imloc.runtime.lightglue_adaptive`,
 early exit and point pruning in numpy) against the same upstream adaptive torch; `max_abs_diff` and
 `num_different_matches` compare against that adaptive reference, `layers` / `points0` / `points1` are what it ran.
@@ -172,6 +174,9 @@ class _Bench:
         else:
             raise InputError(f"bench export does not handle kind {spec.kind!r} ({name}) yet")
         row["speedup"] = row["torch_s"] / row["ort_s"]
+        # the same computation on both sides: a fixed-depth graph against torch with every layer on every point (its
+        # `speedup` is against torch's adaptive run, which stops early and prunes: other work)
+        row["speedup_same_work"] = row.get("torch_fixed_s", row["torch_s"]) / row["ort_s"]
         if "torch_ftz_s" in row:
             row["speedup_vs_torch_ftz"] = row["torch_ftz_s"] / row["ort_s"]
         row["precision"] = entry["precision"]
