@@ -23,7 +23,7 @@ def _report(preset: str, rows: list[tuple[str, int, float]]) -> dict:
 
 
 def test_every_lab_script_is_tested():
-    tested = {"storage_plot.py", "ablation_rows.py"}
+    tested = {"storage_plot.py", "ablation_rows.py", "liftable_probe.py"}
     assert {p.name for p in LAB.glob("*.py")} == tested
     assert not list((ROOT / "docs").rglob("*.py")) and not list((ROOT / "docs").rglob("*.sh"))  # none left in docs
 
@@ -56,3 +56,10 @@ def test_ablation_rows(tmp_path):
     done = run("ablation_rows.py", str(path))
     assert done.returncode == 0, done.stderr
     assert "base" in done.stdout and "1.230 cm" in done.stdout and "d280" in done.stdout and "2 better" in done.stdout
+
+
+def test_liftable_probe(room):
+    listing, map_path, models = room
+    done = run("liftable_probe.py", str(listing), "list", "", str(map_path), str(models), "1")
+    assert done.returncode == 0, done.stderr
+    assert "paired" in done.stdout and "CPU s per query" in done.stdout
