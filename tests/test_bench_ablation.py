@@ -18,7 +18,8 @@ def test_ablation_pairs_a_copy_of_the_base_map_exactly(room, tmp_path):
     out = tmp_path / "ablation.json"
     rc = main(["bench", "ablation", str(listing), "--format", "list", "--preset", "micro", "--seeds", "2",
                "--work", str(work), "--models", str(models), "--json", str(out), "--variants", "base={}",
-               f'copy={{"map": "{variant}"}}', 'loose={"ransac": {"max_reproj_error": 30.0}}'])
+               f'copy={{"map": "{variant}"}}', 'loose={"ransac": {"max_reproj_error": 30.0}}',
+               'top1={"retrieval": {"topk": 1}}'])
     assert rc == 0
     report = json.loads(out.read_text(), parse_constant=lambda c: pytest.fail(f"not strict JSON: {c}"))
     rows = {r["name"]: r for r in report["variants"]}
@@ -31,3 +32,7 @@ def test_ablation_pairs_a_copy_of_the_base_map_exactly(room, tmp_path):
     assert rows["loose"]["config"] == {"ransac": {"max_reproj_error": 30.0}}
     assert rows["loose"]["per_query_trans_m"] != rows["base"]["per_query_trans_m"]
     assert "paired_median_dtrans_m" not in rows["base"]
+    # Retrieval options pick other map images: that variant is matched anew (its own cache entry), not lifted
+    # from the base's top-5 matches.
+    assert rows["top1"]["per_query_trans_m"] != rows["base"]["per_query_trans_m"]
+    assert all(0 <= r["false_accepts"] <= 8 for r in rows.values())

@@ -7,7 +7,14 @@ import pytest
 from imloc.core.errors import InputError
 from imloc.core.geometry import Camera, camera_center, qvec_to_rotmat, rotmat_to_qvec
 from imloc.tools.cli import main
-from imloc.tools.evaluation.metrics import compute_errors, parse_thresholds, recall, summarize, threshold_key
+from imloc.tools.evaluation.metrics import (
+    compute_errors,
+    false_accepts,
+    parse_thresholds,
+    recall,
+    summarize,
+    threshold_key,
+)
 from imloc.tools.evaluation.results import read_query_list, read_results, write_query_list, write_results
 
 
@@ -88,6 +95,16 @@ def test_errors_medians_and_recall():
     assert s["median_rot_deg"] == pytest.approx(6.5)  # (3 + 10) / 2: the missing query sorts last
     # more than half missing: the median is infinite, reported as None
     assert summarize(compute_errors({}, gt), [(0.05, 5.0)])["median_trans_m"] is None
+    assert s["false_accepts"] == int(errors.trans_m[2] > 0.25)  # q0, q1 within 5 x (5 cm, 5 deg); q3 has no pose
+
+
+def test_false_accepts_count_reported_poses_beyond_5x_the_loosest_threshold():
+    gt = [(f"q{i}", np.eye(3), np.zeros(3)) for i in range(4)]
+    est = {f"q{i}": (np.eye(3), -np.array([d, 0.0, 0.0])) for i, d in enumerate([0.2, 0.26, 3.0])}
+    errors = compute_errors(est, gt)  # 0.2, 0.26, 3 m; q3 missing
+    assert false_accepts(errors, [(0.05, 2.0), (0.01, 1.0)]) == 2  # 5 x 5 cm: 0.26 m and 3 m
+    assert false_accepts(errors, [(1.0, 5.0)]) == 0
+    assert false_accepts(errors, []) == 0
 
 
 def test_threshold_names_and_parsing():

@@ -9,7 +9,9 @@ is a Localizer config (`{"ransac": {"max_reproj_error": 6.0}}`) plus an optional
 from the same frames (e.g. `imloc pack --depth-range fixed` or `--depth-bits 16`). Matches are cached per stored
 RGB setting: maps that share their RGB share them; a variant map with other RGB settings is matched anew.
 The first variant is the reference: for each other one the paired per-query difference of seed-averaged errors
-is reported (median, and how many queries it improves). Medians of a few dozen queries move with the RANSAC seed
+is reported (median, and how many queries it improves). False accepts: poses the verdict accepts with an error above
+5x the set's loosest recall threshold, averaged over seeds. A variant that sets retrieval options is matched with
+them (cached per matching, retrieval and RGB setting). Medians of a few dozen queries move with the RANSAC seed
 alone (docs/RESULTS.md), hence the seeds and the pairing.
 """
 
@@ -150,11 +152,13 @@ def run(args: argparse.Namespace) -> int:
         # matches hold for every map with the same stored RGB: a variant map with other RGB settings is matched anew
         rgb = rgb_settings(variant_map)
         base_map = map_path(args.depth_base)
-        key = json.dumps([conf.get("matching", {}), rgb], sort_keys=True)
+        # retrieval options change which map images are matched: a variant that sets them is matched with them
+        retrieval = {**base["retrieval"], **conf.get("retrieval", {})}
+        key = json.dumps([conf.get("matching", {}), retrieval, rgb], sort_keys=True)
         if key not in cached:
             t0 = time.perf_counter()
             source = base_map if rgb_settings(base_map) == rgb else variant_map
-            loc = Localizer(source, models, {**base, "matching": conf.get("matching", {})})
+            loc = Localizer(source, models, {**base, "matching": conf.get("matching", {}), "retrieval": retrieval})
             cached[key], match_seconds[key] = match_queries(loc, queries)
             print(f"matched {len(queries)} queries ({key}) in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
         per_seed = []
@@ -192,6 +196,7 @@ def seed_averages(per_seed: list) -> dict:
             "median_trans_m_sd": float(np.std(medians)) if has_median else None,
             "median_rot_deg": float(np.mean(rot_medians)) if has_median else None,
             "recall": float(np.mean([next(iter(s["recall"].values())) for _, s in per_seed])),
+            "false_accepts": float(np.mean([s["false_accepts"] for _, s in per_seed])),
             "per_query_trans_m": trans.tolist(), "per_query_rot_deg": rot.tolist()}
 
 
@@ -201,6 +206,7 @@ def format_row(row: dict, n: int) -> str:
     else:
         s = (f"{row['name']:<24} {100 * row['median_trans_m']:6.2f} +- {100 * row['median_trans_m_sd']:.2f} cm "
              f"{row['median_rot_deg']:5.2f} deg recall {row['recall']:.3f}")
+    s += f" false ok {row['false_accepts']:.1f}"
     if "queries_better" in row:
         s += (f" | paired {100 * row['paired_median_dtrans_m']:+.3f} cm {row['paired_median_drot_deg']:+.3f} deg, "
               f"better on {row['queries_better']}/{n}")

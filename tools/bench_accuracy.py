@@ -10,7 +10,8 @@ Methods (`--methods`; matcher-dependent ones run once per `--matchers` entry, na
   full_fused, micro_fused, nano_fused   triangulated depth where estimated, sensor depth elsewhere
 
 One row per method: median translation / rotation error (failures count as infinite), recall at the
-dataset's thresholds, map bytes, median query time. Packed maps and exported models are cached in --work.
+dataset's thresholds, false accepts (poses reported ok with an error above 5x the loosest threshold), map bytes,
+median query time. Packed maps and exported models are cached in --work.
 """
 
 from __future__ import annotations
@@ -172,7 +173,7 @@ def summarize_run(name: str, run: dict, dataset, queries: list) -> tuple[dict, o
     row = {"name": name, "median_trans_m": s["median_trans_m"], "median_rot_deg": s["median_rot_deg"],
            "recall": s["recall"], "map_bytes": int(run["map_bytes"]), "map_images": run["map_images"],
            "query_s": float(np.median(run["times"])) if run["times"] else None,
-           "num_queries": s["num_queries"], "num_failed": s["num_missing"],
+           "num_queries": s["num_queries"], "num_failed": s["num_missing"], "false_accepts": s["false_accepts"],
            "statuses": {k: run["statuses"].count(k) for k in sorted(set(run["statuses"]))}, **run["extra"],
            "per_query": {"names": errors.names, "trans_m": _finite(errors.trans_m), "rot_deg": _finite(errors.rot_deg),
                          "time_s": [float(t) for t in run["times"]]}}
@@ -295,7 +296,7 @@ def _safe(name: str) -> str:
 def print_table(rows: list[dict], file=sys.stdout) -> None:
     keys = next((list(r["recall"]) for r in rows if "recall" in r), [])
     head = f"{'method':<28} {'med dt':>9} {'rel':>7} {'med dR':>8} " + " ".join(f"{k:>12}" for k in keys) + \
-        f" {'map':>10} {'query':>8}"
+        f" {'false ok':>8} {'map':>10} {'query':>8}"
     print(head, file=file)
     for r in rows:
         if "error" in r:
@@ -306,7 +307,8 @@ def print_table(rows: list[dict], file=sys.stdout) -> None:
         rel = f"{100 * r['median_trans_rel']:.2f}%" if r.get("median_trans_rel") is not None else "-"
         rec = " ".join(f"{r['recall'][k]:>12.3f}" for k in keys)
         size = f"{r['map_bytes'] / 1e6:>8.3f}MB"
-        print(f"{r['name']:<28} {dt:>9} {rel:>7} {dr:>8} {rec} {size} {r['query_s']:>7.2f}s", file=file)
+        print(f"{r['name']:<28} {dt:>9} {rel:>7} {dr:>8} {rec} {r['false_accepts']:>8} {size} {r['query_s']:>7.2f}s",
+              file=file)
 
 
 def plot_cdf(curves: dict, dataset, split: str | None, path: Path) -> None:

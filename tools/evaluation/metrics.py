@@ -3,6 +3,8 @@
 Translation error is the distance between camera centres, rotation error the angle of
 R_est R_gt^T (`geometry.pose_errors`). A query without an estimate counts as a failure with
 infinite errors, so it lowers recall and raises the median (hloc counts it the same way).
+A false accept is a pose the localizer reported (status ok) that is wrong beyond doubt: an error above
+FALSE_ACCEPT_FACTOR x the loosest recall threshold. A wrong pose reported is worse than none.
 """
 
 from __future__ import annotations
@@ -53,6 +55,20 @@ def recall(errors: PoseErrors, max_trans_m: float, max_rot_deg: float) -> float:
     return float(np.mean((errors.trans_m < max_trans_m) & (errors.rot_deg < max_rot_deg)))
 
 
+FALSE_ACCEPT_FACTOR = 5.0  # issue 23: "status ok with an error above 5x the set's loose recall threshold"
+
+
+def false_accepts(errors: PoseErrors, thresholds: Sequence[tuple[float, float]]) -> int:
+    """Queries with an estimate whose translation or rotation error exceeds FALSE_ACCEPT_FACTOR x the loosest of
+    `thresholds` [(metres, degrees)] (loosest: the largest translation)."""
+    if not thresholds:
+        return 0
+    max_t, max_r = max(thresholds)
+    found = ~errors.missing
+    wrong = (errors.trans_m > FALSE_ACCEPT_FACTOR * max_t) | (errors.rot_deg > FALSE_ACCEPT_FACTOR * max_r)
+    return int(np.sum(found & wrong))
+
+
 def threshold_key(max_trans_m: float, max_rot_deg: float) -> str:
     """(0.05, 5) -> '5cm_5deg'; (5, 10) -> '5m_10deg'."""
     trans = f"{max_trans_m * 100:g}cm" if max_trans_m < 1 else f"{max_trans_m:g}m"
@@ -74,7 +90,8 @@ def parse_thresholds(text: str) -> tuple[float, float]:
 
 
 def summarize(errors: PoseErrors, thresholds: Sequence[tuple[float, float]]) -> dict:
-    """Summary dict: counts, medians (None when infinite: more than half missing), recall per threshold."""
+    """Summary dict: counts, medians (None when infinite: more than half missing), recall per threshold, false
+    accepts (`false_accepts`)."""
     n = len(errors.names)
 
     def median(x: np.ndarray) -> float | None:
@@ -89,4 +106,5 @@ def summarize(errors: PoseErrors, thresholds: Sequence[tuple[float, float]]) -> 
         "median_trans_m": median(errors.trans_m),
         "median_rot_deg": median(errors.rot_deg),
         "recall": {threshold_key(t, r): recall(errors, t, r) for t, r in thresholds},
+        "false_accepts": false_accepts(errors, thresholds),
     }
