@@ -96,3 +96,36 @@ def test_default_depth_range_follows_the_scene_scale(scale):
 def test_depth_range_validated():
     with pytest.raises(InputError, match="depth_range"):
         covisible_images([CAM] * 3, _line(3), {"depth_range": (4.0, 2.0)})
+
+
+NARROW = Camera("PINHOLE", 640, 480, (1520.0, 1520.0, 319.5, 239.5))  # templeRing's 24 deg field of view
+
+
+def _object_ring(step_deg: float, n: int, radius: float = 0.55):
+    """n cameras on an arc around an object at the origin, `step_deg` apart, all looking at it."""
+    out = []
+    for a in np.radians(step_deg * np.arange(n)):
+        c = radius * np.array([np.cos(a), np.sin(a), 0.0])
+        out.append(_pose(c, -c))
+    return out
+
+
+def test_wide_baselines_fill_up_to_min_covisible():
+    # 65 deg steps with a narrow lens: the coarse samples of one view fall outside the next view's image, so
+    # without the fallback most views have no covisible view (and would get no depth)
+    poses = _object_ring(65.0, 5)
+    cams = [NARROW] * len(poses)
+    plain = covisible_images(cams, poses, {"min_covisible": 0})
+    assert sum(v == [] for v in plain.values()) >= 3
+    filled = covisible_images(cams, poses)  # default min_covisible 2
+    for i, views in filled.items():
+        # its arc neighbours, first any it had; 130 deg is past max_view_angle_deg, so the ends get one
+        assert views[:len(plain[i])] == plain[i]
+        assert sorted(views) == [j for j in (i - 1, i + 1) if 0 <= j < 5]
+
+
+def test_dense_views_are_untouched_by_the_fallback():
+    poses = _object_ring(10.0, 36)
+    cams = [NARROW] * len(poses)
+    assert covisible_images(cams, poses) == covisible_images(cams, poses, {"min_covisible": 0})
+    assert all(len(v) >= 2 for v in covisible_images(cams, poses).values())

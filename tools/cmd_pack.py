@@ -9,6 +9,7 @@ Ctrl-C resumes from it) and removed once the map is written, unless --keep-cache
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import sys
 from dataclasses import replace
@@ -58,6 +59,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="--depth triangulate/fused: longest side map images are matched and triangulated at (default: "
                         "the preset's working side, 1.83x its RGB side: full 1024, micro 768; larger photos are "
                         "decoded reduced)")
+    p.add_argument("--mapping", default=None, metavar="JSON",
+                   help="--depth triangulate/fused: map-building options (imloc.maps.depth.config, checked strictly), "
+                        'e.g. \'{"matcher": "disk+lightglue"}\' (a stronger matcher than queries use) or '
+                        '\'{"covisibility": {"max_covisible": 10}}\'; the options above win over the same keys here')
     p.add_argument("--out", required=True, help="output map file (.imloc)")
     add_force_argument(p)
     p.add_argument("--workers", type=int, default=None,
@@ -144,11 +149,12 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--depth-range fixed needs --preset (the budget ladder stores each image's own range)")
     settings = replace(preset(args.preset), depth_bits=args.depth_bits, depth_range=args.depth_range) \
         if args.preset else None
-    mapping_conf = {}
+    mapping_conf = mapping_options(args.mapping, args.depth)
     if args.covisible_depths is not None:
         if args.depth == "sensor":
             raise InputError("--covisible-depths applies to --depth triangulate or fused")
-        mapping_conf["covisibility"] = {"depth_range": tuple(args.covisible_depths)}
+        mapping_conf["covisibility"] = {**mapping_conf.get("covisibility", {}),
+                                        "depth_range": tuple(args.covisible_depths)}
     if args.max_image_side is not None:
         if args.depth == "sensor":
             raise InputError("--max-image-side applies to --depth triangulate or fused")
@@ -184,6 +190,25 @@ def run(args: argparse.Namespace) -> int:
     print(f"wrote {result.path}: {result.num_images} images, {format_size(result.num_bytes)} "
           f"({format_size(int(per))} per image); {result.settings.describe()}{_cache_note(args, cache)}")
     return 0
+
+
+def mapping_options(text: str | None, depth: str) -> dict:
+    """The `--mapping` JSON as a dict, checked against the map-building options now (an InputError naming the key),
+    so a typo fails before any work."""
+    if text is None:
+        return {}
+    if depth == "sensor":
+        raise InputError("--mapping applies to --depth triangulate or fused")
+    try:
+        conf = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise InputError(f"--mapping: not JSON ({e.msg})") from None
+    if not isinstance(conf, dict):
+        raise InputError(f"--mapping must be a JSON object, got {text!r}")
+    from imloc.maps.depth.config import merge
+
+    merge(conf)
+    return conf
 
 
 def _pack(args: argparse.Namespace, out: Path, frames: list, cache: Path | None, settings, budget: int | None,
@@ -234,6 +259,8 @@ def _pack(args: argparse.Namespace, out: Path, frames: list, cache: Path | None,
     }
     if "max_image_side" in mapping_conf:  # the size map images were matched at for their depth
         meta["created"]["mapping"] = {"max_image_side": mapping_conf["max_image_side"]}
+    if args.mapping:  # the options the user set, as given (the rest are the defaults of this version)
+        meta["created"].setdefault("mapping", {})["options"] = json.loads(args.mapping)
     common = dict(workers=args.workers, progress=not args.quiet, finalize=finalize, engine=engine)
     if budget is not None:
         return builder.pack_to_budget(frames, out, budget, meta=meta, depth_bits=args.depth_bits, **common)

@@ -11,6 +11,13 @@ shared points under a median parallax of at least `min_parallax_deg` (a too shor
 Candidates rank by overlap x min(1, parallax / `good_parallax_deg`) (depth error shrinks as parallax grows),
 times the descriptor cosine similarity when descriptors are given.
 
+Wide baselines (a few photos of a place): a view whose list holds fewer than `min_covisible` views is scored again
+with `FALLBACK_SAMPLES_FACTOR` x finer sampling and any overlap at all, and the best of those fill its list up to
+`min_covisible` (still within `max_view_angle_deg` and above `min_parallax_deg`). Without it an image of a narrow
+camera around an object at 45-65 deg steps sees too few of the coarse samples in any other view, gets no covisible
+view and so no depth (templeRing-sparse3: 3 of 8 map images). Dense captures give every view at least 3 (every
+development set): their lists never change.
+
 Candidates come from a spatial index (`method="index"`, the default): a uniform grid over the camera centres
 with cells of `max_distance` (default `DISTANCE_FACTOR` x the far sampling depth), so each image scores only the
 views in the 27 cells around its own whose centre lies within `max_distance` and whose axis passes the angle test:
@@ -31,6 +38,7 @@ from imloc.core.geometry import Camera, camera_center, scene_depth_from_poses
 
 default_conf = {
     "max_covisible": 20,  # matched views per image (the method uses up to 50); 6 or 10 localize worse on s25
+    "min_covisible": 2,  # fewer pass the tests: fill up from finer sampling at any overlap (module doc)
     "depth_range": None,  # (near, far) in the poses' unit; None: from the poses (see module doc)
     "samples": (8, 6, 6),  # pixel grid columns, rows, depths
     "min_overlap": 0.1,
@@ -47,6 +55,7 @@ default_conf = {
 DISTANCE_FACTOR = 4.0
 # Sampled depths span scene depth / 4 .. x 4: on 7-Scenes (1.27 m from the poses) that is 0.32-5.1 m, the room
 DEPTH_RANGE_FACTOR = 4.0
+FALLBACK_SAMPLES_FACTOR = 2  # views short of min_covisible are scored on 2 x 2 x 2 = 8x the samples
 FALLBACK_DEPTH_RANGE = (0.5, 8.0)  # neither poses nor a probe give the depth: the indoor range this module assumed
 
 
@@ -97,7 +106,6 @@ def covisible_images(cameras: list[Camera], poses: list[tuple[np.ndarray, np.nda
         raise InputError(f"covisibility depth_range must be 0 < near < far, got {conf['depth_range']}")
     axes = Rs[:, 2, :]  # optical axes in the world
     cos_view = np.cos(np.radians(conf["max_view_angle_deg"]))
-    min_par = np.radians(conf["min_parallax_deg"])
     Ks = np.array([c.K for c in cameras]).reshape(n, 3, 3)
     sizes = np.array([(c.width, c.height) for c in cameras], np.float64).reshape(n, 2)
     if conf["method"] == "exact":
@@ -110,33 +118,48 @@ def covisible_images(cameras: list[Camera], poses: list[tuple[np.ndarray, np.nda
         find = ViewIndex(centers, axes, radius, cos_view)
     else:
         raise InputError(f"covisibility method must be 'index' or 'exact', got {conf['method']!r}")
+    geometry = (Rs, ts, centers, Ks, sizes)
+    fine = {**conf, "samples": tuple(FALLBACK_SAMPLES_FACTOR * k for k in conf["samples"]), "min_overlap": 1e-9}
     out: dict[int, list[int]] = {}
     for i in range(n) if targets is None else targets:
         cand = find(i)
-        pts = view_points(cameras[i], Rs[i], ts[i], conf)
-        ri = pts - centers[i]
-        ri /= np.linalg.norm(ri, axis=1, keepdims=True)
-        x = np.einsum("cij,sj->csi", Rs[cand], pts) + ts[cand][:, None]  # [C, S, 3] in each candidate
-        z = np.maximum(x[..., 2], 1e-9)
-        px = Ks[cand, 0, 0][:, None] * x[..., 0] / z + Ks[cand, 0, 2][:, None]
-        py = Ks[cand, 1, 1][:, None] * x[..., 1] / z + Ks[cand, 1, 2][:, None]
-        vis = (x[..., 2] > 0) & (px >= -0.5) & (py >= -0.5)
-        vis &= (px <= sizes[cand, :1] - 0.5) & (py <= sizes[cand, 1:] - 0.5)
-        overlap = vis.mean(axis=1)
-        rj = pts[None] - centers[cand][:, None]
-        rj /= np.linalg.norm(rj, axis=2, keepdims=True)
-        angle = np.arccos(np.clip(np.einsum("si,csi->cs", ri, rj), -1, 1))
-        with warnings.catch_warnings():  # candidates seeing none of the points have no parallax (NaN)
-            warnings.simplefilter("ignore", RuntimeWarning)
-            parallax = np.nanmedian(np.where(vis, angle, np.nan), axis=1) if len(cand) else np.zeros(0)
-        good = (overlap >= conf["min_overlap"]) & (np.nan_to_num(parallax) >= min_par)
-        gain = np.minimum(1.0, np.nan_to_num(parallax) / np.radians(conf["good_parallax_deg"]))
-        scores = np.where(good, overlap * gain, 0.0)  # [C]; views outside `cand` score 0
-        if descriptors is not None:
-            scores *= np.clip(descriptors[cand] @ descriptors[i], 0, None)
+        scores = _scores(i, cand, cameras[i], geometry, conf, descriptors)
         order = np.argsort(-scores, kind="stable")  # cand ascends, so ties keep index order
         out[i] = [int(cand[j]) for j in order[: conf["max_covisible"]] if scores[j] > 0]
+        if len(out[i]) < conf["min_covisible"]:  # wide baselines: finer samples, any overlap (module doc)
+            scores = _scores(i, cand, cameras[i], geometry, fine, descriptors)
+            more = [int(cand[j]) for j in np.argsort(-scores, kind="stable") if scores[j] > 0]
+            out[i] += [j for j in more if j not in out[i]][: conf["min_covisible"] - len(out[i])]
     return out
+
+
+def _scores(i: int, cand: np.ndarray, camera: Camera, geometry: tuple, conf: dict,
+            descriptors: np.ndarray | None) -> np.ndarray:
+    """Scores [C] of the candidate views `cand` for view `i` (0: fails a test): overlap x parallax gain (x the
+    descriptor similarity)."""
+    Rs, ts, centers, Ks, sizes = geometry
+    pts = view_points(camera, Rs[i], ts[i], conf)
+    ri = pts - centers[i]
+    ri /= np.linalg.norm(ri, axis=1, keepdims=True)
+    x = np.einsum("cij,sj->csi", Rs[cand], pts) + ts[cand][:, None]  # [C, S, 3] in each candidate
+    z = np.maximum(x[..., 2], 1e-9)
+    px = Ks[cand, 0, 0][:, None] * x[..., 0] / z + Ks[cand, 0, 2][:, None]
+    py = Ks[cand, 1, 1][:, None] * x[..., 1] / z + Ks[cand, 1, 2][:, None]
+    vis = (x[..., 2] > 0) & (px >= -0.5) & (py >= -0.5)
+    vis &= (px <= sizes[cand, :1] - 0.5) & (py <= sizes[cand, 1:] - 0.5)
+    overlap = vis.mean(axis=1)
+    rj = pts[None] - centers[cand][:, None]
+    rj /= np.linalg.norm(rj, axis=2, keepdims=True)
+    angle = np.arccos(np.clip(np.einsum("si,csi->cs", ri, rj), -1, 1))
+    with warnings.catch_warnings():  # candidates seeing none of the points have no parallax (NaN)
+        warnings.simplefilter("ignore", RuntimeWarning)
+        parallax = np.nanmedian(np.where(vis, angle, np.nan), axis=1) if len(cand) else np.zeros(0)
+    good = (overlap >= conf["min_overlap"]) & (np.nan_to_num(parallax) >= np.radians(conf["min_parallax_deg"]))
+    gain = np.minimum(1.0, np.nan_to_num(parallax) / np.radians(conf["good_parallax_deg"]))
+    scores = np.where(good, overlap * gain, 0.0)
+    if descriptors is not None:
+        scores *= np.clip(descriptors[cand] @ descriptors[i], 0, None)
+    return scores
 
 
 class _AllViews:
