@@ -1,7 +1,8 @@
 """Per-image results of map depth estimation on disk, so that an interrupted build resumes.
 
 Layout: `ROOT/<settings key>/<image>.<hash>.npz` holds one image's depth result, `ROOT/matches-<key>/...` its
-matches (matching is most of the cost and depends on fewer options). ROOT is a folder every worker can reach:
+matches (matching is most of the cost and depends on fewer options), and those of the fallback matcher where it ran
+in their own `matches-<key>` folder. ROOT is a folder every worker can reach:
 beside the output map (`imloc pack` uses OUT.depth-work) or the one `--cache DIR` names. Files are written
 atomically, so a file that exists is finished: whatever killed the build (a worker, the driver), rerunning it
 redoes only the images without a file.
@@ -16,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 from imloc.core.atomic import atomic_path
-from imloc.maps.depth.config import MATCH_KEYS
+from imloc.maps.depth.config import MATCH_KEYS, fallback_match_conf
 
 CACHE_VERSION = 1
 
@@ -52,6 +53,10 @@ class ResultCache:
 
         self.files = {i: file_of(self.folder, i) for i in targets}
         self.match_files = {i: file_of(self.match_folder, i) for i in targets}
+        fallback = fallback_match_conf(conf)  # the fallback matcher's matches, apart: turning it on re-uses the rest
+        fallback_folder = None if fallback is None else root / f"matches-{settings_key(fallback, 0, models_dir)}"
+        self.fallback_match_files = {i: None if fallback_folder is None else file_of(fallback_folder, i)
+                                     for i in targets}
 
     def todo(self) -> list[int]:
         """Targets without a finished result file, in target order."""

@@ -17,6 +17,9 @@ default_conf = {
     "covisibility": dict(covis_mod.default_conf),
     "triangulation": dict(tri_mod.default_conf),
     "densify": dict(densify_mod.default_conf),
+    # wide baselines: an image the matcher above triangulates poorly is matched again with a stronger (slower)
+    # matcher, and both matchers' keypoints go into its depth (estimator module doc); None: off
+    "fallback": {"matcher": None, "below": 300, "matching": {}},
     "device": "cpu",
     "threads": 1,  # ONNX Runtime threads per worker process (the pool already uses the cores)
 }
@@ -37,6 +40,14 @@ SPARSE_TRIANGULATION = {"min_inliers": 1, "inlier_threshold_px": 4.0}
 
 # Matches depend on fewer options than the depth: they are cached apart, so triangulation options re-use them.
 MATCH_KEYS = ("matcher", "max_image_side", "matching", "min_confidence", "covisibility")
+
+
+def fallback_match_conf(conf: dict) -> dict | None:
+    """The MATCH_KEYS options of the fallback matcher's matches (cached apart from the first matcher's); None: off."""
+    fb = conf["fallback"]
+    if fb["matcher"] is None:
+        return None
+    return {**{k: conf[k] for k in MATCH_KEYS}, "matcher": fb["matcher"], "matching": fb["matching"]}
 
 
 def merge(conf: dict | None) -> dict:

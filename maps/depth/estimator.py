@@ -6,6 +6,10 @@ become observations of the image's keypoints (a keypoint's matches to several vi
 position, which is the same array entry for every pair); `triangulation` gives each keypoint's depth,
 `densify` writes them into the depth grid. Dense matchers run forward-only and unsampled, so their query
 pixels are the same warp grid for every pair and link the same way.
+
+Fallback (`mapping.fallback`): an image whose matches triangulate fewer than `below` keypoints (wide baselines: a
+fast matcher's matches across 30-65 deg are mostly wrong, and its depth stays almost empty) is matched again with a
+stronger matcher (e.g. DISK + LightGlue), and both matchers' keypoints are triangulated and filled together.
 """
 
 from __future__ import annotations
@@ -41,26 +45,30 @@ class DepthEstimator:
         from imloc.runtime.models import load_model
 
         self.frames, self.conf, self.depth_size = frames, conf, int(depth_size)
-        user = dict(conf["matching"])
-        name = conf["matcher"]
-        defaults = DENSE_DEFAULTS if matcher_class(name).dense else SPARSE_DEFAULTS
 
         def load(model):
             return load_model(models_dir, model, device=conf["device"], threads=conf["threads"])
 
-        # options are checked (strictly, as mapping.matching.*) before any model is loaded
-        self.matcher = build_matcher(name, load, FrameImageSource(frames), {**defaults, **user}, "mapping.matching")
+        def build(name: str, user: dict, where: str):
+            defaults = DENSE_DEFAULTS if matcher_class(name).dense else SPARSE_DEFAULTS
+            # options are checked (strictly, as mapping.matching.*) before any model is loaded
+            return build_matcher(name, load, FrameImageSource(frames), {**defaults, **user}, where)
 
-    def observe(self, index: int, covisible: list[int]) -> dict:
-        """Matches of frame `index` to its covisible frames as keypoint observations:
-        {"keypoints" [P, 2] (pixels of the frame), "pixel" [M], "view" [M] (index into covisible), "bearing" [M, 3]
-        (unit, in that view's camera), "confidence" [M], "times": {...}}."""
+        self._build = build
+        self.matcher = build(conf["matcher"], dict(conf["matching"]), "mapping.matching")
+        self._fallback_matcher = None
+
+    def observe(self, index: int, covisible: list[int], matcher=None) -> dict:
+        """Matches of frame `index` to its covisible frames (by `matcher`, default the first) as keypoint
+        observations: {"keypoints" [P, 2] (pixels of the frame), "pixel" [M], "view" [M] (index into covisible),
+        "bearing" [M, 3] (unit, in that view's camera), "confidence" [M], "times": {...}}."""
+        matcher = matcher or self.matcher
         times = {"extract": 0.0, "match": 0.0}
         t0 = time.perf_counter()
-        query = self.matcher.extract_query(self.frames[index].load_image())
+        query = matcher.extract_query(self.frames[index].load_image())
         times["extract"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        matches = self.matcher.match_many(query, list(covisible))
+        matches = matcher.match_many(query, list(covisible))
         times["match"] = time.perf_counter() - t0
         ref_xy, view, bearing, weight = [np.zeros((0, 2), np.float32)], [np.zeros(0, np.int64)], [np.zeros((0, 3))], \
             [np.zeros(0, np.float32)]
@@ -74,48 +82,59 @@ class DepthEstimator:
         return {"keypoints": keypoints, "pixel": pixel.ravel().astype(np.int64), "view": np.concatenate(view),
                 "bearing": np.concatenate(bearing), "confidence": np.concatenate(weight), "times": times}
 
-    def estimate(self, index: int, covisible: list[int], matches_file: Path | None = None) -> dict:
-        """{"depth" [h, w] float32 (0 = invalid), "stats": {...}, ...} for frame `index`; the observations are
-        read from / written to `matches_file` (matching is most of the cost; triangulation options are not)."""
-        frame = self.frames[index]
-        cam = frame.camera
-        gw, gh = depth_grid_size(cam, self.depth_size, frame.file_size)
-        stats = {"covisible": len(covisible), "matches": 0, "keypoints": 0, "triangulated": 0, "matches_cached": False,
-                 "times": dict.fromkeys(("extract", "match", "triangulate", "densify"), 0.0), "warning": ""}
-        empty = {"depth": np.zeros((gh, gw), np.float32), "stats": stats}
-        if not covisible:
-            stats["warning"] = f"{frame.name}: no covisible map image; its depth is all invalid"
-            return empty
+    def _observations(self, matcher, index: int, covisible: list[int], matches_file: Path | None,
+                      stats: dict) -> dict:
+        """`observe` by `matcher`, read from / written to `matches_file` (matching is most of the cost)."""
         if matches_file is not None and matches_file.is_file():
             with np.load(matches_file) as z:
                 obs = {k: z[k] for k in z.files}
             stats["matches_cached"] = True
-        else:
-            obs = self.observe(index, covisible)
-            stats["times"].update(obs.pop("times"))
-            if matches_file is not None:
-                save_npz(matches_file, obs)
-        stats["matches"] = len(obs["pixel"])
-        if stats["matches"] == 0:
+            return obs
+        obs = self.observe(index, covisible, matcher)
+        for k, v in obs.pop("times").items():
+            stats["times"][k] += v
+        if matches_file is not None:
+            save_npz(matches_file, obs)
+        return obs
+
+    def _fallback(self):
+        """The fallback matcher (mapping.fallback), opened at its first use; None when off."""
+        fb = self.conf["fallback"]
+        if fb["matcher"] is None:
+            return None
+        if self._fallback_matcher is None:
+            self._fallback_matcher = self._build(fb["matcher"], fb["matching"], "mapping.fallback.matching")
+        return self._fallback_matcher
+
+    def estimate(self, index: int, covisible: list[int], matches_file: Path | None = None,
+                 fallback_file: Path | None = None) -> dict:
+        """{"depth" [h, w] float32 (0 = invalid), "stats": {...}, ...} for frame `index`; the observations are
+        read from / written to `matches_file` (`fallback_file`: the fallback matcher's, where it runs)."""
+        frame = self.frames[index]
+        cam = frame.camera
+        gw, gh = depth_grid_size(cam, self.depth_size, frame.file_size)
+        stats = {"covisible": len(covisible), "matches": 0, "keypoints": 0, "triangulated": 0, "matches_cached": False,
+                 "fallback": False, "times": dict.fromkeys(("extract", "match", "triangulate", "densify"), 0.0),
+                 "warning": ""}
+        empty = {"depth": np.zeros((gh, gw), np.float32), "stats": stats}
+        if not covisible:
+            stats["warning"] = f"{frame.name}: no covisible map image; its depth is all invalid"
+            return empty
+        obs = self._observations(self.matcher, index, covisible, matches_file, stats)
+        tri = self._triangulate(index, covisible, obs, stats)
+        fallback = self._fallback()
+        if fallback is not None and stats["triangulated"] < self.conf["fallback"]["below"]:
+            more = self._observations(fallback, index, covisible, fallback_file, stats)
+            stats["fallback"], stats["triangulated_first"] = True, stats["triangulated"]
+            obs = merge_observations(obs, more)
+            tri = self._triangulate(index, covisible, obs, stats)
+        if tri is None:
             stats["warning"] = (f"{frame.name}: no match with confidence >= {self.conf['min_confidence']}; "
                                 "its depth is all invalid")
             return empty
 
         t0 = time.perf_counter()
         keypoints = obs["keypoints"].astype(np.float64)
-        rays = cam.unproject(keypoints)
-        Rs = np.array([self.frames[j].R for j in covisible], np.float64)
-        ts = np.array([self.frames[j].t for j in covisible], np.float64)
-        R_rel, t_rel = tri_mod.relative_poses(np.asarray(frame.R, np.float64), np.asarray(frame.t, np.float64), Rs, ts)
-        tri = tri_mod.triangulate_pixels({"rays": rays, "pixel": obs["pixel"], "view": obs["view"], "R_rel": R_rel,
-                                          "t_rel": t_rel, "bearing": obs["bearing"], "confidence": obs["confidence"],
-                                          "focal": mean_focal(cam.K)},
-                                         self.conf["triangulation"])
-        stats["times"]["triangulate"] = time.perf_counter() - t0
-        stats["keypoints"] = len(keypoints)
-        stats["triangulated"] = int((tri["depth"] > 0).sum())
-
-        t0 = time.perf_counter()
         grid_xy = (keypoints + 0.5) * np.array([gw / cam.width, gh / cam.height]) - 0.5
         depth = densify_mod.keypoints_to_grid(grid_xy, tri["depth"], gw, gh, self.conf["densify"],
                                               scale=cam.width / gw)
@@ -126,3 +145,35 @@ class DepthEstimator:
             keypoints = rescale_xy(keypoints, (cam.width, cam.height), frame.file_size)
         return {"depth": depth, "stats": stats, "keypoints": keypoints.astype(np.float32),
                 "keypoint_depth": tri["depth"].astype(np.float32), "num_inliers": tri["num_inliers"]}
+
+    def _triangulate(self, index: int, covisible: list[int], obs: dict, stats: dict) -> dict | None:
+        """`triangulation.triangulate_pixels` of the observations of frame `index` (None: there are none); sets the
+        match, keypoint and triangulated counts in `stats`."""
+        stats["matches"] = len(obs["pixel"])
+        if stats["matches"] == 0:
+            return None
+        frame = self.frames[index]
+        t0 = time.perf_counter()
+        keypoints = obs["keypoints"].astype(np.float64)
+        Rs = np.array([self.frames[j].R for j in covisible], np.float64)
+        ts = np.array([self.frames[j].t for j in covisible], np.float64)
+        R_rel, t_rel = tri_mod.relative_poses(np.asarray(frame.R, np.float64), np.asarray(frame.t, np.float64), Rs, ts)
+        tri = tri_mod.triangulate_pixels({"rays": frame.camera.unproject(keypoints), "pixel": obs["pixel"],
+                                          "view": obs["view"], "R_rel": R_rel, "t_rel": t_rel,
+                                          "bearing": obs["bearing"], "confidence": obs["confidence"],
+                                          "focal": mean_focal(frame.camera.K)},
+                                         self.conf["triangulation"])
+        stats["times"]["triangulate"] += time.perf_counter() - t0
+        stats["keypoints"] = len(keypoints)
+        stats["triangulated"] = int((tri["depth"] > 0).sum())
+        return tri
+
+
+def merge_observations(a: dict, b: dict) -> dict:
+    """Two matchers' observations of one frame as one set: keypoints [Pa + Pb, 2] (one entry per position, so a
+    keypoint both found is linked across both), the rest concatenated."""
+    kp = np.concatenate([a["keypoints"], b["keypoints"]]).astype(np.float32)
+    keypoints, inverse = np.unique(kp, axis=0, return_inverse=True)
+    pixel = inverse.ravel()[np.concatenate([a["pixel"], b["pixel"] + len(a["keypoints"])])]
+    return {"keypoints": keypoints, "pixel": pixel.astype(np.int64),
+            **{k: np.concatenate([a[k], b[k]]) for k in ("view", "bearing", "confidence")}}

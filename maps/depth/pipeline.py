@@ -36,6 +36,7 @@ class DepthTask:
     covisible: dict[int, list[int]]
     files: dict[int, Path]
     match_files: dict[int, Path]
+    fallback_match_files: dict[int, Path | None]
 
     def worker_init(self) -> None:
         import cv2
@@ -51,7 +52,8 @@ class DepthTask:
         if state.get("depth_key") != key:  # the ONNX sessions, opened by a worker's first image
             state["depth_estimator"] = DepthEstimator(self.frames, self.models_dir, self.conf, self.depth_size)
             state["depth_key"] = key
-        result = state["depth_estimator"].estimate(index, self.covisible[index], self.match_files[index])
+        result = state["depth_estimator"].estimate(index, self.covisible[index], self.match_files[index],
+                                                   self.fallback_match_files[index])
         save_result(self.files[index], result)
         return result["stats"]
 
@@ -138,7 +140,8 @@ def estimate_depths(frames, models_dir, depth_size: int = 560, conf: dict | None
 
     bar = tqdm(total=len(targets), initial=len(targets) - len(todo), desc=f"{desc} ({engine.name})",
                unit="image", disable=not progress, postfix="first images also load the models" if todo else None)
-    task = DepthTask(frames, models_dir, conf, depth_size, covisible, cache.files, cache.match_files)
+    task = DepthTask(frames, models_dir, conf, depth_size, covisible, cache.files, cache.match_files,
+                     cache.fallback_match_files)
     try:
         for k, (_, stats) in enumerate(engine.run(task, todo, ordered=False, default_workers=os.cpu_count(),
                                                   chunked=True)):
