@@ -64,7 +64,11 @@ default_conf = {
     },
     "min_correspondences": 12,  # fewer lifted matches: too_few_matches
     "min_inliers": 30,  # fewer: low_inlier_support
-    "min_inlier_ratio": 0.05,
+    # 0.12, not 0.05: wrong poses on sparse maps (a symmetric object seen from the other side) keep 5-11 % inliers;
+    # paired over 3 seeds it ties on every dense set and 7-Scenes (sensor and triangulated) and removes all false
+    # accepts on templeRing-sparse3 (docs/RESULTS.md, "Sparse captures"); no accepted stream or rig pose of issue 15
+    # had under 0.19
+    "min_inlier_ratio": 0.12,
     # inliers huddled in one spot "support" a degenerate pose (measured: a random-weight dense matcher whose warps
     # collapse gave 10 000 inliers for a camera 3 km away); the 10-90 % range of inlier pixels must cover this
     # fraction of the image width and height

@@ -36,7 +36,7 @@ def test_fallback_runs_below_its_threshold_only(models_dir, tmp_path):
     assert s["fallback"] and both.is_file()
     assert s["keypoints"] > s["triangulated_first"] > 0 and s["triangulated"] > s["triangulated_first"]
     # the merged keypoints are the result's: more depth than the first matcher's alone
-    alone = DepthEstimator(frames, models_dir, merge({}), 70).estimate(0, [1, 2], first)
+    alone = DepthEstimator(frames, models_dir, merge({"fallback": {"matcher": None}}), 70).estimate(0, [1, 2], first)
     assert not alone["stats"]["fallback"] and alone["stats"]["triangulated"] == s["triangulated_first"]
     assert (res["depth"] > 0).sum() >= (alone["depth"] > 0).sum()
     # above the threshold nothing more runs: the result is the first matcher's

@@ -35,6 +35,28 @@ def test_mapping_options_reach_the_build_and_the_map(room, tmp_path):
                  str(out), "--quiet"]) == 0
     with open_map(out) as reader:
         assert reader.meta["created"]["mapping"]["options"] == options
+        assert reader.meta["created"]["mapping"]["fallback_matcher"] == "disk+lightglue"
     results = [f for f in cache.rglob("*.npz") if "probe" not in f.parts and not f.parent.name.startswith("matches-")]
     stats = [load_result(f)["stats"] for f in results]
     assert stats and max(s["covisible"] for s in stats) == 2  # the build used them
+
+
+def test_a_models_folder_without_the_fallback_matcher_builds_without_it(room, tmp_path):
+    import shutil
+
+    from imloc.runtime.manifest import read_manifest, update_manifest
+    from imloc.runtime.mapfile.reader import open_map
+
+    listing, _, models = room
+    full = read_manifest(models)["models"]
+    subset = tmp_path / "models"  # what queries need only: no disk, no lightglue
+    subset.mkdir()
+    for name in ("xfeat", "xfeat_gem_pyr"):
+        shutil.copy(models / full[name]["file"], subset / full[name]["file"])
+    update_manifest(subset, {n: full[n] for n in ("xfeat", "xfeat_gem_pyr")})
+    out = tmp_path / "m.imloc"
+    with pytest.warns(UserWarning, match="lacks disk, lightglue: images with few triangulated keypoints keep"):
+        assert main(["pack", str(listing), "--format", "list", "--preset", "micro", "--depth", "triangulate",
+                     "--models", str(subset), "--out", str(out), "--quiet"]) == 0
+    with open_map(out) as reader:
+        assert reader.meta["created"]["mapping"]["fallback_matcher"] is None

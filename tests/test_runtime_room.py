@@ -187,7 +187,8 @@ def test_export_without_names_is_what_the_defaults_use(room, dataset, tmp_path):
 
     listing, _, models = room
     names = default_models()
-    assert names == ["xfeat", "xfeat_gem_pyr"]
+    # xfeat: queries and map building; disk + lightglue: map building's fallback matcher (mapping.fallback)
+    assert names == ["xfeat", "disk", "lightglue", "xfeat_gem_pyr"]
     full = read_manifest(models)["models"]
     subset = tmp_path / "models"
     subset.mkdir()
@@ -198,7 +199,7 @@ def test_export_without_names_is_what_the_defaults_use(room, dataset, tmp_path):
     assert main(["pack", str(listing), "--format", "list", "--preset", "micro", "--models", str(subset),
                  "--out", str(out), "--quiet"]) == 0
     loc, ref = Localizer(out, subset), Localizer(out, models)
-    assert sorted([loc.retrieval_model, loc.matcher.extractor.name]) == sorted(names)
+    assert [loc.matcher.extractor.name, loc.retrieval_model] == ["xfeat", "xfeat_gem_pyr"]
     # the default set alone gives exactly what the full models folder gives on the same map
     results = [(loc.localize(q.load_image(), q.camera), ref.localize(q.load_image(), q.camera))
                for q in dataset.queries]

@@ -78,8 +78,13 @@ def parse_methods(methods: list[str], matchers: list[str]) -> list[tuple[str, st
     return out
 
 
-def needed_models(matchers: list[str]) -> list[str]:
-    return list(dict.fromkeys([RETRIEVAL, *(n for m in matchers for n in matcher_models(m))]))
+def needed_models(matchers: list[str], methods: list[str] = ()) -> list[str]:
+    """The graphs the run needs: retrieval, the query matchers, and map building's (its fallback's too) where a
+    method triangulates depth."""
+    from imloc.maps.depth.config import default_conf as mapping
+
+    building = [mapping["matcher"], mapping["fallback"]["matcher"]] if any("_" in m for m in methods) else []
+    return list(dict.fromkeys([RETRIEVAL, *(n for m in [*matchers, *building] if m for n in matcher_models(m))]))
 
 
 def matching_options(args) -> dict:
@@ -195,7 +200,7 @@ def run(args: argparse.Namespace) -> int:
     if not dataset.mapping:
         raise InputError(f"{args.dataset} split {args.split!r} has no mapping frames")
     models = args.models or args.work / "models"
-    ensure_models(models, needed_models(args.matchers), explicit=args.models is not None)
+    ensure_models(models, needed_models(args.matchers, args.methods), explicit=args.models is not None)
 
     runs: dict[str, dict] = {}
     for matcher in [None, *args.matchers]:  # baselines of one matcher share retrieval, features and matches

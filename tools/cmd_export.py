@@ -56,13 +56,15 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def default_models() -> list[str]:
-    """The models the default configuration runs: the localizer's and map building's matcher, the default retrieval."""
+    """The models the default configuration runs: the localizer's and map building's matchers (its fallback's too),
+    the default retrieval."""
     from imloc.export.models.default_retrieval import DEFAULT_NAME
     from imloc.maps.depth.config import default_conf as mapping_conf
     from imloc.runtime.localizer import default_conf as localizer_conf
     from imloc.tools.common import matcher_models
 
-    names = [m for matcher in (localizer_conf["matcher"], mapping_conf["matcher"]) for m in matcher_models(matcher)]
+    matchers = (localizer_conf["matcher"], mapping_conf["matcher"], mapping_conf["fallback"]["matcher"])
+    names = [m for matcher in matchers if matcher for m in matcher_models(matcher)]
     return list(dict.fromkeys([*names, DEFAULT_NAME]))
 
 

@@ -12,6 +12,7 @@ import argparse
 import json
 import shutil
 import sys
+import warnings
 from dataclasses import replace
 from pathlib import Path
 
@@ -259,6 +260,14 @@ def _pack(args: argparse.Namespace, out: Path, frames: list, cache: Path | None,
     }
     if "max_image_side" in mapping_conf:  # the size map images were matched at for their depth
         meta["created"]["mapping"] = {"max_image_side": mapping_conf["max_image_side"]}
+    if args.depth in ("triangulate", "fused"):  # what map building chose where the models decide it
+        from imloc.maps.depth.config import merge
+        from imloc.maps.depth.pipeline import fallback_matcher
+
+        with warnings.catch_warnings():  # triangulated_frames already said it
+            warnings.simplefilter("ignore")
+            chosen = fallback_matcher(merge(mapping_conf), args.models)
+        meta["created"].setdefault("mapping", {})["fallback_matcher"] = chosen
     if args.mapping:  # the options the user set, as given (the rest are the defaults of this version)
         meta["created"].setdefault("mapping", {})["options"] = json.loads(args.mapping)
     common = dict(workers=args.workers, progress=not args.quiet, finalize=finalize, engine=engine)

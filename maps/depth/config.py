@@ -17,9 +17,13 @@ default_conf = {
     "covisibility": dict(covis_mod.default_conf),
     "triangulation": dict(tri_mod.default_conf),
     "densify": dict(densify_mod.default_conf),
-    # wide baselines: an image the matcher above triangulates poorly is matched again with a stronger (slower)
-    # matcher, and both matchers' keypoints go into its depth (estimator module doc); None: off
-    "fallback": {"matcher": None, "below": 300, "matching": {}},
+    # wide baselines: an image the matcher above triangulates fewer than `below` keypoints of is matched again with a
+    # stronger (slower) matcher, and both matchers' keypoints go into its depth (estimator module doc). Paired over 3
+    # seeds: templeRing-sparse3 full 1.74 -> 1.02 cm, castle-sparse2 5.64 -> 4.32 cm; no image of castle, mic,
+    # 7-Scenes s25 or the room falls below 300, templeRing's one ties (docs/RESULTS.md, "Sparse captures").
+    # DISK + LightGlue for every image loses on castle (+0.43 cm). None: off; skipped with a warning where the
+    # models folder lacks its graphs
+    "fallback": {"matcher": "disk+lightglue", "below": 300, "matching": {}},
     "device": "cpu",
     "threads": 1,  # ONNX Runtime threads per worker process (the pool already uses the cores)
 }

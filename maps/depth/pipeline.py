@@ -128,6 +128,7 @@ def estimate_depths(frames, models_dir, depth_size: int = 560, conf: dict | None
     # matched and triangulated at a bounded size: a 12 MP photo is decoded reduced and its camera scaled, so the
     # pixel thresholds and the cost are those of the working size, whatever the camera took
     frames = [f.at_size(conf["max_image_side"]) for f in frames]
+    conf["fallback"]["matcher"] = fallback_matcher(conf, models_dir)
     engine = engine or LocalEngine(workers)
     if conf["covisibility"]["depth_range"] is None:  # resolved once, so the cache keys hold the range used
         conf["covisibility"]["depth_range"] = scene_depth_range(frames, models_dir, conf, depth_size, cache_dir,
@@ -168,6 +169,28 @@ def _advance(bar, k: int) -> None:
     bar.refresh()
 
 
+def fallback_matcher(conf: dict, models_dir) -> str | None:
+    """The fallback matcher this build runs (`conf` merged): its own, or None with a warning where the models folder
+    lacks its graphs (a folder exported for queries only), so the cache keys and the map say what ran."""
+    from imloc.runtime.manifest import read_manifest
+    from imloc.runtime.matching import DENSE_PIPELINES, PIPELINES
+
+    name = conf["fallback"]["matcher"]
+    if name is None:
+        return None
+    graphs = [DENSE_PIPELINES[name]] if name in DENSE_PIPELINES else [m for m in PIPELINES.get(name, ()) if m]
+    if not graphs:
+        raise InputError(f"mapping.fallback.matcher {name!r} is not a matcher; known: "
+                         f"{', '.join([*PIPELINES, *DENSE_PIPELINES])}")
+    missing = [g for g in graphs if g not in read_manifest(models_dir, verify=False)["models"]]
+    if missing:
+        warnings.warn(f"models folder {models_dir} lacks {', '.join(missing)}: images with few triangulated keypoints "
+                      f"keep the first matcher's depth (`imloc export {' '.join(missing)} --out {models_dir}` adds "
+                      f"the fallback matcher {name}; mapping.fallback.matcher null silences this)", stacklevel=3)
+        return None
+    return name
+
+
 PROBE_IMAGES = 4  # images triangulated to find the scene depth when the poses do not tell it
 # their covisibility sampling range in median camera spacings (scale-free: walls of a room walked in 9 deg steps are
 # 12-20 spacings away, a handheld sequence's scene 20-60), with no parallax floor, which far samples would fail
@@ -197,7 +220,8 @@ def scene_depth_range(frames, models_dir, conf: dict, depth_size: int, cache_dir
     probe_conf = merge({k: conf[k] for k in ("matcher", "max_image_side", "matching", "min_confidence", "device",
                                              "threads")}
                        | {"covisibility": {**conf["covisibility"], "min_parallax_deg": 0.0,
-                                           "depth_range": tuple(spacing * b for b in PROBE_RANGE_SPACINGS)}})
+                                           "depth_range": tuple(spacing * b for b in PROBE_RANGE_SPACINGS)},
+                          "fallback": {"matcher": None}})  # a median depth needs no stronger matcher
     probes = sorted({int(round(k)) for k in np.linspace(0, len(frames) - 1, min(PROBE_IMAGES, len(frames)))})
     probe_dir = Path(cache_dir) / "probe"  # apart from the map's own results
     files = estimate_depths(frames, models_dir, depth_size, probe_conf, probe_dir, probes, workers=workers,
