@@ -355,3 +355,18 @@ def device_loaded() -> list[str]:
 def test_the_device_layer_loads_nothing_from_above(device_loaded, forbidden):
     assert "imloc.runtime.localizer" in device_loaded
     assert not [m for m in device_loaded if m == forbidden or m.startswith(forbidden + ".")]
+
+
+MAX_FUNCTION_LINES = 80  # issue 24: small functions with one job
+
+
+def test_product_functions_are_at_most_80_lines():
+    long = []
+    for folder in ("core", "runtime", "maps", "export", "tools"):
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+                if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                    lines = node.end_lineno - node.lineno + 1
+                    if lines > MAX_FUNCTION_LINES:
+                        long.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name} ({lines} lines)")
+    assert not long, long
