@@ -16,10 +16,13 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import sys
+import tempfile
 import time
 from collections import deque
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import contextmanager
 from typing import Any, Protocol
 
 from imloc.core.errors import ImlocError, InputError
@@ -150,6 +153,23 @@ def _stop_now(pool: ProcessPoolExecutor, timeout_s: float = 1.0) -> None:
 # ---------------------------------------------------------------- Ray
 
 
+@contextmanager
+def _stderr_held_back() -> Iterator[None]:
+    """File descriptor 2 into a discarded file while Ray starts: its C++ core logs there before any log level applies
+    (Ray 2.61 on a new home: "Generated new authentication token ..."), which would break pack's one-line answers."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with tempfile.TemporaryFile() as sink:
+            os.dup2(sink.fileno(), 2)
+            try:
+                yield
+            finally:
+                os.dup2(saved, 2)
+    finally:
+        os.close(saved)
+
+
 def import_ray():
     try:
         import ray
@@ -204,8 +224,9 @@ class RayEngine:
             if address is None:  # a local instance of ours: its processes must not outlive a killed driver
                 reap_descendants()
             try:
-                ray.init(address=address, include_dashboard=False, log_to_driver=False, logging_level="ERROR",
-                         num_cpus=workers if address is None else None)
+                with _stderr_held_back():
+                    ray.init(address=address, include_dashboard=False, log_to_driver=False, logging_level="ERROR",
+                             num_cpus=workers if address is None else None)
             except (ConnectionError, RuntimeError, ValueError) as e:
                 raise BuildError(f"cannot start or reach Ray at {address or 'a new local instance'}: "
                                  f"{str(e).splitlines()[0]}") from None
