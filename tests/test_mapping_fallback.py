@@ -35,6 +35,13 @@ def test_fallback_runs_below_its_threshold_only(models_dir, tmp_path):
     s = res["stats"]
     assert s["fallback"] and both.is_file()
     assert s["keypoints"] > s["triangulated_first"] > 0 and s["triangulated"] > s["triangulated_first"]
+    # a rerun reads both matchers' matches from their files: no matching at all
+    def no_matching(*args):
+        raise AssertionError("matched again")
+
+    est.observe = no_matching
+    again = est.estimate(0, [1, 2], first, both)
+    assert again["stats"]["matches_cached"] and again["stats"]["triangulated"] == s["triangulated"]
     # the merged keypoints are the result's: more depth than the first matcher's alone
     alone = DepthEstimator(frames, models_dir, merge({"fallback": {"matcher": None}}), 70).estimate(0, [1, 2], first)
     assert not alone["stats"]["fallback"] and alone["stats"]["triangulated"] == s["triangulated_first"]

@@ -17,7 +17,9 @@ from imloc.tools import synthetic
 
 CAMERA = Camera("PINHOLE", 640, 480, (500.0, 500.0, 319.5, 239.5))
 FRAME_IDS = list(range(0, 56, 8))  # 7 frames of a 160-frame loop, ~0.3 m and ~18 deg apart
-CONF = {"matcher": "xfeat+mnn"}
+# the fallback matcher off: these tests pin the first matcher's caching and geometry (test_mapping_fallback.py has its
+# own, the resume of its matches included)
+CONF = {"matcher": "xfeat+mnn", "fallback": {"matcher": None}}
 
 
 @pytest.fixture(scope="module")
