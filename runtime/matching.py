@@ -27,7 +27,7 @@ from typing import final
 
 import numpy as np
 from imloc.core.config import merge_conf
-from imloc.core.errors import ModelError
+from imloc.core.errors import InputError, ModelError
 from imloc.runtime import feature_store
 from imloc.runtime.images import resize_image, to_tensor
 from imloc.runtime.models import OnnxModel
@@ -502,6 +502,15 @@ PIPELINES = {
     "xfeat*": ("xfeat_dense", "xfeat_dense_match"),  # semi-dense XFeat: dense extractor + MNN-and-refine graph
 }
 DENSE_PIPELINES = {"roma": "roma", "tiny_roma": "tiny_roma"}
+
+
+def pipeline_models(name: str) -> list[str]:
+    """The graphs matcher pipeline `name` runs (manifest names); InputError for an unknown pipeline."""
+    if name in DENSE_PIPELINES:
+        return [DENSE_PIPELINES[name]]
+    if name in PIPELINES:
+        return [m for m in PIPELINES[name] if m]
+    raise InputError(f"unknown matcher {name!r}; known: {', '.join([*PIPELINES, *DENSE_PIPELINES])}")
 
 
 def matcher_class(name: str) -> type[Matcher]:

@@ -82,9 +82,12 @@ def needed_models(matchers: list[str], methods: list[str] = ()) -> list[str]:
     """The graphs the run needs: retrieval, the query matchers, and map building's (its fallback's too) where a
     method triangulates depth."""
     from imloc.maps.depth.config import default_conf as mapping
+    from imloc.tools.cmd_export import fallback_models
 
-    building = [mapping["matcher"], mapping["fallback"]["matcher"]] if any("_" in m for m in methods) else []
-    return list(dict.fromkeys([RETRIEVAL, *(n for m in [*matchers, *building] if m for n in matcher_models(m))]))
+    names = [n for m in matchers for n in matcher_models(m)]
+    if any(DEPTH_SUFFIXES.get(m.partition("_")[2]) != "sensor" for m in methods if m in PRODUCT):
+        names += [*matcher_models(mapping["matcher"]), *fallback_models()]
+    return list(dict.fromkeys([RETRIEVAL, *names]))
 
 
 def matching_options(args) -> dict:

@@ -63,9 +63,8 @@ def default_models() -> list[str]:
     from imloc.runtime.localizer import default_conf as localizer_conf
     from imloc.tools.common import matcher_models
 
-    matchers = (localizer_conf["matcher"], mapping_conf["matcher"], mapping_conf["fallback"]["matcher"])
-    names = [m for matcher in matchers if matcher for m in matcher_models(matcher)]
-    return list(dict.fromkeys([*names, DEFAULT_NAME]))
+    names = [m for matcher in (localizer_conf["matcher"], mapping_conf["matcher"]) for m in matcher_models(matcher)]
+    return list(dict.fromkeys([*names, *fallback_models(), DEFAULT_NAME]))
 
 
 def fallback_models() -> list[str]:

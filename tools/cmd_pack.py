@@ -12,7 +12,6 @@ import argparse
 import json
 import shutil
 import sys
-import warnings
 from dataclasses import replace
 from pathlib import Path
 
@@ -221,9 +220,14 @@ def _pack(args: argparse.Namespace, out: Path, frames: list, cache: Path | None,
 
     if args.depth in ("triangulate", "fused"):
         from imloc.maps import depth as mapping
+        from imloc.maps.depth.config import merge
+        from imloc.maps.depth.pipeline import fallback_matcher
         from imloc.maps.depth.pipeline import mapping_conf as with_working_side
 
         mapping_conf = with_working_side(mapping_conf, settings.rgb_size if settings else None)
+        if args.models is not None:  # decided once, so the map records what the build ran (without: one-line error)
+            mapping_conf["fallback"] = {**mapping_conf.get("fallback", {}),
+                                        "matcher": fallback_matcher(merge(mapping_conf), args.models)}
 
         # Contract (see docs/ARCHITECTURE.md, "Map format"): frames whose load_depth() gives estimated depth.
         estimated = mapping.triangulated_frames(
@@ -261,13 +265,7 @@ def _pack(args: argparse.Namespace, out: Path, frames: list, cache: Path | None,
     if "max_image_side" in mapping_conf:  # the size map images were matched at for their depth
         meta["created"]["mapping"] = {"max_image_side": mapping_conf["max_image_side"]}
     if args.depth in ("triangulate", "fused"):  # what map building chose where the models decide it
-        from imloc.maps.depth.config import merge
-        from imloc.maps.depth.pipeline import fallback_matcher
-
-        with warnings.catch_warnings():  # triangulated_frames already said it
-            warnings.simplefilter("ignore")
-            chosen = fallback_matcher(merge(mapping_conf), args.models)
-        meta["created"].setdefault("mapping", {})["fallback_matcher"] = chosen
+        meta["created"].setdefault("mapping", {})["fallback_matcher"] = mapping_conf["fallback"]["matcher"]
     if args.mapping:  # the options the user set, as given (the rest are the defaults of this version)
         meta["created"].setdefault("mapping", {})["options"] = json.loads(args.mapping)
     common = dict(workers=args.workers, progress=not args.quiet, finalize=finalize, engine=engine)

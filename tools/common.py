@@ -26,13 +26,9 @@ def check_limit(limit: int | None) -> None:
 
 def matcher_models(matcher: str) -> list[str]:
     """The graphs a matcher pipeline runs; InputError for an unknown pipeline."""
-    from imloc.runtime.matching import DENSE_PIPELINES, PIPELINES
+    from imloc.runtime.matching import pipeline_models
 
-    if matcher in DENSE_PIPELINES:
-        return [DENSE_PIPELINES[matcher]]
-    if matcher in PIPELINES:
-        return [m for m in PIPELINES[matcher] if m]
-    raise InputError(f"unknown matcher {matcher!r}; known: {', '.join([*PIPELINES, *DENSE_PIPELINES])}")
+    return pipeline_models(matcher)
 
 
 def missing_models(models_dir: Path, names: list[str]) -> list[str]:

@@ -173,15 +173,15 @@ def fallback_matcher(conf: dict, models_dir) -> str | None:
     """The fallback matcher this build runs (`conf` merged): its own, or None with a warning where the models folder
     lacks its graphs (a folder exported for queries only), so the cache keys and the map say what ran."""
     from imloc.runtime.manifest import read_manifest
-    from imloc.runtime.matching import DENSE_PIPELINES, PIPELINES
+    from imloc.runtime.matching import pipeline_models
 
     name = conf["fallback"]["matcher"]
     if name is None:
         return None
-    graphs = [DENSE_PIPELINES[name]] if name in DENSE_PIPELINES else [m for m in PIPELINES.get(name, ()) if m]
-    if not graphs:
-        raise InputError(f"mapping.fallback.matcher {name!r} is not a matcher; known: "
-                         f"{', '.join([*PIPELINES, *DENSE_PIPELINES])}")
+    try:
+        graphs = pipeline_models(name)
+    except InputError as e:
+        raise InputError(f"mapping.fallback.matcher: {e}") from None
     missing = [g for g in graphs if g not in read_manifest(models_dir, verify=False)["models"]]
     if missing:
         warnings.warn(f"models folder {models_dir} lacks {', '.join(missing)}: images with few triangulated keypoints "
