@@ -2,7 +2,7 @@
 matchers' keypoints go into its depth."""
 
 import numpy as np
-from imloc.maps.depth.config import merge
+from imloc.maps.depth.config import fallback_threshold, merge
 from imloc.maps.depth.estimator import DepthEstimator, merge_observations
 
 
@@ -21,6 +21,14 @@ def test_merged_observations_link_a_keypoint_both_matchers_found():
     assert m["view"].tolist() == [0, 0, 1, 1, 1] and len(m["bearing"]) == len(m["confidence"]) == 5
 
 
+def test_images_with_few_covisible_views_fall_back_sooner():
+    fb = merge(None)["fallback"]
+    assert fb["few_views"] == 4 and fb["below"] == 300 and fb["below_few_views"] == 1000
+    assert [fallback_threshold(fb, n) for n in (1, 4, 5, 20)] == [1000, 1000, 300, 300]
+    # a user's `below` above the few-view one holds for every image
+    assert fallback_threshold({**fb, "below": 2000}, 2) == 2000
+
+
 def test_fallback_runs_below_its_threshold_only(models_dir, tmp_path):
     from imloc.maps.readers import read_dataset
     from imloc.tools.synthetic import make_synthetic_scene
@@ -28,7 +36,8 @@ def test_fallback_runs_below_its_threshold_only(models_dir, tmp_path):
     # an 80-frame room: 20 map images, 18 deg apart (the 32-frame room's 45 deg triangulate nothing at 320x240)
     listing = make_synthetic_scene(tmp_path / "scene", seed=0, num_frames=80, size=(320, 240), progress=False)
     frames = read_dataset(listing, "list").mapping[:4]
-    conf = merge({"fallback": {"matcher": "disk+lightglue", "below": 10**9}})
+    # two covisible views are few: the few-view threshold decides
+    conf = merge({"fallback": {"matcher": "disk+lightglue", "below": 0, "below_few_views": 10**9}})
     est = DepthEstimator(frames, models_dir, conf, 70)
     first, both = tmp_path / "first.npz", tmp_path / "fallback.npz"
     res = est.estimate(0, [1, 2], first, both)
@@ -46,8 +55,10 @@ def test_fallback_runs_below_its_threshold_only(models_dir, tmp_path):
     alone = DepthEstimator(frames, models_dir, merge({"fallback": {"matcher": None}}), 70).estimate(0, [1, 2], first)
     assert not alone["stats"]["fallback"] and alone["stats"]["triangulated"] == s["triangulated_first"]
     assert (res["depth"] > 0).sum() >= (alone["depth"] > 0).sum()
-    # above the threshold nothing more runs: the result is the first matcher's
-    never = DepthEstimator(frames, models_dir, merge({"fallback": {"matcher": "disk+lightglue", "below": 0}}), 70)
+    # above the threshold the result is the first matcher's
+    # counted as many views (few_views 1), `below` 0 holds and nothing more runs
+    never = DepthEstimator(frames, models_dir, merge({"fallback": {"matcher": "disk+lightglue", "below": 0,
+                                                                  "few_views": 1, "below_few_views": 10**9}}), 70)
     kept = never.estimate(0, [1, 2], first, tmp_path / "unused.npz")
     assert not kept["stats"]["fallback"] and not (tmp_path / "unused.npz").exists()
     np.testing.assert_array_equal(kept["depth"], alone["depth"])

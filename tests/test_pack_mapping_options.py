@@ -39,6 +39,10 @@ def test_mapping_options_reach_the_build_and_the_map(room, tmp_path):
     results = [f for f in cache.rglob("*.npz") if "probe" not in f.parts and not f.parent.name.startswith("matches-")]
     stats = [load_result(f)["stats"] for f in results]
     assert stats and max(s["covisible"] for s in stats) == 2  # the build used them
+    # the map names the images the fallback matcher ran on, as their per-image stats say
+    with open_map(out) as reader:
+        chosen = reader.meta["created"]["mapping"]["fallback_images"]
+        assert len(chosen) == sum(s["fallback"] for s in stats) and set(chosen) <= set(reader.names)
 
 
 def test_a_models_folder_without_the_fallback_matcher_builds_without_it(room, tmp_path):

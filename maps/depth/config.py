@@ -18,12 +18,15 @@ default_conf = {
     "triangulation": dict(tri_mod.default_conf),
     "densify": dict(densify_mod.default_conf),
     # wide baselines: an image the matcher above triangulates fewer than `below` keypoints of is matched again with a
-    # stronger (slower) matcher, and both matchers' keypoints go into its depth (estimator module doc). Paired over 3
-    # seeds: templeRing-sparse3 full 1.74 -> 1.02 cm, castle-sparse2 5.64 -> 4.32 cm; no image of castle, mic,
-    # 7-Scenes s25 or the room falls below 300, templeRing's one ties (docs/RESULTS.md, "Sparse captures").
-    # DISK + LightGlue for every image loses on castle (+0.43 cm). None: off; skipped with a warning where the
-    # models folder lacks its graphs
-    "fallback": {"matcher": "disk+lightglue", "below": 300, "matching": {}},
+    # stronger (slower) matcher, and both matchers' keypoints go into its depth (estimator module doc); an image with
+    # at most `few_views` covisible views (a few photos of a place: each keypoint rests on 1-4 other views) already
+    # below `below_few_views`. Paired over 3 seeds: templeRing-sparse3 full 1.74 -> 1.02 cm, castle-sparse2 5.64 ->
+    # 4.32 cm at 300; few views at 1000: templeRing-sparse3 1.02 -> 0.28 cm full, 2.22 -> 0.68 cm micro, castle-sparse2
+    # and templeRing ties; 1000 for every image touches images with 20 views whose few keypoints are a texture
+    # matter (7-Scenes s25: 2 queries +1-2 cm, none better; docs/RESULTS.md, "Sparse captures"). DISK + LightGlue for
+    # every image loses on castle (+0.43 cm). None: off; skipped with a warning where the models folder lacks its
+    # graphs
+    "fallback": {"matcher": "disk+lightglue", "below": 300, "few_views": 4, "below_few_views": 1000, "matching": {}},
     "device": "cpu",
     "threads": 1,  # ONNX Runtime threads per worker process (the pool already uses the cores)
 }
@@ -52,6 +55,13 @@ def fallback_match_conf(conf: dict) -> dict | None:
     if fb["matcher"] is None:
         return None
     return {**{k: conf[k] for k in MATCH_KEYS}, "matcher": fb["matcher"], "matching": fb["matching"]}
+
+
+def fallback_threshold(fallback: dict, num_covisible: int) -> int:
+    """Triangulated keypoints under which an image with `num_covisible` covisible views gets the fallback matcher."""
+    if num_covisible <= fallback["few_views"]:
+        return max(fallback["below"], fallback["below_few_views"])
+    return fallback["below"]
 
 
 def merge(conf: dict | None) -> dict:

@@ -7,9 +7,10 @@ position, which is the same array entry for every pair); `triangulation` gives e
 `densify` writes them into the depth grid. Dense matchers run forward-only and unsampled, so their query
 pixels are the same warp grid for every pair and link the same way.
 
-Fallback (`mapping.fallback`): an image whose matches triangulate fewer than `below` keypoints (wide baselines: a
-fast matcher's matches across 30-65 deg are mostly wrong, and its depth stays almost empty) is matched again with a
-stronger matcher (e.g. DISK + LightGlue), and both matchers' keypoints are triangulated and filled together.
+Fallback (`mapping.fallback`): an image whose matches triangulate fewer than `below` keypoints (`below_few_views`
+where it has at most `few_views` covisible views; wide baselines: a fast matcher's matches across 30-65 deg are
+mostly wrong, and its depth stays almost empty) is matched again with a stronger matcher (e.g. DISK + LightGlue), and
+both matchers' keypoints are triangulated and filled together.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from imloc.maps import codecs
 from imloc.maps.depth import densify as densify_mod
 from imloc.maps.depth import triangulation as tri_mod
 from imloc.maps.depth.cache import save_npz
-from imloc.maps.depth.config import DENSE_DEFAULTS, SPARSE_DEFAULTS
+from imloc.maps.depth.config import DENSE_DEFAULTS, SPARSE_DEFAULTS, fallback_threshold
 
 
 def depth_grid_size(camera: Camera, depth_size: int, file_size: tuple[int, int] | None = None) -> tuple[int, int]:
@@ -123,7 +124,7 @@ class DepthEstimator:
         obs = self._observations(self.matcher, index, covisible, matches_file, stats)
         tri = self._triangulate(index, covisible, obs, stats)
         fallback = self._fallback()
-        if fallback is not None and stats["triangulated"] < self.conf["fallback"]["below"]:
+        if fallback is not None and stats["triangulated"] < fallback_threshold(self.conf["fallback"], len(covisible)):
             more = self._observations(fallback, index, covisible, fallback_file, stats)
             stats["fallback"], stats["triangulated_first"] = True, stats["triangulated"]
             obs = merge_observations(obs, more)

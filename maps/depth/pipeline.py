@@ -285,3 +285,9 @@ def triangulated_frames(frames, models_dir=None, progress: bool = True, depth_si
                             progress=progress, engine=engine)
     return [replace(f, depth_loader=_CachedDepth(files[i], depth_size) if i in files
                     else _NotEstimated(f.name, depth_size, stride)) for i, f in enumerate(ordered)]
+
+
+def fallback_images(frames) -> list[str]:
+    """Names of the `triangulated_frames` whose depth took the fallback matcher too (their cached stats say so)."""
+    return sorted(f.name for f in frames if isinstance(f.depth_loader, _CachedDepth)
+                  and load_result(f.depth_loader.path)["stats"].get("fallback"))
