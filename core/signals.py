@@ -1,7 +1,9 @@
 """Signals: a command stops promptly on SIGTERM as on Ctrl-C (its `finally` blocks remove temporary files and stop
 worker pools), and pool workers never outlive the process that started them.
 
-- `exit_handlers()`: while a CLI command runs, SIGTERM raises `Terminated` (a KeyboardInterrupt) in the main thread.
+- `exit_handlers(prog)`: while a CLI command runs, SIGTERM raises `Terminated` (a KeyboardInterrupt) in the main
+  thread, and either stop signal arms a deadline: cleanup that has not ended CLEANUP_DEADLINE_S later (a library
+  blocking on the way out) ends the process with the signal's exit status and one line, instead of a hang.
 - `restore_exit_handlers()`: after a library replaced that handler: pycolmap's glog (at import) and Ray (at
   `ray.init`) install their own, which print a C++ stack dump on SIGTERM and skip every cleanup.
 - `die_with_parent(parent_pid)`: in a forked worker: killed when the parent dies, however it died (kill -9
@@ -20,6 +22,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 
@@ -31,10 +34,38 @@ class Terminated(KeyboardInterrupt):
 
 
 _active = 0  # exit_handlers blocks open (in the main thread)
+_prog = "imloc"  # the command that names the deadline's line
+# Once a stop signal arrived, cleanup gets this long. A pack interrupted under load once hung its exit for over a
+# minute in CI (not reproduced in 13 runs since): a process pool's shutdown can block after its workers were ended.
+CLEANUP_DEADLINE_S = 10.0
+_deadline_armed = False
+
+
+def _arm_deadline(code: int, how: str) -> None:
+    """After a stop signal: end the process `CLEANUP_DEADLINE_S` later if it has not ended by then (daemon thread: a
+    normal exit does not wait for it). Writes are atomic, so what is left is at most a temporary file."""
+    global _deadline_armed
+    if _deadline_armed:
+        return
+    _deadline_armed = True
+    line = f"{_prog}: {how}; cleanup did not finish within {CLEANUP_DEADLINE_S:g} s, exiting\n".encode()
+
+    def end() -> None:
+        time.sleep(CLEANUP_DEADLINE_S)
+        os.write(2, line)
+        os._exit(code)
+
+    threading.Thread(target=end, name="imloc-stop-deadline", daemon=True).start()
 
 
 def _raise_terminated(signum, frame) -> None:
+    _arm_deadline(143, "terminated (SIGTERM)")
     raise Terminated()
+
+
+def _raise_interrupted(signum, frame) -> None:
+    _arm_deadline(130, "interrupted")
+    raise KeyboardInterrupt()
 
 
 def _in_main_thread() -> bool:
@@ -42,20 +73,27 @@ def _in_main_thread() -> bool:
 
 
 @contextmanager
-def exit_handlers() -> Iterator[None]:
-    """SIGTERM raises `Terminated` inside the block (main thread only; elsewhere a no-op); the previous
-    handler comes back after it."""
-    global _active
+def exit_handlers(prog: str = "imloc") -> Iterator[None]:
+    """SIGTERM raises `Terminated`, SIGINT `KeyboardInterrupt` inside the block, each arming the cleanup deadline
+    (main thread only; elsewhere a no-op); the previous handlers come back after it. `prog` names the deadline's
+    line."""
+    global _active, _prog
     if not _in_main_thread():
         yield
         return
     previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    previous_int = signal.getsignal(signal.SIGINT)
+    if previous_int is not signal.SIG_IGN:  # a job started in the background ignores Ctrl-C: it still does
+        signal.signal(signal.SIGINT, _raise_interrupted)
     _active += 1
+    _prog = prog
     try:
         yield
     finally:
         _active -= 1
         signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
+        if previous_int is not signal.SIG_IGN:
+            signal.signal(signal.SIGINT, previous_int if previous_int is not None else signal.default_int_handler)
 
 
 def restore_exit_handlers() -> None:

@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     command = argv[0] if argv else None
     try:
-        with exit_handlers(), _one_line_warnings(f"imloc {command}"):
+        with exit_handlers(f"imloc {command}"), _one_line_warnings(f"imloc {command}"):
             try:
                 parser = build_parser(command)  # the command comes first: `imloc COMMAND ...`
             except ModuleNotFoundError as e:  # a command module that needs an extra this install lacks
