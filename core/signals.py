@@ -39,6 +39,13 @@ _prog = "imloc"  # the command that names the deadline's line
 # minute in CI (not reproduced in 13 runs since): a process pool's shutdown can block after its workers were ended.
 CLEANUP_DEADLINE_S = 10.0
 _deadline_armed = False
+_received: int | None = None  # the stop signal that arrived, if one did
+
+
+def received_stop_signal() -> int | None:
+    """SIGTERM or SIGINT once one arrived inside `exit_handlers` (libraries that catch the KeyboardInterrupt and raise
+    a plain one lose `Terminated`: Ray's `ray.wait` does), else None."""
+    return _received
 
 
 def _arm_deadline(code: int, how: str) -> None:
@@ -59,11 +66,15 @@ def _arm_deadline(code: int, how: str) -> None:
 
 
 def _raise_terminated(signum, frame) -> None:
+    global _received
+    _received = signal.SIGTERM
     _arm_deadline(143, "terminated (SIGTERM)")
     raise Terminated()
 
 
 def _raise_interrupted(signum, frame) -> None:
+    global _received
+    _received = _received or signal.SIGINT
     _arm_deadline(130, "interrupted")
     raise KeyboardInterrupt()
 
@@ -77,7 +88,7 @@ def exit_handlers(prog: str = "imloc") -> Iterator[None]:
     """SIGTERM raises `Terminated`, SIGINT `KeyboardInterrupt` inside the block, each arming the cleanup deadline
     (main thread only; elsewhere a no-op); the previous handlers come back after it. `prog` names the deadline's
     line."""
-    global _active, _prog
+    global _active, _prog, _received
     if not _in_main_thread():
         yield
         return
@@ -86,7 +97,7 @@ def exit_handlers(prog: str = "imloc") -> Iterator[None]:
     if previous_int is not signal.SIG_IGN:  # a job started in the background ignores Ctrl-C: it still does
         signal.signal(signal.SIGINT, _raise_interrupted)
     _active += 1
-    _prog = prog
+    _prog, _received = prog, None
     try:
         yield
     finally:

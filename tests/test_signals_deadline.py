@@ -54,3 +54,22 @@ def test_handlers_come_back_after_the_block():
     with exit_handlers("imloc x"):
         assert signal.getsignal(signal.SIGINT) is not before[0]
     assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
+
+
+def test_the_signal_is_known_when_a_library_swaps_the_exception():
+    # Ray's ray.wait turns the Terminated our SIGTERM handler raises into a plain KeyboardInterrupt
+    script = r"""
+import os, signal
+from imloc.core import signals
+with signals.exit_handlers("imloc pack"):
+    try:
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)
+            signal.pause()
+        except KeyboardInterrupt:
+            raise KeyboardInterrupt() from None
+    except KeyboardInterrupt:
+        print(signals.received_stop_signal() == signal.SIGTERM)
+"""
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=30)
+    assert out.stdout.strip() == "True", out.stderr

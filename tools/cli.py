@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import signal
 import sys
 import warnings
 from collections.abc import Iterator
@@ -18,7 +19,7 @@ from types import ModuleType
 
 from imloc.core.errors import ImlocError
 from imloc.core.extras import missing_extra
-from imloc.core.signals import Terminated, exit_handlers
+from imloc.core.signals import Terminated, exit_handlers, received_stop_signal
 from imloc.core.version import package_version
 
 # Subcommand name -> module, in the order `imloc --help` lists them.
@@ -103,9 +104,10 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"imloc {args.command}: error: no such file: {e.filename or e}", file=sys.stderr)
                 return 2
             except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM (Terminated); cleanup has run on the way here
-                how = "terminated (SIGTERM)" if isinstance(e, Terminated) else "interrupted"
+                term = isinstance(e, Terminated) or received_stop_signal() == signal.SIGTERM
+                how = "terminated (SIGTERM)" if term else "interrupted"
                 print(f"imloc {args.command}: {how}" + (f"; {e}" if str(e) else ""), file=sys.stderr)
-                return 143 if isinstance(e, Terminated) else 130
+                return 143 if term else 130
             sys.stdout.flush()  # a closed pipe shows here, not in the interpreter's exit flush
             return int(rc or 0)
     except BrokenPipeError:  # `imloc info MAP | head -1`: the reader left, which is not an error
