@@ -35,8 +35,8 @@ class Terminated(KeyboardInterrupt):
 
 _active = 0  # exit_handlers blocks open (in the main thread)
 _prog = "imloc"  # the command that names the deadline's line
-# Once a stop signal arrived, cleanup gets this long. A pack interrupted under load once hung its exit for over a
-# minute in CI (not reproduced in 13 runs since): a process pool's shutdown can block after its workers were ended.
+# Once a stop signal arrived, cleanup gets this long: a library that blocks on the way out (a process pool's shutdown
+# waits on other processes) must not turn Ctrl-C into a hang.
 CLEANUP_DEADLINE_S = 10.0
 _deadline_armed = False
 _received: int | None = None  # the stop signal that arrived, if one did

@@ -774,8 +774,11 @@ def kill_pack(env: Env, work: Path, sig: int, engine: str = "local") -> dict:
     argv = ["pack", source, "--format", "colmap", "--split", "queries.txt", "--preset", "micro", "--depth",
             "triangulate", "--models", env.models, "--out", out, "--workers", "2", "--quiet", "--engine", engine,
             "--covisible-depths", "0.5", "8"]
+    # Ctrl-C reaches a foreground command: a test runner started in the background (`.ci/run &`) ignores SIGINT, and
+    # its children would inherit that and rightly go on
     p = subprocess.Popen([sys.executable, "-m", "imloc.tools.cli", *map(str, argv)], stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True, start_new_session=True)
+                         stderr=subprocess.PIPE, text=True, start_new_session=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     cache = work / "m.imloc.depth-work"
     deadline = time.monotonic() + 240
     while p.poll() is None and time.monotonic() < deadline:

@@ -7,7 +7,13 @@ import time
 
 import pytest
 
-# A command whose cleanup blocks for good (as a process pool's shutdown once did after its workers were ended).
+
+# Ctrl-C as a foreground command gets it (a runner started in the background passes SIGINT on ignored)
+def foreground():
+    return signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+# A command whose cleanup blocks for good.
 BLOCKED_CLEANUP = r"""
 import sys, time
 from imloc.core import signals
@@ -25,7 +31,7 @@ with signals.exit_handlers("imloc pack"):
                                             (signal.SIGTERM, 143, "terminated (SIGTERM)")])
 def test_a_blocked_cleanup_ends_at_the_deadline(sig, code, how):
     p = subprocess.Popen([sys.executable, "-c", BLOCKED_CLEANUP], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True)
+                         text=True, preexec_fn=foreground)
     assert p.stdout.readline().strip() == "ready"
     t0 = time.monotonic()
     p.send_signal(sig)
@@ -38,7 +44,8 @@ def test_a_blocked_cleanup_ends_at_the_deadline(sig, code, how):
 def test_a_cleanup_that_ends_exits_as_before():
     script = BLOCKED_CLEANUP.replace("time.sleep(60)  # the blocked cleanup", "pass")
     script += "\nprint('after', flush=True)\n"
-    p = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=foreground)
     assert p.stdout.readline().strip() == "ready"
     p.send_signal(signal.SIGINT)
     out, err = p.communicate(timeout=30)
