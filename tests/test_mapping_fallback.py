@@ -55,8 +55,7 @@ def test_fallback_runs_below_its_threshold_only(models_dir, tmp_path):
     alone = DepthEstimator(frames, models_dir, merge({"fallback": {"matcher": None}}), 70).estimate(0, [1, 2], first)
     assert not alone["stats"]["fallback"] and alone["stats"]["triangulated"] == s["triangulated_first"]
     assert (res["depth"] > 0).sum() >= (alone["depth"] > 0).sum()
-    # above the threshold the result is the first matcher's
-    # counted as many views (few_views 1), `below` 0 holds and nothing more runs
+    # counted as many views (few_views 1), `below` 0 holds: nothing more runs, the result is the first matcher's
     never = DepthEstimator(frames, models_dir, merge({"fallback": {"matcher": "disk+lightglue", "below": 0,
                                                                   "few_views": 1, "below_few_views": 10**9}}), 70)
     kept = never.estimate(0, [1, 2], first, tmp_path / "unused.npz")

@@ -77,6 +77,12 @@ def save_result(path: Path, result: dict) -> None:
                     "num_inliers": result.get("num_inliers", np.zeros(0, np.int64))})
 
 
+def load_stats(path: Path) -> dict:
+    """A cached per-image result's stats alone (its arrays stay unread)."""
+    with np.load(path) as z:
+        return json.loads(str(z["stats"]))
+
+
 def load_result(path: Path) -> dict:
     """A cached per-image result: depth grid [h, w], keypoints [P, 2], keypoint_depth [P], num_inliers [P], stats."""
     with np.load(path) as z:

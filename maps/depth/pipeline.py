@@ -19,7 +19,7 @@ import numpy as np
 from imloc.core.errors import InputError, ModelError
 from imloc.maps.builder import GridDepth, select_frames
 from imloc.maps.depth import covisibility as covis_mod
-from imloc.maps.depth.cache import ResultCache, load_result, save_result
+from imloc.maps.depth.cache import ResultCache, load_result, load_stats, save_result
 from imloc.maps.depth.config import merge
 from imloc.maps.depth.estimator import DepthEstimator
 from imloc.maps.engines import LocalEngine
@@ -290,4 +290,4 @@ def triangulated_frames(frames, models_dir=None, progress: bool = True, depth_si
 def fallback_images(frames) -> list[str]:
     """Names of the `triangulated_frames` whose depth took the fallback matcher too (their cached stats say so)."""
     return sorted(f.name for f in frames if isinstance(f.depth_loader, _CachedDepth)
-                  and load_result(f.depth_loader.path)["stats"].get("fallback"))
+                  and load_stats(f.depth_loader.path).get("fallback"))
