@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -23,7 +24,7 @@ def _report(preset: str, rows: list[tuple[str, int, float]]) -> dict:
 
 
 def test_every_lab_script_is_tested():
-    tested = {"storage_plot.py", "ablation_rows.py", "liftable_probe.py"}
+    tested = {"storage_plot.py", "ablation_rows.py", "liftable_probe.py", "correspondence_probe.py"}
     assert {p.name for p in LAB.glob("*.py")} == tested
     assert not list((ROOT / "docs").rglob("*.py")) and not list((ROOT / "docs").rglob("*.sh"))  # none left in docs
 
@@ -63,3 +64,13 @@ def test_liftable_probe(room):
     done = run("liftable_probe.py", str(listing), "list", "", str(map_path), str(models), "1")
     assert done.returncode == 0, done.stderr
     assert "paired" in done.stdout and "CPU s per query" in done.stdout
+
+
+def test_correspondence_probe(room):
+    listing, map_path, models = room
+    done = run("correspondence_probe.py", str(listing), "list", "", str(map_path), str(models), "--baseline")
+    assert done.returncode == 0, done.stderr
+    summary = done.stdout.strip().splitlines()[-1]
+    # the tiny room's test models give the baseline no points: only the product's side must carry numbers
+    assert re.match(r"median: ours corr \d+, <8px \d+, residual [0-9.]+ px; hloc-style corr \d+", summary), summary
+    assert re.search(r"pose error cm: ours [0-9.]+, pycolmap 4 px [0-9.]+, 12 px [0-9.]+$", summary), summary

@@ -74,6 +74,33 @@ def test_final_refinement_improves_on_noisy_data():
     assert _errors(on, scene)[0] <= _errors(off, scene)[0] + 1e-9
 
 
+def test_runner_ups_find_lower_scores_where_inliers_are_few_and_noisy():
+    """25 % inliers at 3 px noise, a 4 px threshold: a sample from the right basin often scores worse raw than the
+    optimised best so far and is never optimised. The runner-ups' local optimisation never scores worse (it only
+    replaces the best by a lower score) and scores lower for several seeds."""
+    scene = make_scene(800, 0.75, seed=11, noise_px=3.0)
+    lower = 0
+    for seed in range(10):
+        kw = {"max_reproj_error": 4.0, "final_refinement": False, "seed": seed}
+        off = estimate_absolute_pose(scene.points2d, scene.points3d, CAMERA,
+                                     options=RansacOptions(**kw, lo_runner_ups=0))
+        on = estimate_absolute_pose(scene.points2d, scene.points3d, CAMERA, options=RansacOptions(**kw))
+        assert on.score <= off.score
+        lower += on.score < off.score
+    assert lower >= 3
+
+
+def test_runner_ups_leave_searches_with_many_inliers_alone():
+    """Above `runner_ups_below` (and with it 0) the loop is the one without runner-ups, to the bit."""
+    many = make_scene(1000, 0.3, seed=12, noise_px=3.0)
+    few = make_scene(800, 0.75, seed=11, noise_px=3.0)
+    for scene, opt in ((many, RansacOptions()), (few, RansacOptions(runner_ups_below=0.0))):
+        a = estimate_absolute_pose(scene.points2d, scene.points3d, CAMERA, options=opt)
+        b = estimate_absolute_pose(scene.points2d, scene.points3d, CAMERA, options=RansacOptions(lo_runner_ups=0))
+        np.testing.assert_array_equal(a.R, b.R)
+        np.testing.assert_array_equal(a.t, b.t)
+
+
 @pytest.mark.parametrize("backend", ["numpy", "poselib"])
 def test_generalized_absolute_pose_rig(backend):
     if backend == "poselib":
@@ -140,6 +167,8 @@ def test_statuses_for_hopeless_inputs():
         (lambda a: {**a, "weights": np.ones(49)}, "weights"),
         (lambda a: {**a, "options": {"max_reproj_eror": 8}}, "unknown RansacOptions"),
         (lambda a: {**a, "options": {"success_prob": 1.5}}, "success_prob"),
+        (lambda a: {**a, "options": {"runner_ups_below": 1.5}}, "runner_ups_below"),
+        (lambda a: {**a, "options": {"lo_runner_ups": -1}}, "lo_runner_ups"),
         (lambda a: {**a, "options": {"max_iterations": "many"}}, "type int"),
         (lambda a: {**a, "options": {"final_refinement": 1}}, "type bool"),
         (lambda a: {**a, "options": 12}, "options must be"),

@@ -31,6 +31,15 @@ class RansacOptions:
     # samples when confident matches are mostly right; the stopping rule uses the inliers' confidence mass.
     weighted_sampling: bool = False
     lo_iterations: int = 25  # LM iterations of the local optimisation (truncated loss, subsample)
+    # Local optimisation of runner-ups (not in PoseLib): the best `lo_runner_ups` hypotheses by raw score that were
+    # not a new best are locally optimised at the end, where the best model's inlier ratio is below
+    # `runner_ups_below`, and one that then scores better replaces it. With few, noisy inliers a sample from the right
+    # basin scores worse raw than an optimised wrong pose and is never optimised itself (nerf-synthetic-mic-sparse8:
+    # poses 22-163 cm off at a worse MSAC score than the one found with more samples). Paired over 3 seeds:
+    # mic-sparse8 9.14 -> 8.43 cm full, 10.89 -> 8.81 cm micro, mic micro 1.66 -> 1.59 cm, the other sets tied; 0.35
+    # leaves queries with many inliers (7-Scenes: 0.5) as they were, at no cost (docs/RESULTS.md, "Sparse captures")
+    lo_runner_ups: int = 4
+    runner_ups_below: float = 0.35
     final_refinement: bool = True
     final_iterations: int = 100  # LM iterations of the final Cauchy refinement on all inliers
     final_loss_scale: float = 0.5  # Cauchy scale as a fraction of max_reproj_error (PoseLib: 0.5)
@@ -47,13 +56,15 @@ class RansacOptions:
         for name in positive:
             if not np.isfinite(getattr(self, name)) or getattr(self, name) <= 0:
                 raise InputError(f"RansacOptions.{name} must be positive, got {getattr(self, name)!r}")
-        non_negative = ("min_iterations", "prefilter_points", "prefilter_min_keep", "lo_iterations",
+        non_negative = ("min_iterations", "prefilter_points", "prefilter_min_keep", "lo_iterations", "lo_runner_ups",
                         "final_iterations", "min_inliers", "final_loss_scale")
         for name in non_negative:
             if not np.isfinite(getattr(self, name)) or getattr(self, name) < 0:
                 raise InputError(f"RansacOptions.{name} must be >= 0, got {getattr(self, name)!r}")
         if not 0.0 < self.success_prob < 1.0:
             raise InputError(f"RansacOptions.success_prob must be in (0, 1), got {self.success_prob!r}")
+        if not 0.0 <= self.runner_ups_below <= 1.0:
+            raise InputError(f"RansacOptions.runner_ups_below must be in [0, 1], got {self.runner_ups_below!r}")
         if not 0.0 < self.prefilter_keep <= 1.0:
             raise InputError(f"RansacOptions.prefilter_keep must be in (0, 1], got {self.prefilter_keep!r}")
 

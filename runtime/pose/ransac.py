@@ -1,5 +1,6 @@
 """The one LO-RANSAC loop (PoseLib's structure, in batches): sample minimal sets, solve, score on a
-subsample with confidence-weighted MSAC, locally optimise every new best model, stop adaptively, then
+subsample with confidence-weighted MSAC, locally optimise every new best model (and, at the end, the best
+runner-ups: `lo_runner_ups`), stop adaptively, then
 refine on all inliers with a Cauchy loss. An initial pose (a tracker's prediction) can seed the loop as its
 first model, or replace sampling altogether (`refine_from_pose`: local optimisation and the final stage only)."""
 
@@ -47,6 +48,14 @@ def _local_optimisation(R, t, score, count, sub: Correspondences, opt: RansacOpt
     return R, t, score, count
 
 
+def _keep_best(pool, R, t, scores, counts, k: int):
+    """The `k` lowest-score hypotheses of `pool` and the new ones."""
+    if pool is not None:
+        R, t, scores, counts = (np.concatenate([a, b]) for a, b in zip(pool, (R, t, scores, counts)))
+    order = np.argsort(scores, kind="stable")[:k]
+    return R[order], t[order], scores[order], counts[order]
+
+
 def run_ransac(estimator, opt: RansacOptions, kernels: Kernels, initial: tuple | None = None) -> PoseResult:
     """Robust pose of `estimator.data` (a `Correspondences`). The estimator provides `sample_size` and
     `generate(samples)`; scoring and refinement are the kernels'.
@@ -65,6 +74,7 @@ def run_ransac(estimator, opt: RansacOptions, kernels: Kernels, initial: tuple |
     sample_p = data.w / data.w.sum() if opt.weighted_sampling else None
 
     best_R, best_t, best_score, best_count = None, None, math.inf, 0
+    pool = None  # runner-ups (R [K, 3, 3], t [K, 3], score [K], count [K]), opt.lo_runner_ups
     iterations, needed, batch_index = 0, math.inf, 0
     if initial is not None:
         t0 = time.perf_counter()
@@ -100,7 +110,12 @@ def run_ransac(estimator, opt: RansacOptions, kernels: Kernels, initial: tuple |
             j = int(np.argmin(scores))
         timings["score"] += time.perf_counter() - t0
 
-        if len(R) and scores[j] < best_score:
+        new_best = bool(len(R)) and scores[j] < best_score
+        if opt.lo_runner_ups and len(R):
+            others = np.ones(len(R), bool)
+            others[j] = not new_best
+            pool = _keep_best(pool, R[others], t[others], scores[others], counts[others], opt.lo_runner_ups)
+        if new_best:
             best_R, best_t, best_score, best_count = R[j], t[j], float(scores[j]), int(counts[j])
             if opt.lo_iterations > 0:
                 t0 = time.perf_counter()
@@ -110,6 +125,13 @@ def run_ransac(estimator, opt: RansacOptions, kernels: Kernels, initial: tuple |
             needed = _needed(best_R, best_t, best_count, sub, opt, kernels, sample_size)
         if iterations >= max(opt.min_iterations, needed):
             break
+    if pool is not None and opt.lo_iterations > 0 and best_count < opt.runner_ups_below * n_sub:
+        t0 = time.perf_counter()
+        for R_, t_, s_, c_ in zip(*pool):
+            R_lo, t_lo, s_lo, c_lo = _local_optimisation(R_, t_, float(s_), int(c_), sub, opt, kernels)
+            if s_lo < best_score:
+                best_R, best_t, best_score, best_count = R_lo, t_lo, s_lo, c_lo
+        timings["lo"] += time.perf_counter() - t0
     return _finish(best_R, best_t, best_score, estimator, sub, opt, kernels, timings, iterations, t_start)
 
 
