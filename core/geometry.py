@@ -190,6 +190,11 @@ def pose_errors(R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np
     return dt, float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
 
 
+def view_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    """Angle in degrees between the optical axes of two cameras (world-to-camera rotations)."""
+    return float(np.degrees(np.arccos(np.clip(np.asarray(R_a)[2] @ np.asarray(R_b)[2], -1.0, 1.0))))
+
+
 def scene_depth_from_poses(Rs: np.ndarray, ts: np.ndarray, min_angle_deg: float = 5.0, max_cameras: int = 256
                            ) -> float | None:
     """Typical distance from the cameras to what they look at, from poses alone: the median, over camera pairs

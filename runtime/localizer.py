@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from imloc.core.config import merge_conf
 from imloc.core.errors import InputError, MapFormatError, ModelError
-from imloc.core.geometry import Camera, camera_center
+from imloc.core.geometry import Camera, camera_center, view_angle_deg
 from imloc.runtime import images as images_mod
 from imloc.runtime import lifting as lifting_mod
 from imloc.runtime import search as search_mod
@@ -73,6 +73,15 @@ default_conf = {
     # collapse gave 10 000 inliers for a camera 3 km away); the 10-90 % range of inlier pixels must cover this
     # fraction of the image width and height
     "min_inlier_spread": 0.05,
+    # a pose whose optical axis is further than this from the best-retrieved map image's is rejected
+    # (retrieval_disagreement) unless one map image alone holds `retrieval_override_inliers` of its inliers. The
+    # false accepts of every development set are a symmetric object seen from the other side (mic-sparse8) or the
+    # ring's far side (templeRing): 80-117 deg from the top-1 image, their 54-177 inliers gathered from 3-5 images
+    # (at most 74 from one), while no right pose of those sets is more than 35 deg from it; where retrieval's best is
+    # wrong and the pose right (the 8-image test room: 93 and 146 deg) one image holds 416-421 inliers
+    # (docs/RESULTS.md, "Sparse captures"). None: off
+    "max_retrieval_angle_deg": 60.0,
+    "retrieval_override_inliers": 150,
     "seed": 0,
     "keep_correspondences": False,  # Result.correspondences = the 2D-3D set given to RANSAC (benchmarks)
 }
@@ -122,6 +131,13 @@ class Localizer:
         self._manifest = read_manifest(self.models_dir)
         from imloc.runtime.pose import RansacOptions
 
+        limit = self.conf["max_retrieval_angle_deg"]
+        number = isinstance(limit, (int, float)) and not isinstance(limit, bool)
+        if limit is not None and not (number and 0 < limit <= 180):
+            raise InputError(f"max_retrieval_angle_deg must be in (0, 180] degrees or None, got {limit!r}")
+        override = self.conf["retrieval_override_inliers"]
+        if isinstance(override, bool) or not isinstance(override, int) or override < 0:
+            raise InputError(f"retrieval_override_inliers must be a non-negative integer, got {override!r}")
         rconf = self.conf["ransac"]  # validated now: a typo must fail at start-up, not on every query
         source = depth_source(self.reader.meta)
         if rconf["max_reproj_error"] is None:  # the effective value is kept in the conf (benchmarks report it)
@@ -345,11 +361,30 @@ class Localizer:
 
     def judge(self, pose, lifted: Lifted, camera: Camera) -> tuple[Status, str, np.ndarray]:
         """(status, message, inlier mask [N]) of a pose estimated from `lifted` in the prepared `camera`'s image:
-        `result.judge` with this Localizer's thresholds and the inliers' spread over the image."""
+        `result.judge` with this Localizer's thresholds and the inliers' spread over the image, then
+        `agrees_with_retrieval` with the first map image of `lifted` (retrieval's best; a tracker's first)."""
         inliers = np.asarray(pose.inliers, dtype=bool) if pose.inliers is not None else np.zeros(len(lifted), bool)
         status, message = self.verdict(pose.status, int(inliers.sum()), len(lifted), lambda: (
             inlier_spread(lifted.points2d[inliers], camera.width, camera.height), "the image"))
+        if status == Status.OK and lifted.indices:
+            per_image = np.bincount(lifted.owner[inliers], minlength=len(lifted.indices))
+            status, message = self.agrees_with_retrieval(pose.R, lifted.indices[0], int(per_image.max()))
         return status, message, inliers
+
+    def agrees_with_retrieval(self, R: np.ndarray, top: int, most_inliers: int) -> tuple[Status, str]:
+        """(ok, "") for a pose (world-to-camera R) looking within max_retrieval_angle_deg of map image `top` (the
+        best retrieved) or with `most_inliers` (the most any one map image holds) at least retrieval_override_inliers;
+        else (retrieval_disagreement, why)."""
+        limit = self.conf["max_retrieval_angle_deg"]
+        if limit is None or most_inliers >= self.conf["retrieval_override_inliers"]:
+            return Status.OK, ""
+        angle = view_angle_deg(R, self.reader.images[top].R)
+        if angle <= limit:
+            return Status.OK, ""
+        return Status.RETRIEVAL_DISAGREEMENT, (
+            f"the pose looks {angle:.0f} deg away from the best-retrieved map image {self.names[top]} (> "
+            f"max_retrieval_angle_deg {limit:g}) and no map image holds {self.conf['retrieval_override_inliers']} of "
+            f"its inliers ({most_inliers} at most)")
 
     def verdict(self, pose_status: str, num_inliers: int, num_correspondences: int, spread) -> tuple[Status, str]:
         """`result.judge` with this Localizer's thresholds (drivers whose spread is not one image's: rigs)."""

@@ -16,6 +16,8 @@ class Status(str, Enum):
     DEGENERATE = "degenerate"  # pose: identical or collinear points
     NO_CONSENSUS = "no_consensus"  # pose: no hypothesis with min_inliers inliers
     LOW_INLIER_SUPPORT = "low_inlier_support"  # localizer: a pose below min_inliers / ratio / spread
+    # localizer: a supported pose that looks away from the best-retrieved map image (max_retrieval_angle_deg)
+    RETRIEVAL_DISAGREEMENT = "retrieval_disagreement"
 
     # str()/format() give the value on every Python (StrEnum is 3.11+)
     __str__ = str.__str__
@@ -25,4 +27,4 @@ class Status(str, Enum):
 # what `imloc.runtime.pose` returns and what the Localizer reports (it maps too_few_correspondences to too_few_matches)
 POSE_STATUSES = (Status.OK, Status.TOO_FEW_CORRESPONDENCES, Status.DEGENERATE, Status.NO_CONSENSUS)
 LOCALIZER_STATUSES = (Status.OK, Status.NO_RETRIEVAL_MATCH, Status.TOO_FEW_MATCHES, Status.DEGENERATE,
-                      Status.NO_CONSENSUS, Status.LOW_INLIER_SUPPORT)
+                      Status.NO_CONSENSUS, Status.LOW_INLIER_SUPPORT, Status.RETRIEVAL_DISAGREEMENT)

@@ -11,7 +11,7 @@ from imloc.tools.pose_problems import make_scene
 
 def test_strings_are_the_documented_ones():
     assert LOCALIZER_STATUSES == ("ok", "no_retrieval_match", "too_few_matches", "degenerate", "no_consensus",
-                                 "low_inlier_support")
+                                 "low_inlier_support", "retrieval_disagreement")
     assert POSE_STATUSES == ("ok", "too_few_correspondences", "degenerate", "no_consensus")
     assert set(LOCALIZER_STATUSES) | set(POSE_STATUSES) == set(Status)
 
