@@ -97,3 +97,17 @@ def test_grid_depth_is_stored_as_estimated(size):
     Loader.depth_size = size // 2  # a grid of another depth size is refused, not resampled silently
     with pytest.raises(DatasetError, match="stored grid"):
         encode_frame(frame, MapSettings(rgb_size=64, quality=50, depth_size=size))
+
+
+def test_images_with_few_views_fill_longer_edges():
+    """Keypoints 60 px apart: the default 48 px edge fills only their cells, an image with at most `few_views`
+    covisible views and enough keypoints fills the triangles between them (96 px), one with more views keeps 48."""
+    xy = np.array([[2.0, 2.0], [62.0, 2.0], [2.0, 62.0], [62.0, 62.0]])
+    z = np.full(4, 2.0)
+    few = {"few_views_min_keypoints": 4}
+    assert (keypoints_to_grid(xy, z, 64, 64, few, num_covisible=4) > 0).sum() == 4
+    assert (keypoints_to_grid(xy, z, 64, 64, few, num_covisible=3) > 0).mean() > 0.8
+    assert (keypoints_to_grid(xy, z, 64, 64, {**few, "few_views": 5}, num_covisible=4) > 0).mean() > 0.8
+    # too few triangulated keypoints to bridge: the plain edge
+    assert (keypoints_to_grid(xy, z, 64, 64, {"few_views_min_keypoints": 5}, num_covisible=3) > 0).sum() == 4
+    assert (keypoints_to_grid(xy, z, 64, 64) > 0).sum() == 4  # no view count: the plain max_edge

@@ -43,6 +43,10 @@ def test_mapping_options_reach_the_build_and_the_map(room, tmp_path):
     with open_map(out) as reader:
         chosen = reader.meta["created"]["mapping"]["fallback_images"]
         assert len(chosen) == sum(s["fallback"] for s in stats) and set(chosen) <= set(reader.names)
+        # and those whose fill took the few-view edge (2 covisible views each here)
+        wide = reader.meta["created"]["mapping"]["wide_fill_images"]
+        assert len(wide) == sum(s["wide_fill"] for s in stats) and set(wide) <= set(reader.names)
+    assert sum(s["wide_fill"] for s in stats) == sum(s["covisible"] <= 3 and s["triangulated"] >= 300 for s in stats)
 
 
 def test_a_models_folder_without_the_fallback_matcher_builds_without_it(room, tmp_path):

@@ -217,12 +217,12 @@ def _pack(args: argparse.Namespace, out: Path, frames: list, cache: Path | None,
 
     if args.ray_gpus:  # the actors hold a GPU each: the matcher's sessions run there
         mapping_conf["device"] = "cuda"
-    fell_back = None
+    fell_back = wide_fill = None
 
     if args.depth in ("triangulate", "fused"):
         from imloc.maps import depth as mapping
         from imloc.maps.depth.config import merge
-        from imloc.maps.depth.pipeline import fallback_images, fallback_matcher
+        from imloc.maps.depth.pipeline import fallback_images, fallback_matcher, images_with
         from imloc.maps.depth.pipeline import mapping_conf as with_working_side
 
         mapping_conf = with_working_side(mapping_conf, settings.rgb_size if settings else None)
@@ -242,7 +242,7 @@ def _pack(args: argparse.Namespace, out: Path, frames: list, cache: Path | None,
             conf=mapping_conf,
             engine=engine,
         )
-        fell_back = fallback_images(estimated)
+        fell_back, wide_fill = fallback_images(estimated), images_with(estimated, "wide_fill")
         if args.depth == "fused":  # imloc.maps.depth.fusion: why and what it measured
             from imloc.maps.depth.fusion import fused_frames
 
@@ -269,6 +269,7 @@ def _pack(args: argparse.Namespace, out: Path, frames: list, cache: Path | None,
     if args.depth in ("triangulate", "fused"):  # what map building chose where the models decide it
         meta["created"].setdefault("mapping", {})["fallback_matcher"] = mapping_conf["fallback"]["matcher"]
         meta["created"]["mapping"]["fallback_images"] = fell_back  # where it ran (mapping.fallback's thresholds)
+        meta["created"]["mapping"]["wide_fill_images"] = wide_fill  # mapping.densify's few-view edge
     if args.mapping:  # the options the user set, as given (the rest are the defaults of this version)
         meta["created"].setdefault("mapping", {})["options"] = json.loads(args.mapping)
     common = dict(workers=args.workers, progress=not args.quiet, finalize=finalize, engine=engine)

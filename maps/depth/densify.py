@@ -11,7 +11,8 @@ Two fills:
   only when its longest edge is at most `max_edge` (in pixels of the original image) and its vertex depths
   agree within `max_depth_ratio` (a triangle spanning a depth edge would invent a surface between two);
   cells outside every accepted triangle keep the median of their own keypoints. Rasterised with OpenCV
-  (one call per triangle).
+  (one call per triangle). An image with few covisible views gets a longer edge (`few_views`,
+  `max_edge_few_views`): its keypoints rest on 1-3 other photos and lie far apart.
 """
 
 from __future__ import annotations
@@ -24,7 +25,23 @@ default_conf = {
     "fill": "mesh",  # mesh | cells
     "max_edge": 48.0,  # pixels of the original image
     "max_depth_ratio": 1.25,
+    # an image with at most `few_views` covisible views (a few photos of a place) and at least `few_views_min_keypoints`
+    # triangulated keypoints fills triangles up to `max_edge_few_views`: its keypoints lie far apart. 96 px took
+    # castle-sparse2 micro 8.16 -> 6.24 cm (-1.02 cm paired over 3 seeds) and templeRing-sparse3 full 0.28 -> 0.23 cm,
+    # where it costs dense images (castle micro +0.17 cm, castle at 3072 px full +0.19 cm paired); an image left
+    # with fewer keypoints than the fallback's 300 has too few right ones to bridge (mic-sparse8's, 72: false accepts
+    # 0.3 -> 1.7 at micro). docs/RESULTS.md, "Sparse captures"; no dense set's image has under 3 views
+    "few_views": 3,
+    "few_views_min_keypoints": 300,
+    "max_edge_few_views": 96.0,
 }
+
+
+def max_edge_for(conf: dict, num_covisible: int, num_keypoints: int) -> float:
+    """The fill's longest triangle edge (pixels of the original image) for an image with `num_covisible` views and
+    `num_keypoints` triangulated keypoints."""
+    few = num_covisible <= conf["few_views"] and num_keypoints >= conf["few_views_min_keypoints"]
+    return conf["max_edge_few_views"] if few else conf["max_edge"]
 
 
 def cell_medians(xy: np.ndarray, depth: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -97,18 +114,25 @@ def _coord_keys(xy: np.ndarray) -> np.ndarray:
     return (xy[:, 0].view(np.uint32).astype(np.uint64) << np.uint64(32)) | xy[:, 1].view(np.uint32).astype(np.uint64)
 
 
+def merge(conf: dict | None) -> dict:
+    """Options with defaults filled in (strict, key paths `densify.*`)."""
+    return merge_conf(default_conf, conf, "densify", name="densify")
+
+
 def keypoints_to_grid(xy: np.ndarray, depth: np.ndarray, width: int, height: int, conf: dict | None = None,
-                      scale: float = 1.0) -> np.ndarray:
+                      scale: float = 1.0, num_covisible: int | None = None) -> np.ndarray:
     """float32 [height, width] depth grid from keypoints `xy [K, 2]` (grid pixels) with depth [K] (0 = none).
 
-    `scale`: original-image pixels per grid pixel (so `max_edge` keeps its meaning at any grid size).
+    `scale`: original-image pixels per grid pixel (so `max_edge` keeps its meaning at any grid size);
+    `num_covisible`: the image's covisible views (`max_edge_for`; None: `max_edge`).
     """
-    conf = merge_conf(default_conf, conf, "densify", name="densify")
+    conf = merge(conf)
     xy, depth = np.asarray(xy, np.float64).reshape(-1, 2), np.asarray(depth, np.float64).ravel()
     cells = cell_medians(xy, depth, width, height)
     if conf["fill"] == "cells":
         return cells
     if conf["fill"] != "mesh":
         raise ValueError(f"unknown depth fill {conf['fill']!r} (mesh | cells)")
-    mesh = mesh_fill(xy, depth, width, height, conf["max_edge"] / scale, conf["max_depth_ratio"])
+    max_edge = conf["max_edge"] if num_covisible is None else max_edge_for(conf, num_covisible, int((depth > 0).sum()))
+    mesh = mesh_fill(xy, depth, width, height, max_edge / scale, conf["max_depth_ratio"])
     return np.where(mesh > 0, mesh, cells)

@@ -115,8 +115,8 @@ class DepthEstimator:
         cam = frame.camera
         gw, gh = depth_grid_size(cam, self.depth_size, frame.file_size)
         stats = {"covisible": len(covisible), "matches": 0, "keypoints": 0, "triangulated": 0, "matches_cached": False,
-                 "fallback": False, "times": dict.fromkeys(("extract", "match", "triangulate", "densify"), 0.0),
-                 "warning": ""}
+                 "fallback": False, "wide_fill": False,
+                 "times": dict.fromkeys(("extract", "match", "triangulate", "densify"), 0.0), "warning": ""}
         empty = {"depth": np.zeros((gh, gw), np.float32), "stats": stats}
         if not covisible:
             stats["warning"] = f"{frame.name}: no covisible map image; its depth is all invalid"
@@ -138,7 +138,9 @@ class DepthEstimator:
         keypoints = obs["keypoints"].astype(np.float64)
         grid_xy = (keypoints + 0.5) * np.array([gw / cam.width, gh / cam.height]) - 0.5
         depth = densify_mod.keypoints_to_grid(grid_xy, tri["depth"], gw, gh, self.conf["densify"],
-                                              scale=cam.width / gw)
+                                              scale=cam.width / gw, num_covisible=len(covisible))
+        dconf = densify_mod.merge(self.conf["densify"])
+        stats["wide_fill"] = densify_mod.max_edge_for(dconf, len(covisible), stats["triangulated"]) > dconf["max_edge"]
         stats["times"]["densify"] = time.perf_counter() - t0
         if frame.file_size is not None:  # results speak of the file's pixels, whatever size it was matched at
             from imloc.runtime.matching import rescale_xy
