@@ -5,6 +5,7 @@ import pytest
 from imloc.core.errors import DatasetError
 from imloc.core.geometry import Camera
 from imloc.maps import codecs
+from imloc.maps.depth import densify
 from imloc.maps.depth.densify import cell_medians, keypoints_to_grid
 from imloc.maps.depth.estimator import depth_grid_size
 from imloc.maps.depth.fusion import grid_to_pixels
@@ -104,10 +105,15 @@ def test_images_with_few_views_fill_longer_edges():
     covisible views and enough keypoints fills the triangles between them (96 px), one with more views keeps 48."""
     xy = np.array([[2.0, 2.0], [62.0, 2.0], [2.0, 62.0], [62.0, 62.0]])
     z = np.full(4, 2.0)
+
+    def fill(conf: dict, num_covisible: int) -> np.ndarray:  # as the estimator calls it
+        conf = densify.merge(conf)
+        return keypoints_to_grid(xy, z, 64, 64, {**conf, "max_edge": densify.max_edge_for(conf, num_covisible, 4)})
+
     few = {"few_views_min_keypoints": 4}
-    assert (keypoints_to_grid(xy, z, 64, 64, few, num_covisible=4) > 0).sum() == 4
-    assert (keypoints_to_grid(xy, z, 64, 64, few, num_covisible=3) > 0).mean() > 0.8
-    assert (keypoints_to_grid(xy, z, 64, 64, {**few, "few_views": 5}, num_covisible=4) > 0).mean() > 0.8
+    assert (fill(few, 4) > 0).sum() == 4
+    assert (fill(few, 3) > 0).mean() > 0.8
+    assert (fill({**few, "few_views": 5}, 4) > 0).mean() > 0.8
     # too few triangulated keypoints to bridge: the plain edge
-    assert (keypoints_to_grid(xy, z, 64, 64, {"few_views_min_keypoints": 5}, num_covisible=3) > 0).sum() == 4
-    assert (keypoints_to_grid(xy, z, 64, 64) > 0).sum() == 4  # no view count: the plain max_edge
+    assert (fill({"few_views_min_keypoints": 5}, 3) > 0).sum() == 4
+    assert (keypoints_to_grid(xy, z, 64, 64) > 0).sum() == 4  # the plain max_edge

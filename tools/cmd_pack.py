@@ -222,7 +222,7 @@ def _pack(args: argparse.Namespace, out: Path, frames: list, cache: Path | None,
     if args.depth in ("triangulate", "fused"):
         from imloc.maps import depth as mapping
         from imloc.maps.depth.config import merge
-        from imloc.maps.depth.pipeline import fallback_images, fallback_matcher, images_with
+        from imloc.maps.depth.pipeline import fallback_matcher, images_with
         from imloc.maps.depth.pipeline import mapping_conf as with_working_side
 
         mapping_conf = with_working_side(mapping_conf, settings.rgb_size if settings else None)
@@ -242,7 +242,8 @@ def _pack(args: argparse.Namespace, out: Path, frames: list, cache: Path | None,
             conf=mapping_conf,
             engine=engine,
         )
-        fell_back, wide_fill = fallback_images(estimated), images_with(estimated, "wide_fill")
+        chosen = images_with(estimated, ("fallback", "wide_fill"))
+        fell_back, wide_fill = chosen["fallback"], chosen["wide_fill"]
         if args.depth == "fused":  # imloc.maps.depth.fusion: why and what it measured
             from imloc.maps.depth.fusion import fused_frames
 

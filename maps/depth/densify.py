@@ -120,11 +120,11 @@ def merge(conf: dict | None) -> dict:
 
 
 def keypoints_to_grid(xy: np.ndarray, depth: np.ndarray, width: int, height: int, conf: dict | None = None,
-                      scale: float = 1.0, num_covisible: int | None = None) -> np.ndarray:
+                      scale: float = 1.0) -> np.ndarray:
     """float32 [height, width] depth grid from keypoints `xy [K, 2]` (grid pixels) with depth [K] (0 = none).
 
-    `scale`: original-image pixels per grid pixel (so `max_edge` keeps its meaning at any grid size);
-    `num_covisible`: the image's covisible views (`max_edge_for`; None: `max_edge`).
+    `scale`: original-image pixels per grid pixel (so `max_edge` keeps its meaning at any grid size). The caller
+    that knows the image's covisible views puts `max_edge_for`'s edge into `conf["max_edge"]`.
     """
     conf = merge(conf)
     xy, depth = np.asarray(xy, np.float64).reshape(-1, 2), np.asarray(depth, np.float64).ravel()
@@ -133,6 +133,5 @@ def keypoints_to_grid(xy: np.ndarray, depth: np.ndarray, width: int, height: int
         return cells
     if conf["fill"] != "mesh":
         raise ValueError(f"unknown depth fill {conf['fill']!r} (mesh | cells)")
-    max_edge = conf["max_edge"] if num_covisible is None else max_edge_for(conf, num_covisible, int((depth > 0).sum()))
-    mesh = mesh_fill(xy, depth, width, height, max_edge / scale, conf["max_depth_ratio"])
+    mesh = mesh_fill(xy, depth, width, height, conf["max_edge"] / scale, conf["max_depth_ratio"])
     return np.where(mesh > 0, mesh, cells)

@@ -137,10 +137,11 @@ class DepthEstimator:
         t0 = time.perf_counter()
         keypoints = obs["keypoints"].astype(np.float64)
         grid_xy = (keypoints + 0.5) * np.array([gw / cam.width, gh / cam.height]) - 0.5
-        depth = densify_mod.keypoints_to_grid(grid_xy, tri["depth"], gw, gh, self.conf["densify"],
-                                              scale=cam.width / gw, num_covisible=len(covisible))
         dconf = densify_mod.merge(self.conf["densify"])
-        stats["wide_fill"] = densify_mod.max_edge_for(dconf, len(covisible), stats["triangulated"]) > dconf["max_edge"]
+        edge = densify_mod.max_edge_for(dconf, len(covisible), stats["triangulated"])
+        stats["wide_fill"] = edge > dconf["max_edge"]
+        depth = densify_mod.keypoints_to_grid(grid_xy, tri["depth"], gw, gh, {**dconf, "max_edge": edge},
+                                              scale=cam.width / gw)
         stats["times"]["densify"] = time.perf_counter() - t0
         if frame.file_size is not None:  # results speak of the file's pixels, whatever size it was matched at
             from imloc.runtime.matching import rescale_xy

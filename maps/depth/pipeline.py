@@ -287,13 +287,14 @@ def triangulated_frames(frames, models_dir=None, progress: bool = True, depth_si
                     else _NotEstimated(f.name, depth_size, stride)) for i, f in enumerate(ordered)]
 
 
-def images_with(frames, stat: str) -> list[str]:
-    """Names of the `triangulated_frames` whose cached stats set `stat` ("fallback": the fallback matcher ran too;
-    "wide_fill": the fill's few-view edge was used)."""
-    return sorted(f.name for f in frames if isinstance(f.depth_loader, _CachedDepth)
-                  and load_stats(f.depth_loader.path).get(stat))
-
-
-def fallback_images(frames) -> list[str]:
-    """Names of the `triangulated_frames` whose depth took the fallback matcher too (their cached stats say so)."""
-    return images_with(frames, "fallback")
+def images_with(frames, stats: tuple[str, ...]) -> dict[str, list[str]]:
+    """{stat: sorted names of the `triangulated_frames` whose cached stats set it}, each file read once ("fallback":
+    the fallback matcher ran too; "wide_fill": the fill's few-view edge was used)."""
+    out: dict[str, list[str]] = {k: [] for k in stats}
+    for f in frames:
+        if isinstance(f.depth_loader, _CachedDepth):
+            cached = load_stats(f.depth_loader.path)
+            for k in stats:
+                if cached.get(k):
+                    out[k].append(f.name)
+    return {k: sorted(v) for k, v in out.items()}
