@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 LAB = ROOT / "lab"
 
@@ -24,7 +26,8 @@ def _report(preset: str, rows: list[tuple[str, int, float]]) -> dict:
 
 
 def test_every_lab_script_is_tested():
-    tested = {"storage_plot.py", "ablation_rows.py", "liftable_probe.py", "correspondence_probe.py"}
+    tested = {"storage_plot.py", "ablation_rows.py", "liftable_probe.py", "correspondence_probe.py",
+              "depth_reference.py"}
     assert {p.name for p in LAB.glob("*.py")} == tested
     assert not list((ROOT / "docs").rglob("*.py")) and not list((ROOT / "docs").rglob("*.sh"))  # none left in docs
 
@@ -74,3 +77,20 @@ def test_correspondence_probe(room):
     # the tiny room's test models give the baseline no points: only the product's side must carry numbers
     assert re.match(r"median: ours corr \d+, <8px \d+, residual [0-9.]+ px; hloc-style corr \d+", summary), summary
     assert re.search(r"pose error cm: ours [0-9.]+, pycolmap 4 px [0-9.]+, 12 px [0-9.]+$", summary), summary
+
+
+def test_depth_reference(room, tmp_path):
+    listing, map_path, models = room
+    out = tmp_path / "swap.imloc"
+    # the map against itself: no difference; then a map whose depth is the reference's where it has its own
+    done = run("depth_reference.py", str(listing), str(map_path), str(map_path), "accuracy", str(out), str(models))
+    assert done.returncode == 0, done.stderr
+    assert "relative difference median 0.00 %" in done.stdout.splitlines()[-2] and out.is_file()
+    from imloc.runtime.mapfile.reader import open_map
+
+    with open_map(map_path) as a, open_map(out) as b:
+        assert b.names == a.names
+        for i in range(a.num_images):
+            np.testing.assert_allclose(b.depth(i), a.depth(i), rtol=0.02)
+    bad = run("depth_reference.py", str(listing), str(map_path), str(map_path), "other", str(out), str(models))
+    assert bad.returncode == 1 and "MODE must be" in bad.stderr and "Traceback" not in bad.stderr

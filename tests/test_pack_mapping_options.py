@@ -46,6 +46,9 @@ def test_mapping_options_reach_the_build_and_the_map(room, tmp_path):
         # and those whose fill took the few-view edge (2 covisible views each here)
         wide = reader.meta["created"]["mapping"]["wide_fill_images"]
         assert len(wide) == sum(s["wide_fill"] for s in stats) and set(wide) <= set(reader.names)
+        # and those whose depth was completed from their covisible views (under 1500 keypoints of their own)
+        completed = reader.meta["created"]["mapping"]["completed_images"]
+        assert len(completed) == sum(s["triangulated"] < 1500 for s in stats) and set(completed) <= set(reader.names)
     assert sum(s["wide_fill"] for s in stats) == sum(s["covisible"] <= 3 and s["triangulated"] >= 300 for s in stats)
 
 

@@ -217,7 +217,7 @@ def _pack(args: argparse.Namespace, out: Path, frames: list, cache: Path | None,
 
     if args.ray_gpus:  # the actors hold a GPU each: the matcher's sessions run there
         mapping_conf["device"] = "cuda"
-    fell_back = wide_fill = None
+    fell_back = wide_fill = completed = None
 
     if args.depth in ("triangulate", "fused"):
         from imloc.maps import depth as mapping
@@ -242,8 +242,8 @@ def _pack(args: argparse.Namespace, out: Path, frames: list, cache: Path | None,
             conf=mapping_conf,
             engine=engine,
         )
-        chosen = images_with(estimated, ("fallback", "wide_fill"))
-        fell_back, wide_fill = chosen["fallback"], chosen["wide_fill"]
+        chosen = images_with(estimated, ("fallback", "wide_fill", "completed"))
+        fell_back, wide_fill, completed = chosen["fallback"], chosen["wide_fill"], chosen["completed"]
         if args.depth == "fused":  # imloc.maps.depth.fusion: why and what it measured
             from imloc.maps.depth.fusion import fused_frames
 
@@ -271,6 +271,7 @@ def _pack(args: argparse.Namespace, out: Path, frames: list, cache: Path | None,
         meta["created"].setdefault("mapping", {})["fallback_matcher"] = mapping_conf["fallback"]["matcher"]
         meta["created"]["mapping"]["fallback_images"] = fell_back  # where it ran (mapping.fallback's thresholds)
         meta["created"]["mapping"]["wide_fill_images"] = wide_fill  # mapping.densify's few-view edge
+        meta["created"]["mapping"]["completed_images"] = completed  # mapping.completion's rule
     if args.mapping:  # the options the user set, as given (the rest are the defaults of this version)
         meta["created"].setdefault("mapping", {})["options"] = json.loads(args.mapping)
     common = dict(workers=args.workers, progress=not args.quiet, finalize=finalize, engine=engine)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from imloc.core.config import merge_conf
+from imloc.maps.depth import completion as completion_mod
 from imloc.maps.depth import covisibility as covis_mod
 from imloc.maps.depth import densify as densify_mod
 from imloc.maps.depth import triangulation as tri_mod
@@ -27,6 +28,9 @@ default_conf = {
     # every image loses on castle (+0.43 cm). None: off; skipped with a warning where the models folder lacks its
     # graphs
     "fallback": {"matcher": "disk+lightglue", "below": 300, "few_views": 4, "below_few_views": 1000, "matching": {}},
+    # empty cells of each image's depth taken from its covisible images' depth where two agree (`completion`);
+    # applied when the map is packed, after the per-image results (so not part of their cache key); max_views 0: off
+    "completion": dict(completion_mod.default_conf),
     "device": "cpu",
     "threads": 1,  # ONNX Runtime threads per worker process (the pool already uses the cores)
 }
@@ -44,6 +48,9 @@ DENSE_DEFAULTS = {"min_certainty": 0.05, "max_matches": 10**9, "bidirectional": 
 # on templeRing, castle and mic, full and micro, a tie on 7-Scenes; 2 and 3 px lost on castle micro
 # (docs/RESULTS.md, "Two-view keypoints").
 SPARSE_TRIANGULATION = {"min_inliers": 1, "inlier_threshold_px": 4.0}
+
+# Options applied after the per-image estimates: left out of their cache keys
+AFTER_ESTIMATES = ("completion",)
 
 # Matches depend on fewer options than the depth: they are cached apart, so triangulation options re-use them.
 MATCH_KEYS = ("matcher", "max_image_side", "matching", "min_confidence", "covisibility")

@@ -20,7 +20,8 @@ from imloc.core.errors import InputError, ModelError
 from imloc.maps.builder import GridDepth, select_frames
 from imloc.maps.depth import covisibility as covis_mod
 from imloc.maps.depth.cache import ResultCache, load_result, load_stats, save_result
-from imloc.maps.depth.config import merge
+from imloc.maps.depth.completion import check as check_completion
+from imloc.maps.depth.config import AFTER_ESTIMATES, merge
 from imloc.maps.depth.estimator import DepthEstimator
 from imloc.maps.engines import LocalEngine
 
@@ -101,7 +102,26 @@ def estimate_depths(frames, models_dir, depth_size: int = 560, conf: dict | None
                     targets: list[int] | None = None, descriptors: np.ndarray | None = None,
                     workers: int | None = None, progress: bool = True, engine=None,
                     desc: str = "depth by triangulation") -> dict[int, Path]:
-    """Estimate the depth of `frames[i]` for i in `targets` (default all); returns {index: result file}.
+    """{index: result file} of `estimate_views`."""
+    return estimate_views(frames, models_dir, depth_size, conf, cache_dir, targets, descriptors, workers, progress,
+                          engine, desc).files
+
+
+@dataclass
+class Estimates:
+    """What one `estimate_views` run left: the per-image result files, and the covisibility options it used (the
+    scene depth range resolved)."""
+
+    files: dict[int, Path]
+    covisibility: dict
+
+
+def estimate_views(frames, models_dir, depth_size: int = 560, conf: dict | None = None, cache_dir=None,
+                   targets: list[int] | None = None, descriptors: np.ndarray | None = None,
+                   workers: int | None = None, progress: bool = True, engine=None,
+                   desc: str = "depth by triangulation") -> Estimates:
+    """Estimate the depth of `frames[i]` for i in `targets` (default all); returns ({index: result file},
+    {index: its covisible frame indices, best first}).
 
     frames: posed frames (readers' `Frame` interface, pinhole cameras); covisible images are chosen among
     all `frames`. descriptors [N, D] (optional) add retrieval to the covisibility. cache_dir: where the
@@ -134,6 +154,7 @@ def estimate_depths(frames, models_dir, depth_size: int = 560, conf: dict | None
         conf["covisibility"]["depth_range"] = scene_depth_range(frames, models_dir, conf, depth_size, cache_dir,
                                                                 workers, progress, engine)
     covisible = covisible_views(frames, conf["covisibility"], descriptors, targets, engine)
+    conf = {k: v for k, v in conf.items() if k not in AFTER_ESTIMATES}  # results do not depend on them
     cache = ResultCache(cache_dir, frames, covisible, conf, depth_size, models_dir, targets)
     cache.folder.mkdir(parents=True, exist_ok=True)
     todo = cache.todo()
@@ -153,7 +174,7 @@ def estimate_depths(frames, models_dir, depth_size: int = 560, conf: dict | None
                 bar.set_postfix(retried=len(engine.retried), refresh=False)
     finally:
         bar.close()
-    return cache.files
+    return Estimates(cache.files, conf["covisibility"])
 
 
 def _advance(bar, k: int) -> None:
@@ -253,6 +274,29 @@ class _CachedDepth(GridDepth):
         return load_result(self.path)["depth"]
 
 
+class _CompletedDepth(_CachedDepth):
+    """Depth loader: a cached estimate with its empty cells completed from its covisible images' cached estimates
+    (`completion.complete_depth`; `view` and each of `views`' second entry: (camera on the grid, R, t))."""
+
+    def __init__(self, path: Path, depth_size: int, view: tuple, views: list[tuple[Path, tuple]], conf: dict):
+        super().__init__(path, depth_size)
+        self.view, self.views, self.conf = view, views, conf
+
+    def __call__(self) -> np.ndarray:
+        from imloc.maps.depth.completion import complete_depth
+
+        own = load_result(self.path)
+        if not completes(self.conf, own["stats"]):
+            return own["depth"]
+        others = [(load_result(p)["depth"], *v) for p, v in self.views]
+        return complete_depth(own["depth"], *self.view, others, self.conf)[0]
+
+
+def completes(completion: dict, stats: dict) -> bool:
+    """Whether an image with these cached stats is completed from its covisible images (mapping.completion)."""
+    return completion["max_views"] > 0 and stats["triangulated"] < completion["below_keypoints"]
+
+
 class _NotEstimated(GridDepth):
     """Depth loader of a frame the preset's stride drops: nothing was estimated, so asking for it is an error."""
 
@@ -281,20 +325,55 @@ def triangulated_frames(frames, models_dir=None, progress: bool = True, depth_si
     conf = mapping_conf(conf, rgb_size)
     position = {f.name: i for i, f in enumerate(ordered)}
     targets = [position[f.name] for f in select_frames(ordered, stride)]
-    files = estimate_depths(ordered, models_dir, depth_size, conf, cache_dir, targets, workers=workers,
-                            progress=progress, engine=engine)
-    return [replace(f, depth_loader=_CachedDepth(files[i], depth_size) if i in files
-                    else _NotEstimated(f.name, depth_size, stride)) for i, f in enumerate(ordered)]
+    completion = merge(conf)["completion"]
+    check_completion(completion)  # before any matching: a bad option fails in a second, not after the build
+    run = estimate_views(ordered, models_dir, depth_size, conf, cache_dir, targets, workers=workers,
+                         progress=progress, engine=engine)
+    files = run.files
+    views = completion_views(ordered, targets, run.covisibility, completion) if completion["max_views"] else {}
+
+    def loader(i: int) -> GridDepth:
+        if i not in files:
+            return _NotEstimated(ordered[i].name, depth_size, stride)
+        if not views.get(i):
+            return _CachedDepth(files[i], depth_size)
+        return _CompletedDepth(files[i], depth_size, grid_view(ordered[i], depth_size),
+                               [(files[j], grid_view(ordered[j], depth_size)) for j in views[i]], completion)
+
+    return [replace(f, depth_loader=loader(i)) for i, f in enumerate(ordered)]
+
+
+def completion_views(frames, targets: list[int], covisibility: dict, completion: dict) -> dict[int, list[int]]:
+    """{target: the estimated frames whose depth completes its own, best first}: covisibility's shared view volume
+    with completion's view angle and no parallax floor (a view beside this one transfers depth best)."""
+    conf = {**covisibility, "max_covisible": len(frames), "min_parallax_deg": 0.0,
+            "max_view_angle_deg": completion["max_view_angle_deg"]}
+    found = covis_mod.covisible_images([f.camera for f in frames], [(f.R, f.t) for f in frames], conf,
+                                       targets=targets)
+    estimated = set(targets)
+    return {i: [j for j in found[i] if j in estimated][: completion["max_views"]] for i in targets}
+
+
+def grid_view(frame, depth_size: int) -> tuple:
+    """(camera, R, t) of `frame` on its stored depth grid at `depth_size`."""
+    from imloc.maps.depth.estimator import depth_grid_size
+
+    return frame.camera.scaled(*depth_grid_size(frame.camera, depth_size)), frame.R, frame.t
 
 
 def images_with(frames, stats: tuple[str, ...]) -> dict[str, list[str]]:
     """{stat: sorted names of the `triangulated_frames` whose cached stats set it}, each file read once ("fallback":
-    the fallback matcher ran too; "wide_fill": the fill's few-view edge was used)."""
+    the fallback matcher ran too; "wide_fill": the fill's few-view edge was used; "completed": its depth is completed
+    from its covisible images, `mapping.completion`)."""
     out: dict[str, list[str]] = {k: [] for k in stats}
     for f in frames:
         if isinstance(f.depth_loader, _CachedDepth):
             cached = load_stats(f.depth_loader.path)
             for k in stats:
-                if cached.get(k):
+                if k == "completed":
+                    hit = isinstance(f.depth_loader, _CompletedDepth) and completes(f.depth_loader.conf, cached)
+                else:
+                    hit = cached.get(k)
+                if hit:
                     out[k].append(f.name)
     return {k: sorted(v) for k, v in out.items()}
