@@ -28,8 +28,9 @@ default_conf = {
     # every image loses on castle (+0.43 cm). None: off; skipped with a warning where the models folder lacks its
     # graphs
     "fallback": {"matcher": "disk+lightglue", "below": 300, "few_views": 4, "below_few_views": 1000, "matching": {}},
-    # empty cells of each image's depth taken from its covisible images' depth where two agree (`completion`);
-    # applied when the map is packed, after the per-image results (so not part of their cache key); max_views 0: off
+    # an image with few keypoints of its own (under 1500) takes depth from its covisible images' where they agree
+    # (`completion`: its cells averaged with them, its holes filled where two agree); applied when the map is packed,
+    # after the per-image results (so not part of their cache key); max_views 0: off
     "completion": dict(completion_mod.default_conf),
     "device": "cpu",
     "threads": 1,  # ONNX Runtime threads per worker process (the pool already uses the cores)

@@ -120,8 +120,8 @@ def estimate_views(frames, models_dir, depth_size: int = 560, conf: dict | None 
                    targets: list[int] | None = None, descriptors: np.ndarray | None = None,
                    workers: int | None = None, progress: bool = True, engine=None,
                    desc: str = "depth by triangulation") -> Estimates:
-    """Estimate the depth of `frames[i]` for i in `targets` (default all); returns ({index: result file},
-    {index: its covisible frame indices, best first}).
+    """Estimate the depth of `frames[i]` for i in `targets` (default all); returns the result files by index and the
+    covisibility options used (`Estimates`).
 
     frames: posed frames (readers' `Frame` interface, pinhole cameras); covisible images are chosen among
     all `frames`. descriptors [N, D] (optional) add retrieval to the covisibility. cache_dir: where the
