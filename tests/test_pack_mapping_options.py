@@ -12,6 +12,8 @@ from imloc.tools.cli import main
     ('["xfeat+mnn"]', "triangulate", "--mapping must be a JSON object"),
     ('{"covisibility": {"max_covisbile": 3}}', "triangulate", "mapping.covisibility.max_covisbile"),
     ('{"min_confidence": "high"}', "triangulate", "option mapping.min_confidence must be float"),
+    ('{"completion": {"min_views": 0}}', "triangulate", "mapping.completion needs"),
+    ('{"completion": {"views": 3}}', "triangulate", "mapping.completion.views"),
 ])
 def test_bad_mapping_options_fail_in_one_line(room, tmp_path, capsys, text, depth, message):
     listing, _, models = room
