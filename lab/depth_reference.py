@@ -11,6 +11,7 @@ the reference's in MAP's holes. MODELS: the models folder whose retrieval model 
 
 import sys
 from dataclasses import replace
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -70,6 +71,8 @@ def compare(map_path: str, reference: str) -> None:
 def write(dataset: str, map_path: str, reference: str, mode: str, out: str, models: str) -> None:
     if mode not in ("reference", "accuracy", "completeness"):
         sys.exit(f"MODE must be reference, accuracy or completeness, got {mode!r}")
+    if Path(out).resolve() in {Path(map_path).resolve(), Path(reference).resolve()}:
+        sys.exit(f"OUT {out} is one of the input maps: name another file")
     with open_map(map_path) as a:
         name = a.meta.get("preset")
     if name is None:

@@ -94,3 +94,6 @@ def test_depth_reference(room, tmp_path):
             np.testing.assert_allclose(b.depth(i), a.depth(i), rtol=0.02)
     bad = run("depth_reference.py", str(listing), str(map_path), str(map_path), "other", str(out), str(models))
     assert bad.returncode == 1 and "MODE must be" in bad.stderr and "Traceback" not in bad.stderr
+    before = map_path.read_bytes()
+    onto = run("depth_reference.py", str(listing), str(map_path), str(out), "reference", str(map_path), str(models))
+    assert onto.returncode == 1 and "is one of the input maps" in onto.stderr and map_path.read_bytes() == before

@@ -25,6 +25,7 @@ import numpy as np
 from imloc.core.config import merge_conf
 from imloc.core.errors import InputError
 from imloc.core.geometry import Camera
+from imloc.maps.depth.triangulation import relative_poses
 from imloc.runtime.lifting import sample_depth
 
 default_conf = {
@@ -58,6 +59,13 @@ def check(conf: dict) -> None:
                          f"{conf['tolerance']}")
 
 
+def _relative(R, t, R_v, t_v) -> tuple[np.ndarray, np.ndarray]:
+    """(R_rel, t_rel): the camera (R, t) to the view (R_v, t_v), world-to-camera poses (`relative_poses`, one view)."""
+    R_rel, t_rel = relative_poses(np.asarray(R, np.float64), np.asarray(t, np.float64),
+                                  np.asarray(R_v, np.float64)[None], np.asarray(t_v, np.float64)[None])
+    return R_rel[0], t_rel[0]
+
+
 def splat(depth: np.ndarray, camera: Camera, R: np.ndarray, t: np.ndarray, target: Camera, R_t: np.ndarray,
           t_t: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """float64 [h, w] (`shape`): the valid cells of `depth` (grid of `camera`, world-to-camera R, t) as points, seen
@@ -69,8 +77,7 @@ def splat(depth: np.ndarray, camera: Camera, R: np.ndarray, t: np.ndarray, targe
         return out.reshape(h, w)
     z = depth[ys, xs].astype(np.float64)
     points = camera.unproject(np.stack([xs, ys], 1).astype(np.float64)) * z[:, None]
-    R_rel = np.asarray(R_t, np.float64) @ np.asarray(R, np.float64).T
-    t_rel = np.asarray(t_t, np.float64) - R_rel @ np.asarray(t, np.float64)
+    R_rel, t_rel = _relative(R, t, R_t, t_t)
     seen = points @ R_rel.T + t_rel
     seen = seen[seen[:, 2] > 1e-9]
     if len(seen) == 0:
@@ -95,8 +102,7 @@ def consistent_mean(depth: np.ndarray, camera: Camera, R: np.ndarray, t: np.ndar
     points = camera.unproject(xy) * z[:, None]
     total, count = z.copy(), np.ones(len(z))
     for d, c, Rv, tv in views:
-        R_rel = np.asarray(Rv, np.float64) @ np.asarray(R, np.float64).T
-        t_rel = np.asarray(tv, np.float64) - R_rel @ np.asarray(t, np.float64)
+        R_rel, t_rel = _relative(R, t, Rv, tv)
         seen = points @ R_rel.T + t_rel
         front = seen[:, 2] > 1e-9
         q = c.project(np.where(front[:, None], seen, 1.0))
