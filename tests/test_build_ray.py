@@ -60,8 +60,9 @@ def _digest(path: Path) -> str:
 
 
 def _results(cache: Path) -> dict[Path, int]:
-    """The map's per-image depth results (not the probe's, not the matches) and their mtimes."""
-    return {p: p.stat().st_mtime_ns for p in cache.glob("*/*.npz") if not p.parent.name.startswith("matches-")}
+    """The map's per-image depth results (not the probe's, not the matches, not the temporaries a killed writer
+    leaves: `.NAME.npz.<hex>.npz`) and their mtimes."""
+    return {p: p.stat().st_mtime_ns for p in cache.glob("*/[!.]*.npz") if not p.parent.name.startswith("matches-")}
 
 
 def test_ray_build_is_byte_identical(scene, ray_address, tmp_path, capsys):

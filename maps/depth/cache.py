@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import json
 import re
+import time
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +21,7 @@ from imloc.core.atomic import atomic_path
 from imloc.maps.depth.config import MATCH_KEYS, fallback_match_conf
 
 CACHE_VERSION = 1
+STALE_TEMP_S = 3600  # a result file is written in well under a second: an older temporary lost its writer
 
 
 def settings_key(conf: dict, depth_size: int, models_dir) -> str:
@@ -57,10 +59,27 @@ class ResultCache:
         fallback_folder = None if fallback is None else root / f"matches-{settings_key(fallback, 0, models_dir)}"
         self.fallback_match_files = {i: None if fallback_folder is None else file_of(fallback_folder, i)
                                      for i in targets}
+        for folder in {self.folder, self.match_folder, fallback_folder} - {None}:
+            remove_stale_temporaries(folder)
+
 
     def todo(self) -> list[int]:
         """Targets without a finished result file, in target order."""
         return [i for i, f in self.files.items() if not f.is_file()]
+
+
+def remove_stale_temporaries(folder: Path, max_age_s: float = STALE_TEMP_S) -> int:
+    """Delete the temporaries of writers killed mid-write (SIGKILL skips their cleanup): never results, they would
+    only pile up in a kept cache. Young ones may be another worker's write in flight, so they stay."""
+    removed, now = 0, time.time()
+    for tmp in folder.glob(".*.npz") if folder.is_dir() else ():
+        try:
+            if now - tmp.stat().st_mtime > max_age_s:
+                tmp.unlink()
+                removed += 1
+        except FileNotFoundError:  # its writer finished (renamed it) or another cleaner was first
+            pass
+    return removed
 
 
 def save_npz(path: Path, arrays: dict) -> None:
