@@ -14,6 +14,8 @@ from imloc.tools.cli import main
     ('{"min_confidence": "high"}', "triangulate", "option mapping.min_confidence must be float"),
     ('{"completion": {"min_views": 0}}', "triangulate", "mapping.completion needs"),
     ('{"completion": {"views": 3}}', "triangulate", "mapping.completion.views"),
+    ('{"upsample": {"below_coverage": 1.5}}', "triangulate", "mapping.upsample.below_coverage must be in [0, 1]"),
+    ('{"upsample": {"factor": 8}}', "triangulate", "mapping.upsample.factor must be in [1, 4]"),
 ])
 def test_bad_mapping_options_fail_in_one_line(room, tmp_path, capsys, text, depth, message):
     listing, _, models = room
@@ -51,6 +53,8 @@ def test_mapping_options_reach_the_build_and_the_map(room, tmp_path):
         # and those whose depth was completed from their covisible views (under 1500 keypoints of their own)
         completed = reader.meta["created"]["mapping"]["completed_images"]
         assert len(completed) == sum(s["triangulated"] < 1500 for s in stats) and set(completed) <= set(reader.names)
+        # and those matched larger (the room's textured walls: none)
+        assert reader.meta["created"]["mapping"]["upsampled_images"] == [] and not any(s["upsampled"] for s in stats)
     assert sum(s["wide_fill"] for s in stats) == sum(s["covisible"] <= 3 and s["triangulated"] >= 300 for s in stats)
 
 

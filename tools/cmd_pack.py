@@ -25,6 +25,10 @@ from imloc.tools.common import DATASET_FORMATS
 from imloc.tools.outputs import add_force_argument, check_output, claim, dataset_paths, file_id
 
 DEPTH_SOURCES = ("sensor", "triangulate", "fused")  # fused: triangulated where estimated, sensor elsewhere
+# what map building chose per image, named in the map as mapping.<key>_images: where the fallback matcher ran
+# (mapping.fallback's thresholds), the fill took the few-view edge (mapping.densify), the depth was completed from
+# covisible images (mapping.completion), the matches were taken larger (mapping.upsample)
+CHOSEN = ("fallback", "wide_fill", "completed", "upsampled")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -217,7 +221,6 @@ def _pack(args: argparse.Namespace, out: Path, frames: list, cache: Path | None,
 
     if args.ray_gpus:  # the actors hold a GPU each: the matcher's sessions run there
         mapping_conf["device"] = "cuda"
-    fell_back = wide_fill = completed = None
 
     if args.depth in ("triangulate", "fused"):
         from imloc.maps import depth as mapping
@@ -242,8 +245,7 @@ def _pack(args: argparse.Namespace, out: Path, frames: list, cache: Path | None,
             conf=mapping_conf,
             engine=engine,
         )
-        chosen = images_with(estimated, ("fallback", "wide_fill", "completed"))
-        fell_back, wide_fill, completed = chosen["fallback"], chosen["wide_fill"], chosen["completed"]
+        chosen = images_with(estimated, CHOSEN)
         if args.depth == "fused":  # imloc.maps.depth.fusion: why and what it measured
             from imloc.maps.depth.fusion import fused_frames
 
@@ -269,9 +271,7 @@ def _pack(args: argparse.Namespace, out: Path, frames: list, cache: Path | None,
         meta["created"]["mapping"] = {"max_image_side": mapping_conf["max_image_side"]}
     if args.depth in ("triangulate", "fused"):  # what map building chose where the models decide it
         meta["created"].setdefault("mapping", {})["fallback_matcher"] = mapping_conf["fallback"]["matcher"]
-        meta["created"]["mapping"]["fallback_images"] = fell_back  # where it ran (mapping.fallback's thresholds)
-        meta["created"]["mapping"]["wide_fill_images"] = wide_fill  # mapping.densify's few-view edge
-        meta["created"]["mapping"]["completed_images"] = completed  # mapping.completion's rule
+        meta["created"]["mapping"].update({f"{k}_images": chosen[k] for k in CHOSEN})
     if args.mapping:  # the options the user set, as given (the rest are the defaults of this version)
         meta["created"].setdefault("mapping", {})["options"] = json.loads(args.mapping)
     common = dict(workers=args.workers, progress=not args.quiet, finalize=finalize, engine=engine)

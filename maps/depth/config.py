@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from imloc.core.config import merge_conf
+from imloc.core.errors import InputError
 from imloc.maps.depth import completion as completion_mod
 from imloc.maps.depth import covisibility as covis_mod
 from imloc.maps.depth import densify as densify_mod
@@ -28,6 +29,14 @@ default_conf = {
     # every image loses on castle (+0.43 cm). None: off; skipped with a warning where the models folder lacks its
     # graphs
     "fallback": {"matcher": "disk+lightglue", "below": 300, "few_views": 4, "below_few_views": 1000, "matching": {}},
+    # an image whose keypoints cover under `below_coverage` of the cells of a `grid` x `grid` partition (an object small
+    # in the frame, on a plain background) is matched, with its covisible views, at `factor` x the working side: its
+    # detector then finds the object's finer structure (the triangulation's pixel thresholds stay in the image's
+    # pixels); the decision is cached with its matches and the map names the images. Coverage at the working side:
+    # mic's renders 0.21-0.35, templeRing 0.42-0.82, castle (768 and 3072 px) 0.70-0.86, 7-Scenes 0.93-1.0, the room
+    # 0.98-1.0; matched at 2x, mic-sparse8 full 6.90 -> 5.34 cm (8 seeds) while templeRing-sparse3 and castle-sparse2
+    # lose (docs/RESULTS.md, "Small objects matched larger"); below_coverage 0: off
+    "upsample": {"below_coverage": 0.38, "grid": 16, "factor": 2.0},
     # an image with few keypoints of its own (under 1500) takes depth from its covisible images' where they agree
     # (`completion`: its cells averaged with them, its holes filled where two agree); applied when the map is packed,
     # after the per-image results (so not part of their cache key); max_views 0: off
@@ -55,6 +64,7 @@ AFTER_ESTIMATES = ("completion",)
 
 # Matches depend on fewer options than the depth: they are cached apart, so triangulation options re-use them.
 MATCH_KEYS = ("matcher", "max_image_side", "matching", "min_confidence", "covisibility")
+FIRST_MATCH_KEYS = (*MATCH_KEYS, "upsample")  # the first matcher's matches may be taken at an upsampled side
 
 
 def fallback_match_conf(conf: dict) -> dict | None:
@@ -72,6 +82,16 @@ def fallback_threshold(fallback: dict, num_covisible: int) -> int:
     return fallback["below"]
 
 
+def check_upsample(upsample: dict) -> None:
+    """mapping.upsample's values, before any matching (an InputError naming the key)."""
+    if not 0.0 <= float(upsample["below_coverage"]) <= 1.0:
+        raise InputError(f"mapping.upsample.below_coverage must be in [0, 1], got {upsample['below_coverage']}")
+    if int(upsample["grid"]) < 1:
+        raise InputError(f"mapping.upsample.grid must be at least 1, got {upsample['grid']}")
+    if not 1.0 <= float(upsample["factor"]) <= 4.0:
+        raise InputError(f"mapping.upsample.factor must be in [1, 4], got {upsample['factor']}")
+
+
 def merge(conf: dict | None) -> dict:
     """Options with defaults filled in (strict: `merge_conf`, key paths `mapping.*`); sparse matchers get
     SPARSE_TRIANGULATION unless the caller sets those keys (an angle, inlier_threshold_deg, given without a px
@@ -85,4 +105,6 @@ def merge(conf: dict | None) -> dict:
         if "inlier_threshold_deg" in user_tri and "inlier_threshold_px" not in user_tri:
             sparse.pop("inlier_threshold_px")
         defaults = {**default_conf, "triangulation": {**default_conf["triangulation"], **sparse}}
-    return merge_conf(defaults, conf, "mapping", open_keys=("matching",), name="mapping")
+    merged = merge_conf(defaults, conf, "mapping", open_keys=("matching",), name="mapping")
+    check_upsample(merged["upsample"])
+    return merged

@@ -58,15 +58,18 @@ class DepthEstimator:
         self._build = build
         self.matcher = build(conf["matcher"], dict(conf["matching"]), "mapping.matching")
         self._fallback_matcher = None
+        self._upsampled_matcher = None
 
-    def observe(self, index: int, covisible: list[int], matcher=None) -> dict:
-        """Matches of frame `index` to its covisible frames (by `matcher`, default the first) as keypoint
-        observations: {"keypoints" [P, 2] (pixels of the frame), "pixel" [M], "view" [M] (index into covisible),
-        "bearing" [M, 3] (unit, in that view's camera), "confidence" [M], "times": {...}}."""
+    def observe(self, index: int, covisible: list[int], matcher=None, query: dict | None = None) -> dict:
+        """Matches of frame `index` to its covisible frames (by `matcher`, default the first; `query`: the frame's
+        features by that matcher, if already extracted) as keypoint observations: {"keypoints" [P, 2] (pixels of
+        the frame), "pixel" [M], "view" [M] (index into covisible), "bearing" [M, 3] (unit, in that view's camera),
+        "confidence" [M], "times": {...}}."""
         matcher = matcher or self.matcher
         times = {"extract": 0.0, "match": 0.0}
         t0 = time.perf_counter()
-        query = matcher.extract_query(self.frames[index].load_image())
+        if query is None:
+            query = matcher.extract_query(self.frames[index].load_image())
         times["extract"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         matches = matcher.match_many(query, list(covisible))
@@ -84,19 +87,41 @@ class DepthEstimator:
                 "bearing": np.concatenate(bearing), "confidence": np.concatenate(weight), "times": times}
 
     def _observations(self, matcher, index: int, covisible: list[int], matches_file: Path | None,
-                      stats: dict) -> dict:
-        """`observe` by `matcher`, read from / written to `matches_file` (matching is most of the cost)."""
+                      stats: dict, upsample: bool = False) -> dict:
+        """`observe` by `matcher`, read from / written to `matches_file` (matching is most of the cost); `upsample`:
+        by the upsampled copy of `matcher` where the frame's keypoints cover little of it (`mapping.upsample`;
+        the choice is stored with the matches and set in `stats["upsampled"]`)."""
         if matches_file is not None and matches_file.is_file():
             with np.load(matches_file) as z:
                 obs = {k: z[k] for k in z.files}
             stats["matches_cached"] = True
+            stats["upsampled"] = stats["upsampled"] or bool(obs.pop("upsampled", False))
             return obs
-        obs = self.observe(index, covisible, matcher)
+        query = None
+        if upsample:
+            t0 = time.perf_counter()
+            query = matcher.extract_query(self.frames[index].load_image())
+            stats["keypoint_coverage"] = keypoint_coverage(query, self.conf["upsample"]["grid"])
+            if stats["keypoint_coverage"] < self.conf["upsample"]["below_coverage"]:
+                matcher, query, stats["upsampled"] = self._upsampled(matcher), None, True
+            stats["times"]["extract"] += time.perf_counter() - t0
+        obs = self.observe(index, covisible, matcher, query)
         for k, v in obs.pop("times").items():
             stats["times"][k] += v
+        if upsample:
+            obs["upsampled"] = np.array(stats["upsampled"])
         if matches_file is not None:
             save_npz(matches_file, obs)
+        obs.pop("upsampled", None)
         return obs
+
+    def _upsampled(self, matcher):
+        """`matcher` at `mapping.upsample.factor` x its working side (opened at its first use)."""
+        if self._upsampled_matcher is None:
+            side = int(round(self.conf["upsample"]["factor"] * matcher.working_side / 32)) * 32
+            self._upsampled_matcher = self._build(self.conf["matcher"],
+                                                  {**self.conf["matching"], "max_size": side}, "mapping.matching")
+        return self._upsampled_matcher
 
     def _fallback(self):
         """The fallback matcher (mapping.fallback), opened at its first use; None when off."""
@@ -115,13 +140,13 @@ class DepthEstimator:
         cam = frame.camera
         gw, gh = depth_grid_size(cam, self.depth_size, frame.file_size)
         stats = {"covisible": len(covisible), "matches": 0, "keypoints": 0, "triangulated": 0, "matches_cached": False,
-                 "fallback": False, "wide_fill": False,
+                 "fallback": False, "wide_fill": False, "upsampled": False,
                  "times": dict.fromkeys(("extract", "match", "triangulate", "densify"), 0.0), "warning": ""}
         empty = {"depth": np.zeros((gh, gw), np.float32), "stats": stats}
         if not covisible:
             stats["warning"] = f"{frame.name}: no covisible map image; its depth is all invalid"
             return empty
-        obs = self._observations(self.matcher, index, covisible, matches_file, stats)
+        obs = self._observations(self.matcher, index, covisible, matches_file, stats, upsample=True)
         tri = self._triangulate(index, covisible, obs, stats)
         fallback = self._fallback()
         if fallback is not None and stats["triangulated"] < fallback_threshold(self.conf["fallback"], len(covisible)):
@@ -171,6 +196,17 @@ class DepthEstimator:
         stats["keypoints"] = len(keypoints)
         stats["triangulated"] = int((tri["depth"] > 0).sum())
         return tri
+
+
+def keypoint_coverage(features: dict, grid: int = 16) -> float:
+    """Fraction of a grid x grid partition of the image holding at least one keypoint of `features` (an extractor's
+    `_extract` output); 1.0 where the matcher reports no keypoints of its own (dense and semi-dense matchers)."""
+    valid, xy, size = features.get("valid"), features.get("keypoints_work"), features.get("size")
+    if valid is None or xy is None or size is None:
+        return 1.0
+    wh = np.asarray(size, np.float64).reshape(-1)[:2]
+    cells = np.clip((np.asarray(xy, np.float64)[np.asarray(valid, bool)] / wh * grid).astype(np.int64), 0, grid - 1)
+    return float(len(np.unique(cells[:, 0] * grid + cells[:, 1])) / grid**2)
 
 
 def merge_observations(a: dict, b: dict) -> dict:

@@ -364,7 +364,7 @@ def grid_view(frame, depth_size: int) -> tuple:
 def images_with(frames, stats: tuple[str, ...]) -> dict[str, list[str]]:
     """{stat: sorted names of the `triangulated_frames` whose cached stats set it}, each file read once ("fallback":
     the fallback matcher ran too; "wide_fill": the fill's few-view edge was used; "completed": its depth is completed
-    from its covisible images, `mapping.completion`)."""
+    from its covisible images, `mapping.completion`; "upsampled": matched at `mapping.upsample.factor` x its side)."""
     out: dict[str, list[str]] = {k: [] for k in stats}
     for f in frames:
         if isinstance(f.depth_loader, _CachedDepth):
