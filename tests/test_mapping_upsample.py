@@ -15,7 +15,19 @@ def test_keypoint_coverage_counts_the_cells_holding_a_valid_keypoint():
     assert estimator.keypoint_coverage({"keypoints": xy}) == 1.0  # no keypoint budget of its own: never upsampled
 
 
-def _pack(listing, models, out, cache, mapping=None):
+ON_AT_MICRO = {"upsample": {"min_depth_size": 70}}  # the rule, on at micro's 70 px depth (off there by default)
+
+
+def test_the_rule_applies_to_maps_with_fine_depth_only():
+    from imloc.maps.depth.config import merge, upsample_rule
+
+    conf = merge({})
+    assert upsample_rule(conf, 560) == conf["upsample"] and upsample_rule(conf, 280) is None
+    assert upsample_rule(merge(ON_AT_MICRO), 70) is not None
+    assert upsample_rule(merge({"upsample": {"below_coverage": 0}}), 560) is None
+
+
+def _pack(listing, models, out, cache, mapping=ON_AT_MICRO):
     extra = ["--mapping", json.dumps(mapping)] if mapping else []
     assert main(["pack", str(listing), "--format", "list", "--preset", "micro", "--depth", "triangulate", "--models",
                  str(models), "--cache", str(cache), "--out", str(out), "--quiet", *extra]) == 0
@@ -51,7 +63,7 @@ def test_images_with_little_coverage_are_matched_larger(room, tmp_path, monkeypa
     # off: the same images matched at their working side, so other keypoints and other depth
     plain_cache = tmp_path / "plain"
     monkeypatch.setattr(estimator, "keypoint_coverage", lambda feats, grid=16: 0.0)
-    assert _pack(listing, models, tmp_path / "b.imloc", plain_cache, {"upsample": {"below_coverage": 0}})[0] == []
+    assert _pack(listing, models, tmp_path / "b.imloc", plain_cache, None)[0] == []  # micro: off by default
     plain = _depths(plain_cache)
     assert not any(r["stats"]["upsampled"] for r in plain.values())
     assert any(len(plain[k]["keypoints"]) != len(results[k]["keypoints"]) or

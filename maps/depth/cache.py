@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 from imloc.core.atomic import atomic_path
-from imloc.maps.depth.config import FIRST_MATCH_KEYS, fallback_match_conf
+from imloc.maps.depth.config import MATCH_KEYS, fallback_match_conf, upsample_rule
 
 CACHE_VERSION = 1
 STALE_TEMP_S = 3600  # a result file is written in well under a second: an older temporary lost its writer
@@ -48,7 +48,8 @@ class ResultCache:
                  targets: list[int]):
         root = Path(root)
         self.folder = root / settings_key(conf, depth_size, models_dir)
-        self.match_folder = root / f"matches-{settings_key({k: conf[k] for k in FIRST_MATCH_KEYS}, 0, models_dir)}"
+        first = {**{k: conf[k] for k in MATCH_KEYS}, "upsample": upsample_rule(conf, depth_size)}  # may be larger
+        self.match_folder = root / f"matches-{settings_key(first, 0, models_dir)}"
 
         def file_of(base: Path, i: int) -> Path:
             return cache_file(base, frames[i].name, [frames[j].name for j in covisible[i]], (frames[i].R, frames[i].t))

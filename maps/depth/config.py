@@ -33,10 +33,12 @@ default_conf = {
     # in the frame, on a plain background) is matched, with its covisible views, at `factor` x the working side: its
     # detector then finds the object's finer structure (the triangulation's pixel thresholds stay in the image's
     # pixels); the decision is cached with its matches and the map names the images. Coverage at the working side:
-    # mic's renders 0.21-0.35, templeRing 0.42-0.82, castle (768 and 3072 px) 0.70-0.86, 7-Scenes 0.93-1.0, the room
-    # 0.98-1.0; matched at 2x, mic-sparse8 full 6.90 -> 5.34 cm (8 seeds) while templeRing-sparse3 and castle-sparse2
-    # lose (docs/RESULTS.md, "Small objects matched larger"); below_coverage 0: off
-    "upsample": {"below_coverage": 0.38, "grid": 16, "factor": 2.0},
+    # mic's renders 0.19-0.37, templeRing 0.42-0.82, castle (768 and 3072 px) 0.70-0.86, 7-Scenes 0.93-1.0, the room
+    # 0.98-1.0. Paired, 2x: mic-sparse8 full 6.90 -> 5.34 cm (8 seeds), mic full 1.11 -> 1.23 cm median but -0.02
+    # paired (24 better / 19 worse); at micro's 70 px depth it loses (mic 1.40 -> 1.77 cm, mic-sparse8 false accepts 0
+    # -> 1.25), hence `min_depth_size`: maps whose depth is stored coarser never upsample (docs/RESULTS.md, "Small
+    # objects matched larger"); below_coverage 0: off
+    "upsample": {"below_coverage": 0.38, "grid": 16, "factor": 2.0, "min_depth_size": 560},
     # an image with few keypoints of its own (under 1500) takes depth from its covisible images' where they agree
     # (`completion`: its cells averaged with them, its holes filled where two agree); applied when the map is packed,
     # after the per-image results (so not part of their cache key); max_views 0: off
@@ -64,7 +66,6 @@ AFTER_ESTIMATES = ("completion",)
 
 # Matches depend on fewer options than the depth: they are cached apart, so triangulation options re-use them.
 MATCH_KEYS = ("matcher", "max_image_side", "matching", "min_confidence", "covisibility")
-FIRST_MATCH_KEYS = (*MATCH_KEYS, "upsample")  # the first matcher's matches may be taken at an upsampled side
 
 
 def fallback_match_conf(conf: dict) -> dict | None:
@@ -80,6 +81,15 @@ def fallback_threshold(fallback: dict, num_covisible: int) -> int:
     if num_covisible <= fallback["few_views"]:
         return max(fallback["below"], fallback["below_few_views"])
     return fallback["below"]
+
+
+def upsample_rule(conf: dict, depth_size: int) -> dict | None:
+    """`conf["upsample"]` (merged options) where it applies to a map whose depth is stored at `depth_size`; None: no
+    image of that map is upsampled (so its matches are cached under the same key as with the rule off)."""
+    upsample = conf["upsample"]
+    if float(upsample["below_coverage"]) <= 0 or int(depth_size) < int(upsample["min_depth_size"]):
+        return None
+    return upsample
 
 
 def check_upsample(upsample: dict) -> None:

@@ -24,7 +24,7 @@ from imloc.maps import codecs
 from imloc.maps.depth import densify as densify_mod
 from imloc.maps.depth import triangulation as tri_mod
 from imloc.maps.depth.cache import save_npz
-from imloc.maps.depth.config import DENSE_DEFAULTS, SPARSE_DEFAULTS, fallback_threshold
+from imloc.maps.depth.config import DENSE_DEFAULTS, SPARSE_DEFAULTS, fallback_threshold, upsample_rule
 
 
 def depth_grid_size(camera: Camera, depth_size: int, file_size: tuple[int, int] | None = None) -> tuple[int, int]:
@@ -87,10 +87,10 @@ class DepthEstimator:
                 "bearing": np.concatenate(bearing), "confidence": np.concatenate(weight), "times": times}
 
     def _observations(self, matcher, index: int, covisible: list[int], matches_file: Path | None,
-                      stats: dict, upsample: bool = False) -> dict:
-        """`observe` by `matcher`, read from / written to `matches_file` (matching is most of the cost); `upsample`:
-        by the upsampled copy of `matcher` where the frame's keypoints cover little of it (`mapping.upsample`;
-        the choice is stored with the matches and set in `stats["upsampled"]`)."""
+                      stats: dict, upsample: dict | None = None) -> dict:
+        """`observe` by `matcher`, read from / written to `matches_file` (matching is most of the cost); `upsample`
+        (`mapping.upsample` where it applies): by the upsampled copy of `matcher` where the frame's keypoints cover
+        little of it (the choice is stored with the matches and set in `stats["upsampled"]`)."""
         if matches_file is not None and matches_file.is_file():
             with np.load(matches_file) as z:
                 obs = {k: z[k] for k in z.files}
@@ -101,9 +101,9 @@ class DepthEstimator:
         if upsample:
             t0 = time.perf_counter()
             query = matcher.extract_query(self.frames[index].load_image())
-            stats["keypoint_coverage"] = keypoint_coverage(query, self.conf["upsample"]["grid"])
-            if stats["keypoint_coverage"] < self.conf["upsample"]["below_coverage"]:
-                matcher, query, stats["upsampled"] = self._upsampled(matcher), None, True
+            stats["keypoint_coverage"] = keypoint_coverage(query, upsample["grid"])
+            if stats["keypoint_coverage"] < upsample["below_coverage"]:
+                matcher, query, stats["upsampled"] = self._upsampled(matcher, upsample["factor"]), None, True
             stats["times"]["extract"] += time.perf_counter() - t0
         obs = self.observe(index, covisible, matcher, query)
         for k, v in obs.pop("times").items():
@@ -115,10 +115,10 @@ class DepthEstimator:
         obs.pop("upsampled", None)
         return obs
 
-    def _upsampled(self, matcher):
-        """`matcher` at `mapping.upsample.factor` x its working side (opened at its first use)."""
+    def _upsampled(self, matcher, factor: float):
+        """`matcher` at `factor` x its working side (opened at its first use)."""
         if self._upsampled_matcher is None:
-            side = int(round(self.conf["upsample"]["factor"] * matcher.working_side / 32)) * 32
+            side = int(round(factor * matcher.working_side / 32)) * 32
             self._upsampled_matcher = self._build(self.conf["matcher"],
                                                   {**self.conf["matching"], "max_size": side}, "mapping.matching")
         return self._upsampled_matcher
@@ -146,7 +146,8 @@ class DepthEstimator:
         if not covisible:
             stats["warning"] = f"{frame.name}: no covisible map image; its depth is all invalid"
             return empty
-        obs = self._observations(self.matcher, index, covisible, matches_file, stats, upsample=True)
+        obs = self._observations(self.matcher, index, covisible, matches_file, stats,
+                                 upsample=upsample_rule(self.conf, self.depth_size))
         tri = self._triangulate(index, covisible, obs, stats)
         fallback = self._fallback()
         if fallback is not None and stats["triangulated"] < fallback_threshold(self.conf["fallback"], len(covisible)):
