@@ -27,7 +27,7 @@ def _report(preset: str, rows: list[tuple[str, int, float]]) -> dict:
 
 def test_every_lab_script_is_tested():
     tested = {"storage_plot.py", "ablation_rows.py", "liftable_probe.py", "correspondence_probe.py",
-              "depth_reference.py"}
+              "depth_reference.py", "keypoint_coverage.py"}
     assert {p.name for p in LAB.glob("*.py")} == tested
     assert not list((ROOT / "docs").rglob("*.py")) and not list((ROOT / "docs").rglob("*.sh"))  # none left in docs
 
@@ -60,6 +60,22 @@ def test_ablation_rows(tmp_path):
     done = run("ablation_rows.py", str(path))
     assert done.returncode == 0, done.stderr
     assert "base" in done.stdout and "1.230 cm" in done.stdout and "d280" in done.stdout and "2 better" in done.stdout
+    report = json.loads(path.read_text())  # per-query errors: better / worse by more than 5 % and 0.2 mm
+    report["variants"][0]["per_query_trans_m"] = [0.010, 0.010, 0.010, 1.0]
+    report["variants"][1]["per_query_trans_m"] = [0.005, 0.0102, 0.020, 0.02]
+    path.write_text(json.dumps(report))
+    done = run("ablation_rows.py", str(path))
+    assert done.returncode == 0, done.stderr
+    assert "better / worse by 5 %: 2 / 1" in done.stdout
+
+
+def test_keypoint_coverage(room):
+    listing, _, models = room
+    done = run("keypoint_coverage.py", str(models), str(listing), "list")
+    assert done.returncode == 0, done.stderr
+    lines = done.stdout.strip().splitlines()
+    # the room's textured walls: every image well covered, none under the rule's threshold
+    assert [ln.split(":")[0] for ln in lines] == ["full", "micro"] and all(ln.endswith("0 under 0.38") for ln in lines)
 
 
 def test_liftable_probe(room):
