@@ -48,7 +48,8 @@ class ResultCache:
                  targets: list[int]):
         root = Path(root)
         self.folder = root / settings_key(conf, depth_size, models_dir)
-        first = {**{k: conf[k] for k in MATCH_KEYS}, "upsample": upsample_rule(conf, depth_size)}  # may be larger
+        # the first matcher's matches also depend on whether mapping.upsample applies at this depth size
+        first = {**{k: conf[k] for k in MATCH_KEYS}, "upsample": upsample_rule(conf, depth_size)}
         self.match_folder = root / f"matches-{settings_key(first, 0, models_dir)}"
 
         def file_of(base: Path, i: int) -> Path:

@@ -89,8 +89,8 @@ class DepthEstimator:
     def _observations(self, matcher, index: int, covisible: list[int], matches_file: Path | None,
                       stats: dict, upsample: dict | None = None) -> dict:
         """`observe` by `matcher`, read from / written to `matches_file` (matching is most of the cost); `upsample`
-        (`mapping.upsample` where it applies): by the upsampled copy of `matcher` where the frame's keypoints cover
-        little of it (the choice is stored with the matches and set in `stats["upsampled"]`)."""
+        (`mapping.upsample` where it applies; `matcher` is then the first): by its upsampled copy where the keypoints
+        cover little of the frame (the choice is stored with the matches and set in `stats["upsampled"]`)."""
         if matches_file is not None and matches_file.is_file():
             with np.load(matches_file) as z:
                 obs = {k: z[k] for k in z.files}
@@ -103,22 +103,19 @@ class DepthEstimator:
             query = matcher.extract_query(self.frames[index].load_image())
             stats["keypoint_coverage"] = keypoint_coverage(query, upsample["grid"])
             if stats["keypoint_coverage"] < upsample["below_coverage"]:
-                matcher, query, stats["upsampled"] = self._upsampled(matcher, upsample["factor"]), None, True
+                matcher, query, stats["upsampled"] = self._upsampled(upsample["factor"]), None, True
             stats["times"]["extract"] += time.perf_counter() - t0
         obs = self.observe(index, covisible, matcher, query)
         for k, v in obs.pop("times").items():
             stats["times"][k] += v
-        if upsample:
-            obs["upsampled"] = np.array(stats["upsampled"])
-        if matches_file is not None:
-            save_npz(matches_file, obs)
-        obs.pop("upsampled", None)
+        if matches_file is not None:  # the choice travels with the matches, so a rerun from them makes it again
+            save_npz(matches_file, {**obs, "upsampled": np.array(stats["upsampled"])} if upsample else obs)
         return obs
 
-    def _upsampled(self, matcher, factor: float):
-        """`matcher` at `factor` x its working side (opened at its first use)."""
+    def _upsampled(self, factor: float):
+        """The first matcher at `factor` x its working side (opened at its first use)."""
         if self._upsampled_matcher is None:
-            side = int(round(factor * matcher.working_side / 32)) * 32
+            side = int(round(factor * self.matcher.working_side / 32)) * 32
             self._upsampled_matcher = self._build(self.conf["matcher"],
                                                   {**self.conf["matching"], "max_size": side}, "mapping.matching")
         return self._upsampled_matcher
